@@ -1,0 +1,1 @@
+"""dronetwin: physical package."""

@@ -1,0 +1,1 @@
+"""dronetwin: twin package."""
