@@ -1,0 +1,145 @@
+"""Every key expression the project uses, in one place.
+
+All keys live under ``dronetwin/<fleet>/``::
+
+    dronetwin/<fleet>/sensing/<kind>            sensor reports on the `sensing` link (to onboard perception)
+    dronetwin/<fleet>/backhaul/<kind>           sensor reports on the `backhaul` link (to the twin)
+    dronetwin/<fleet>/dbs/<id>/telemetry        DBS telemetry (air, up)
+    dronetwin/<fleet>/dbs/<id>/demo             completed flights as demonstrations (air, up)
+    dronetwin/<fleet>/dbs/<id>/actuation        next-hop commands, HMAC-authenticated (air, down)
+    dronetwin/<fleet>/link/<link>/control       fault specs and requests (control plane, never faulted)
+    dronetwin/<fleet>/link/<link>/ack           endpoints' acknowledgements of control messages
+    dronetwin/<fleet>/link/<link>/stats         endpoints' link counters
+    dronetwin/<fleet>/alive/<role>              liveliness tokens, one per process role
+
+Sensor report kinds used: ``wind`` (WindReport) and ``requests`` (RequestReport).
+Any function argument may be ``"*"`` to build a subscription expression, e.g.
+``actuation("*", "*")``.  ``"**"`` is accepted only where documented (``all_keys``).
+"""
+
+from __future__ import annotations
+
+from .errors import KeyExprError
+
+ROOT = "dronetwin"
+
+#: link names the scenario may configure
+LINKS = ("sensing", "backhaul", "air")
+#: link directions: ``up`` toward the twin / onboard perception, ``down`` twin -> DBS
+DIRECTIONS = ("up", "down")
+#: sensor report kinds
+SENSOR_KINDS = ("wind", "requests")
+
+_RESERVED = set("/*$?#@ \t\r\n")
+
+
+def chunk(value: object, what: str = "chunk", wildcard: bool = True) -> str:
+    """Validate one key-expression chunk and return it as a string.
+
+    ``"*"`` is allowed when ``wildcard`` is true; anything else must be non-empty
+    and free of ``/ * $ ? # @`` and whitespace.
+    """
+    text = str(value)
+    if wildcard and text == "*":
+        return text
+    if not text or any(c in _RESERVED for c in text):
+        raise KeyExprError(f"invalid {what} {text!r}: must be non-empty, without '/ * $ ? # @' or spaces")
+    return text
+
+
+def fleet_root(fleet: str) -> str:
+    return f"{ROOT}/{chunk(fleet, 'fleet')}"
+
+
+def all_keys(fleet: str = "*") -> str:
+    """Subscription expression for every key of a fleet (``dronetwin/<fleet>/**``)."""
+    return f"{fleet_root(fleet)}/**"
+
+
+def sensing(fleet: str, kind: str) -> str:
+    """Sensor reports delivered over the ``sensing`` link to the DBS's onboard perception."""
+    return f"{fleet_root(fleet)}/sensing/{chunk(kind, 'sensor kind')}"
+
+
+def backhaul(fleet: str, kind: str) -> str:
+    """Sensor reports delivered over the ``backhaul`` link to the twin."""
+    return f"{fleet_root(fleet)}/backhaul/{chunk(kind, 'sensor kind')}"
+
+
+def dbs(fleet: str, dbs_id: object) -> str:
+    return f"{fleet_root(fleet)}/dbs/{chunk(dbs_id, 'dbs id')}"
+
+
+def telemetry(fleet: str, dbs_id: object) -> str:
+    return f"{dbs(fleet, dbs_id)}/telemetry"
+
+
+def demo(fleet: str, dbs_id: object) -> str:
+    return f"{dbs(fleet, dbs_id)}/demo"
+
+
+def actuation(fleet: str, dbs_id: object) -> str:
+    return f"{dbs(fleet, dbs_id)}/actuation"
+
+
+def link_root(fleet: str, link: str) -> str:
+    return f"{fleet_root(fleet)}/link/{chunk(link, 'link name')}"
+
+
+def link_control(fleet: str, link: str) -> str:
+    return f"{link_root(fleet, link)}/control"
+
+
+def link_ack(fleet: str, link: str) -> str:
+    return f"{link_root(fleet, link)}/ack"
+
+
+def link_stats(fleet: str, link: str) -> str:
+    return f"{link_root(fleet, link)}/stats"
+
+
+def liveliness(fleet: str, role: str) -> str:
+    return f"{fleet_root(fleet)}/alive/{chunk(role, 'role')}"
+
+
+def parse(key: str) -> dict[str, str]:
+    """Split a concrete key into its named parts, e.g. ``{'fleet': 'f', 'dbs': '0', 'topic': 'telemetry'}``.
+
+    Raises KeyExprError for keys outside the scheme.
+    """
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise KeyExprError(f"not a {ROOT} key: {key!r}")
+    fleet, area, rest = parts[1], parts[2], parts[3:]
+    if area in ("sensing", "backhaul") and len(rest) == 1:
+        return {"fleet": fleet, "link": area, "kind": rest[0]}
+    if area == "dbs" and len(rest) == 2:
+        return {"fleet": fleet, "dbs": rest[0], "topic": rest[1]}
+    if area == "link" and len(rest) == 2:
+        return {"fleet": fleet, "link": rest[0], "topic": rest[1]}
+    if area == "alive" and len(rest) == 1:
+        return {"fleet": fleet, "role": rest[0]}
+    raise KeyExprError(f"key outside the {ROOT} scheme: {key!r}")
+
+
+def matches(keyexpr: str, key: str) -> bool:
+    """True if the concrete ``key`` matches ``keyexpr`` (``*`` = one chunk, ``**`` = zero or more)."""
+    pat = keyexpr.split("/")
+    chunks = key.split("/")
+
+    def rec(i: int, j: int) -> bool:
+        while i < len(pat):
+            p = pat[i]
+            if p == "**":
+                if i == len(pat) - 1:
+                    return True
+                return any(rec(i + 1, k) for k in range(j, len(chunks) + 1))
+            if j >= len(chunks):
+                return False
+            if p != "*" and p != chunks[j]:
+                return False
+            i += 1
+            j += 1
+        return j == len(chunks)
+
+    return rec(0, 0)

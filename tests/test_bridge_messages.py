@@ -1,0 +1,129 @@
+import zlib
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from bridge import keys
+from bridge.errors import ChecksumError, DecodeError, KeyExprError, SchemaError
+from bridge.messages import (REGISTRY, Actuation, Demonstration, LinkAck, LinkControl, LinkStats, RequestReport,
+                             Telemetry, WindReport, decode, encode, to_dict, Stamper)
+from bridge.clock import ManualClock
+
+SAMPLES = [
+    WindReport(3, 1.5, -2.0, 4.0, 0.5, seq=1, t=2.0, src="physical"),
+    RequestReport(cluster=2, users=[1, 2, 3], request_times=[0.0, 1.5, 2.5], sizes_bits=[1e6, 2e6, 3e6], seq=2),
+    Telemetry(dbs=0, flight=4, step=2, node=3, x=10.0, y=-5.0, energy_used_j=1234.5, energy_return_j=99.0),
+    Demonstration(dbs=0, flight=1, world_seed=42, nodes=[0, 2, 1, 0], observations=[[0.1, 0.2], [0.3, 0.4]],
+                  actions=[2, 1], utility=0.75),
+    Actuation(dbs=1, flight=2, step=3, next_node=4, perception_t=5.5, tag=b"\x01" * 32, seq=9, t=6.0, src="twin"),
+    LinkControl(link="air", spec={"up": {"loss": 0.3}}, action="set"),
+    LinkAck(link="air", endpoint="twin/air/down", spec_hash="abc", spec={"loss": 0.3}),
+    LinkStats(link="air", endpoint="e", counters={"sent": 3, "dropped": {"loss": 1}, "delay_p50": None}),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: m.kind)
+def test_roundtrip_every_kind(msg):
+    data = encode(msg)
+    assert decode(data) == msg
+    raw = msgpack.unpackb(data)
+    assert raw["v"] == 1 and raw["kind"] == msg.kind and list(raw)[-1] == "crc"
+    assert zlib.crc32(data[:-4]) == int.from_bytes(data[-4:], "big")
+
+
+def test_every_registered_kind_is_sampled():
+    assert {m.kind for m in SAMPLES} == set(REGISTRY)
+
+
+def test_numbers_coerced_to_plain_floats_and_lists():
+    m = Telemetry(dbs=np.int64(0), flight=1, step=2, node=3, x=np.float32(1.5), y=2, energy_used_j=3,
+                  energy_return_j=4)
+    assert type(m.x) is float and type(m.y) is float and type(m.dbs) is int
+    d = Demonstration(0, 1, 2, np.array([1, 2]), np.ones((2, 3)), (1,), 1)
+    assert d.observations == [[1.0] * 3] * 2 and type(d.nodes) is list and type(d.utility) is float
+    with pytest.raises(TypeError):
+        Telemetry(dbs="a", flight=1, step=2, node=3, x=1, y=2, energy_used_j=3, energy_return_j=4)
+    with pytest.raises(TypeError):
+        WindReport(1, True, 0, 0, 0)
+
+
+def test_checksum_catches_every_single_byte_flip():
+    data = encode(SAMPLES[4])
+    for i in range(len(data)):
+        bad = bytearray(data)
+        bad[i] ^= 0x5A
+        with pytest.raises(DecodeError):
+            decode(bytes(bad))
+
+
+def test_schema_errors():
+    def reencode(obj):
+        body = msgpack.packb(obj)
+        body = body[:-4]
+        return body + zlib.crc32(body).to_bytes(4, "big")
+
+    good = msgpack.unpackb(encode(SAMPLES[0]))
+    for mutate, text in [(lambda d: d.update(v=2), "version"), (lambda d: d.update(kind="nope"), "kind"),
+                         (lambda d: d.pop("x"), "missing"), (lambda d: d.update(extra=1), "unknown"),
+                         (lambda d: d.update(x="str"), "number")]:
+        d = dict(good)
+        crc = d.pop("crc")
+        mutate(d)
+        d["crc"] = crc
+        with pytest.raises(SchemaError, match=text):
+            decode(reencode(d))
+    with pytest.raises(ChecksumError):
+        decode(b"\x00" * 20)
+    with pytest.raises(DecodeError):
+        decode("not bytes")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_raise_only_decode_error(data):
+    with pytest.raises(DecodeError):
+        decode(data)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**31), st.floats(allow_nan=False), st.lists(st.floats(allow_nan=False, width=64), max_size=20),
+       st.text(max_size=10))
+def test_roundtrip_property(seq, t, values, src):
+    msg = RequestReport(cluster=1, users=list(range(len(values))), request_times=values, sizes_bits=values, seq=seq,
+                        t=t, src=src)
+    assert decode(encode(msg)) == msg
+
+
+def test_stamper_and_to_dict():
+    clock = ManualClock(3.0)
+    stamp = Stamper("twin", clock)
+    a = stamp(SAMPLES[4])
+    b = stamp(SAMPLES[4])
+    assert (a.seq, b.seq, a.t, a.src) == (1, 2, 3.0, "twin")
+    d = to_dict(a)
+    assert d["tag"] == "01" * 32 and d["kind"] == "actuation"
+
+
+def test_keys():
+    assert keys.telemetry("f1", 3) == "dronetwin/f1/dbs/3/telemetry"
+    assert keys.actuation("*", "*") == "dronetwin/*/dbs/*/actuation"
+    assert keys.sensing("f", "wind") == "dronetwin/f/sensing/wind"
+    assert keys.backhaul("f", "requests") == "dronetwin/f/backhaul/requests"
+    assert keys.link_control("f", "air") == "dronetwin/f/link/air/control"
+    assert keys.link_ack("f", "air").endswith("/link/air/ack")
+    assert keys.link_stats("f", "air").endswith("/link/air/stats")
+    assert keys.liveliness("f", "twin") == "dronetwin/f/alive/twin"
+    assert keys.demo("f", 0) == "dronetwin/f/dbs/0/demo"
+    assert keys.parse("dronetwin/f/dbs/3/actuation") == {"fleet": "f", "dbs": "3", "topic": "actuation"}
+    for bad in ["", "a/b", "x*", "a b", "$x"]:
+        with pytest.raises(KeyExprError):
+            keys.telemetry(bad, 0)
+    with pytest.raises(KeyExprError):
+        keys.parse("other/x")
+    assert keys.matches("dronetwin/**", "dronetwin/f/dbs/0/telemetry")
+    assert keys.matches("dronetwin/*/dbs/*/actuation", "dronetwin/f/dbs/0/actuation")
+    assert not keys.matches("dronetwin/*/actuation", "dronetwin/f/dbs/0/actuation")
+    assert keys.matches("dronetwin/**/actuation", "dronetwin/f/dbs/0/actuation")
+    assert keys.matches("a/**/b", "a/b") and not keys.matches("a/*", "a")
