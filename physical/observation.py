@@ -1,0 +1,74 @@
+"""The observation encoding s_k: the one vector every policy, demonstration and onboard
+controller sees.
+
+The paper's state ``s_k = [a_{k-1}, mu_k, b, t, e_k, v_w]`` (location, hit rate so far,
+request sizes and times, energy used and needed to return, wind) is encoded per cluster so
+that the vector has a fixed size for a scenario, whatever the number of requests:
+
+=========  =====================================================================
+block      features (all scaled to about [-1, 1])
+=========  =====================================================================
+global     t / T, e / E, energy to fly home now / E, hit rate so far (unweighted,
+           served / requesting as perceived), steps / C
+location   one-hot of the current node a_{k-1} (O, cluster 1..C)
+per k      visited, feasible, dx / L, dy / L (cluster minus current position),
+           (energy after serving k + energy home from k) / E, flight time to k / T,
+           requests k would serve now / M, known requests at k still to come / M,
+           known requests at k already expired at arrival / M, transfer-limited
+           hover time / 60 s, wind (east, north) at k now / 10 m/s
+=========  =====================================================================
+
+``M`` is the largest number of users in a cluster, ``L`` the area side.  Request sizes
+enter through the transfer times (hover) and the served counts; request times through
+the served / to-come / expired counts at the arrival time.  The intent weights are never
+part of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .core import Batch, State, Targets, evaluate_targets, home_leg
+
+PER_CLUSTER = 12
+GLOBAL = 5
+
+
+def obs_dim(n_clusters: int) -> int:
+    """Length of the observation vector for a scenario with ``n_clusters`` clusters."""
+    return GLOBAL + (n_clusters + 1) + PER_CLUSTER * n_clusters
+
+
+def observe(view: Batch, state: State, targets: Targets | None = None) -> np.ndarray:
+    """Encode N episodes' observations on a perceived view -> (N, obs_dim) float32."""
+    p = view.params
+    if targets is None:
+        targets = evaluate_targets(view, state)
+    N, C = len(state.b), view.n_clusters
+    M = max(view.req_t.shape[2], 1)
+    _, e_home = home_leg(view, state)
+    req = view.requesting[state.b].sum(axis=1)
+    hit = np.divide(state.served.sum(axis=1), req, out=np.zeros(N), where=req > 0)
+    glob = np.stack([state.t / p.horizon_s, state.e / p.energy_j, e_home / p.energy_j, hit, state.steps / C], axis=1)
+    loc = np.zeros((N, C + 1))
+    loc[np.arange(N), state.node] = 1.0
+    here = view.nodes_xy[state.b, state.node]  # (N, 2)
+    rel = (view.centers[state.b] - here[:, None, :]) / p.area_m  # (N, C, 2)
+    bb = np.repeat(state.b, C)
+    wind = view.wind(bb, view.centers[state.b].reshape(-1, 2), np.repeat(state.t, C)).reshape(N, C, 2) / 10.0
+    per = np.stack([
+        state.visited.astype(float),
+        targets.feasible.astype(float),
+        rel[..., 0],
+        rel[..., 1],
+        (targets.energy + targets.energy_home) / p.energy_j,
+        (targets.arrive - state.t[:, None]) / p.horizon_s,
+        targets.served / M,
+        targets.pending_later / M,
+        targets.expired / M,
+        targets.hover / 60.0,
+        wind[..., 0],
+        wind[..., 1],
+    ], axis=2)  # (N, C, PER_CLUSTER)
+    out = np.concatenate([glob, loc, per.reshape(N, -1)], axis=1)
+    return out.astype(np.float32)
