@@ -194,7 +194,9 @@ class _ZenohSub:
 class ZenohTransport:
     """A zenoh session behind the transport seam. Use as a context manager or call close()."""
 
-    def __init__(self, config: Any = None, name: str = "zenoh") -> None:
+    def __init__(self, config: Any = None, name: str = "zenoh", block: bool = True) -> None:
+        """``block``: publishers wait when zenoh's queue is full instead of dropping, so that
+        the only losses are the ones the faulty link makes."""
         import zenoh
 
         self._zenoh = zenoh
@@ -206,6 +208,8 @@ class ZenohTransport:
         self._publishers: dict[str, Any] = {}
         self._subs: list[_ZenohSub] = []
         self._tokens: list[Any] = []
+        self._pub_options = ({"congestion_control": zenoh.CongestionControl.BLOCK,
+                              "reliability": zenoh.Reliability.RELIABLE} if block else {})
         conf = config if config is not None else zenoh_config()
         if isinstance(conf, Mapping):
             conf = zenoh.Config.from_json5(json.dumps(conf))
@@ -225,7 +229,7 @@ class ZenohTransport:
             with self._lock:
                 pub = self._publishers.get(key)
                 if pub is None:
-                    pub = self.session.declare_publisher(key)
+                    pub = self.session.declare_publisher(key, **self._pub_options)
                     self._publishers[key] = pub
         return pub
 
