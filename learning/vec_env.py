@@ -1,0 +1,211 @@
+"""The vectorized environment core: N DBS episodes stepped at once in numpy.
+
+Everything that trains or evaluates a learned policy steps episodes through this module;
+the PettingZoo view (:mod:`learning.env`) and the single-agent Gymnasium view are thin
+layers over :class:`VecEnv`, not second implementations.
+
+* A :class:`WorldPool` holds P realisations of one scenario, stacked: the truth
+  (:class:`physical.core.Batch`) the DBS flies in and the view a decision maker perceives
+  (perfect knowledge, or a :class:`Perception` snapshot: reports ``delay_s`` old at launch,
+  with value noise).  The view of a world is fixed for the episode.
+* A :class:`VecEnv` runs N episodes on worlds drawn from the pool (uniformly, from its own
+  seeded generator).  Observations and masks are computed on the view
+  (:func:`physical.observation.observe`, :func:`physical.core.action_mask`); actions are
+  flown in the truth (:func:`physical.core.step`; an action infeasible in the truth is
+  overridden to home).  With ``autoreset`` a finished episode's slot starts a new episode
+  in the same call; the returned observation is then the new episode's first.
+* Reward is ``w[a-1] * served_now / sum_k w_k n_k`` (the per-step share of the normalised
+  eq. 7 utility; it sums to the episode's utility) when weights are given, else 0.
+
+Seeds: the world seeds of a pool are explicit.  :data:`EVAL_SEEDS` (scenario seed + 0..)
+are held out for evaluation; :func:`train_seeds` and :func:`demo_seeds` draw from disjoint
+ranges far above them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from physical.core import Batch, State, action_mask, evaluate_targets, step, utility_of
+from physical.observation import obs_dim, observe
+from physical.world import View, make_world
+
+#: offsets of the seed ranges, added to the scenario's ``scenario.seed``
+EVAL_OFFSET = 0  # held-out evaluation worlds: [0, 100_000)
+TRAIN_OFFSET = 1_000_000  # generator / PPO training worlds: [1e6, 2e6)
+DEMO_OFFSET = 2_000_000  # expert demonstration worlds: [2e6, 3e6)
+RANGE = 1_000_000
+
+
+def eval_seeds(scenario, n: int) -> np.ndarray:
+    """The first ``n`` held-out evaluation world seeds of a scenario."""
+    if n > 100_000:
+        raise ValueError("at most 100000 evaluation seeds")
+    return scenario.scenario.seed + EVAL_OFFSET + np.arange(n)
+
+
+def train_seeds(scenario, n: int, start: int = 0) -> np.ndarray:
+    """``n`` training world seeds (disjoint from evaluation and demonstration seeds)."""
+    if start + n > RANGE:
+        raise ValueError("training seed range exhausted")
+    return scenario.scenario.seed + TRAIN_OFFSET + start + np.arange(n)
+
+
+def demo_seeds(scenario, n: int, start: int = 0) -> np.ndarray:
+    """``n`` expert-demonstration world seeds (disjoint from evaluation and training)."""
+    if start + n > RANGE:
+        raise ValueError("demonstration seed range exhausted")
+    return scenario.scenario.seed + DEMO_OFFSET + start + np.arange(n)
+
+
+@dataclass(frozen=True)
+class Perception:
+    """How a decision maker perceives a world at launch.
+
+    ``kind="truth"``: perfect knowledge.  ``kind="snapshot"``: the sensor reports made
+    ``delay_s`` before launch (announced requests only, wind frozen then) with Gaussian
+    value noise ``wind_noise_mps`` / ``time_noise_s``; ``noise_seed`` seeds the noise
+    (per world: ``[world seed, noise_seed]``).
+    """
+
+    kind: str = "truth"
+    delay_s: float = 0.0
+    wind_noise_mps: float = 0.0
+    time_noise_s: float = 0.0
+    noise_seed: int = 0
+
+    def __post_init__(self):
+        if self.kind not in ("truth", "snapshot"):
+            raise ValueError(f"perception kind must be 'truth' or 'snapshot', not {self.kind!r}")
+
+    @classmethod
+    def delayed(cls, scenario, noise_seed: int = 0) -> "Perception":
+        """The scenario's delayed perception (``perception.sensing_delay_s``, no noise)."""
+        return cls("snapshot", scenario.perception.sensing_delay_s, 0.0, 0.0, noise_seed)
+
+    @classmethod
+    def erroneous(cls, scenario, noise_seed: int = 0) -> "Perception":
+        """The scenario's erroneous perception (current reports with the scenario's value noise)."""
+        p = scenario.perception
+        return cls("snapshot", 0.0, p.wind_noise_mps, p.request_time_noise_s, noise_seed)
+
+    def view(self, world) -> View:
+        if self.kind == "truth":
+            return View.truth(world)
+        rng = np.random.default_rng([int(world.seed), int(self.noise_seed), 0x9E7])
+        return View.snapshot(world, -float(self.delay_s), self.wind_noise_mps, self.time_noise_s, rng)
+
+
+class WorldPool:
+    """P realisations of a scenario stacked for vectorized stepping.
+
+    ``truth`` is what the DBS flies in, ``view`` what the decision maker perceives (the
+    same object as ``truth`` under perfect knowledge).  ``den`` is ``sum_k w_k n_k`` per
+    world when ``weights`` are given (the normaliser of eq. 7), else None.
+    """
+
+    def __init__(self, scenario, seeds, perception: Perception | None = None, weights=None):
+        self.seeds = np.asarray(seeds, dtype=np.int64)
+        if len(self.seeds) == 0:
+            raise ValueError("a world pool needs at least one seed")
+        self.perception = perception or Perception()
+        worlds = [make_world(scenario, int(s)) for s in self.seeds]
+        self.truth = Batch.stack([View.truth(w) for w in worlds])
+        self.view = self.truth if self.perception.kind == "truth" else Batch.stack(
+            [self.perception.view(w) for w in worlds])
+        self.n_clusters = self.truth.n_clusters
+        self.weights = None if weights is None else np.asarray(weights, dtype=float)
+        if self.weights is not None:
+            if self.weights.shape != (self.n_clusters,):
+                raise ValueError(f"weights must have one entry per cluster ({self.n_clusters})")
+            den = (self.weights[None, :] * self.truth.requesting).sum(axis=1)
+            self.den = np.where(den > 0, den, 1.0)
+        else:
+            self.den = None
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+
+class VecEnv:
+    """N episodes on worlds of a :class:`WorldPool`; see the module docstring."""
+
+    def __init__(self, pool: WorldPool, n_envs: int, autoreset: bool = True, seed: int | None = None):
+        self.pool = pool
+        self.n_envs = int(n_envs)
+        self.autoreset = autoreset
+        self.n_clusters = pool.n_clusters
+        self.n_actions = self.n_clusters + 1
+        self.obs_dim = obs_dim(self.n_clusters)
+        self.rng = np.random.default_rng(seed)
+        self.state: State | None = None
+        self._targets = None
+        self.obs = None
+        self.mask = None
+
+    @property
+    def has_reward(self) -> bool:
+        return self.pool.weights is not None
+
+    def set_pool(self, pool: WorldPool) -> None:
+        """Switch to another pool of the same scenario (takes effect at the next reset)."""
+        if pool.n_clusters != self.n_clusters:
+            raise ValueError("the new pool has another number of clusters")
+        self.pool = pool
+
+    def _draw(self, n: int) -> np.ndarray:
+        return self.rng.integers(0, len(self.pool), size=n)
+
+    def reset(self, seed: int | None = None, worlds=None):
+        """Start N new episodes (on pool indices ``worlds``, default drawn); -> (obs, mask)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        b = self._draw(self.n_envs) if worlds is None else np.asarray(worlds, dtype=np.int64)
+        if len(b) != self.n_envs:
+            raise ValueError(f"need {self.n_envs} world indices")
+        self.state = State.start(b, self.n_clusters)
+        self._observe()
+        return self.obs, self.mask
+
+    def _observe(self):
+        self._targets = evaluate_targets(self.pool.view, self.state)
+        self.mask = action_mask(self._targets)
+        self.obs = observe(self.pool.view, self.state, self._targets)
+
+    def step(self, actions):
+        """Fly one action per episode -> (obs, mask, reward, done, info).
+
+        ``info`` holds ``utility`` (N,) (the finished episodes' normalised utility, NaN
+        elsewhere; NaN everywhere without weights), ``length`` (N,) steps of finished
+        episodes (0 elsewhere), ``overridden`` (N,) and ``world`` (N,) pool indices the
+        actions were flown in.  Finished episodes do not move until reset (or autoreset).
+        """
+        if self.state is None:
+            raise RuntimeError("call reset() first")
+        a = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
+        st = self.state
+        tg = self._targets if self.pool.view is self.pool.truth else evaluate_targets(self.pool.truth, st)
+        live = ~st.done
+        new, served, over = step(self.pool.truth, st, a, tg)
+        done = new.done & live
+        n = self.n_envs
+        if self.has_reward:
+            w = self.pool.weights[np.clip(a - 1, 0, self.n_clusters - 1)]
+            reward = np.where(a > 0, w * served, 0.0) / self.pool.den[st.b]
+            util = np.full(n, np.nan)
+            if done.any():
+                util[done] = utility_of(self.pool.truth, self.pool.weights, new.take(done))
+        else:
+            reward = np.zeros(n)
+            util = np.full(n, np.nan)
+        info = {"utility": util, "length": np.where(done, new.steps, 0), "overridden": over, "world": st.b.copy()}
+        if self.autoreset and done.any():
+            idx = np.flatnonzero(done)
+            fresh = State.start(self._draw(len(idx)), self.n_clusters)
+            for f in ("b", "node", "t", "e", "visited", "served", "done", "steps"):
+                getattr(new, f)[idx] = getattr(fresh, f)
+        self.state = new
+        self._observe()
+        return self.obs, self.mask, reward.astype(np.float64), done, info
