@@ -7,8 +7,8 @@ and name the file and the dotted key path; an unknown key gets a did-you-mean.
 Roles: ``load(path, role="physical")`` keeps ``[physical.intent]``; ``role="twin"`` drops it
 before anything else sees the file, so nothing in the twin process can read the intent.
 
-Tables that belong to other packages are validated by them: ``[links.*]`` by
-:func:`bridge.faults.parse_links` (when that package is present).
+Tables that belong to another package are validated by it: ``[links.*]`` by
+:func:`bridge.faults.parse_links`.
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "name": _f("unnamed", "Scenario name, shown in summaries", t=str),
         "seed": _f(0, "Base seed of world realisations (world i uses seed + i)", t=int, lo=0),
         "fleet": _f("demo", "Fleet name in every zenoh key (dronetwin/<fleet>/...)", t=str),
+        "extends": _f("", "Another scenario file (relative to this one) whose keys this file overrides", t=str),
     },
     "area": {
         "size_m": _f(20_000.0, "Side of the square service area", "m", 1.0, 1e6),
@@ -194,24 +195,30 @@ class Scenario:
             return sections[name]
         raise AttributeError(name)
 
-    def with_overrides(self, **section_values) -> "Scenario":
-        """A copy with some keys replaced, e.g. ``with_overrides(clusters={"count": 8})``."""
+    def with_overrides(self, weights=None, **section_values) -> "Scenario":
+        """A copy with some keys replaced, e.g. ``with_overrides(clusters={"count": 8})``.
+
+        ``weights`` replaces the intent (physical role), needed when the cluster count changes.
+        """
         secs = dict(self.sections)
         for sec, vals in section_values.items():
+            if sec not in SCHEMA:
+                raise _unknown(self.path, sec, sec, SCHEMA)
             merged = secs[sec].as_dict()
             merged.update(vals)
             secs[sec] = Section(_validate_table(self.path, sec, merged, SCHEMA[sec]))
         intent = self.intent
+        if weights is not None:
+            if self.role != "physical":
+                raise ScenarioError(self.path, "physical.intent", "the twin role has no intent")
+            intent = Section({"weights": [float(x) for x in weights]})
         if intent is not None:
-            _check_intent(self.path, intent.as_dict(), secs["clusters"].count)
+            intent = Section(_check_intent(self.path, intent.as_dict(), secs["clusters"].count))
         return Scenario(self.path, self.role, secs, self.events, self.links, self.raw_links, intent)
 
     def with_intent(self, weights) -> "Scenario":
         """A physical-role copy with other intent weights."""
-        if self.role != "physical":
-            raise ScenarioError(self.path, "physical.intent", "the twin role has no intent")
-        w = _check_intent(self.path, {"weights": list(map(float, weights))}, self.clusters.count)
-        return Scenario(self.path, self.role, self.sections, self.events, self.links, self.raw_links, Section(w))
+        return self.with_overrides(weights=weights)
 
     def summary(self) -> str:
         """A human-readable multi-line summary."""
@@ -329,28 +336,49 @@ def _parse_events(file, events, n_clusters) -> tuple:
 
 
 def _parse_links(file, table):
-    if not isinstance(table, dict):
-        raise ScenarioError(file, "links", "expected a table of named links")
-    try:
-        from bridge.faults import parse_links  # validated by the bridge, which owns fault specs
-    except ImportError:  # bridge not installed: keep the raw tables
-        return {}
     from bridge.errors import ConfigError
+    from bridge.faults import parse_links  # the bridge owns fault specs and validates them
 
     try:
         return parse_links(table, where="links")
     except ConfigError as e:
-        raise ScenarioError(file, getattr(e, "key", "links"), getattr(e, "reason", str(e))) from None
+        raise ScenarioError(file, "", str(e)) from None
 
 
-def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> Scenario:
-    """Validate scenario TOML text for a role."""
-    if role not in ROLES:
-        raise ValueError(f"role must be one of {ROLES}")
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_doc(text: str, file, depth: int = 0) -> dict:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(file, "", f"invalid TOML: {e}") from None
+    ext = doc.get("scenario", {}).get("extends", "") if isinstance(doc.get("scenario"), dict) else ""
+    if ext:
+        if not isinstance(ext, str):
+            raise ScenarioError(file, "scenario.extends", "expected a file name")
+        if depth > 8:
+            raise ScenarioError(file, "scenario.extends", "too deep a chain of extends")
+        base_path = Path(file).parent / ext
+        try:
+            base_text = base_path.read_text(encoding="utf-8")
+        except OSError:
+            raise ScenarioError(file, "scenario.extends", f"cannot read {base_path}") from None
+        base = _read_doc(base_text, base_path, depth + 1)
+        base.get("scenario", {}).pop("extends", None)
+        doc = _merge(base, doc)
+    return doc
+
+
+def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> Scenario:
+    """Validate scenario TOML text for a role (``scenario.extends`` merges a base file first)."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}")
+    doc = _read_doc(text, file)
     # The intent is removed first, before any validation, in the twin role.
     phys = doc.pop("physical", None)
     known_top = set(SCHEMA) | {"events", "physical", *OPEN_TABLES}
@@ -383,3 +411,12 @@ def load(path: str | Path, role: str = "physical") -> Scenario:
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
         raise ScenarioError(p, "", f"cannot read: {e}") from None
     return parse(text, p, role)
+
+
+def cluster_variant(sc: Scenario, n_clusters: int) -> Scenario:
+    """The ``n_clusters`` point of a cluster sweep: the first n sites (site drawing is
+    sequential, so they are the same sites) and, in the physical role, the first n weights."""
+    if not 1 <= n_clusters <= sc.clusters.count:
+        raise ScenarioError(sc.path, "clusters.count", f"a variant needs 1..{sc.clusters.count} clusters")
+    weights = None if sc.intent is None else sc.intent.weights[:n_clusters]
+    return sc.with_overrides(weights=weights, clusters={"count": n_clusters})

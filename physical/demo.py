@@ -1,0 +1,69 @@
+"""The main job until the live system runs: solve the paper scenario and compare baselines.
+
+``python -m physical.demo --scenario scenarios/paper.toml`` draws world realisations, plans
+each with the exact planner (perfect knowledge, the paper's brute force), flies greedy and
+random baselines, and the planner replanning on a perception delayed by the scenario's
+default sensing delay, then prints a table and a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from .core import Batch, State, step, utility_of
+from .planner import solve
+from .policies import greedy, make_random, rollout
+from .scenario import ScenarioError, load
+from .world import View, make_world
+
+
+def replan_delayed(world, weights, delay_s, wind_noise=0.0, time_noise=0.0, seed=0) -> float:
+    """Receding-horizon planner on a perception ``delay_s`` old (optionally noisy), flown in truth."""
+    truth = Batch.stack([View.truth(world)])
+    st = State.start([0], world.n_clusters)
+    rng = np.random.default_rng(seed)
+    while not st.done[0]:
+        view = Batch.stack([View.snapshot(world, st.t[0] - delay_s, wind_noise, time_noise, rng)])
+        plan = solve(view, weights, b=0, start=st)
+        a = plan.sequence[0] + 1 if plan.sequence else 0
+        st, _, _ = step(truth, st, np.array([a]))
+    return float(utility_of(truth, weights, st)[0])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m physical.demo", description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE")
+    ap.add_argument("--worlds", type=int, default=50, help="world realisations (default 50)")
+    args = ap.parse_args(argv)
+    try:
+        sc = load(args.scenario)
+    except ScenarioError as e:
+        print(f"demo: error: {e}", file=sys.stderr)
+        return 2
+    print(sc.summary())
+    w = np.asarray(sc.intent.weights)
+    t0 = time.time()
+    worlds = [make_world(sc, sc.scenario.seed + i) for i in range(args.worlds)]
+    truth = Batch.stack([View.truth(x) for x in worlds])
+    plans = [solve(truth, w, b=i) for i in range(len(worlds))]
+    g, _ = rollout(truth, greedy)
+    r, _ = rollout(truth, make_random(np.random.default_rng(0)))
+    d = sc.perception.sensing_delay_s
+    delayed = [replan_delayed(x, w, d) for x in worlds]
+    print(f"\n{'world':>5} {'plan':<16} {'planner':>8} {'greedy':>7} {'random':>7} {'delayed':>8} {'energy Wh':>9} {'min':>5}")
+    for i, p in enumerate(plans[:10]):
+        print(f"{worlds[i].seed:>5} {str(p.sequence):<16} {p.utility:8.3f} {utility_of(truth, w, g)[i]:7.3f} "
+              f"{utility_of(truth, w, r)[i]:7.3f} {delayed[i]:8.3f} {p.energy_j / 3600:9.1f} {p.duration_s / 60:5.1f}")
+    pu = np.mean([p.utility for p in plans])
+    print(f"\nsummary over {len(worlds)} worlds ({time.time() - t0:.1f} s): mean normalised utility "
+          f"planner {pu:.3f}, greedy {utility_of(truth, w, g).mean():.3f}, random {utility_of(truth, w, r).mean():.3f}, "
+          f"planner on {d:g} s old perception {np.mean(delayed):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
