@@ -275,6 +275,8 @@ class LinkAck(Message):
     spec: dict = field(default_factory=dict)
     direction: str = ""
     request_id: str = ""
+    error: str = ""
+    """Non-empty when the endpoint rejected the control message (the old spec stays)."""
 
 
 @register

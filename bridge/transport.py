@@ -160,8 +160,17 @@ def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     except ConfigError:
         raise
     except Exception as exc:  # zenoh reports config problems as ZError / ValueError
-        raise ConfigError(f"zenoh config: {exc}") from None
+        raise ConfigError(f"zenoh config: {short_error(exc)}") from None
     return conf
+
+
+def short_error(exc: BaseException) -> str:
+    """zenoh's error text without the Rust source locations."""
+    import re
+
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(exc))
+    match = re.search(r'msg: "(.*?)"', text)
+    return match.group(1) if match else text
 
 
 def _is_json5(text: str) -> bool:
@@ -216,7 +225,7 @@ class ZenohTransport:
         try:
             self.session = zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError
-            raise TransportError(f"cannot open zenoh session: {exc}") from None
+            raise TransportError(f"cannot open zenoh session: {short_error(exc)}") from None
         self.closed = False
 
     def zid(self) -> str:

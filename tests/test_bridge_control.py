@@ -1,0 +1,168 @@
+"""Run-time fault injection: control agent, control client, and the CLI as a subprocess."""
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from bridge import keys
+from bridge.clock import ManualClock
+from bridge.control import ControlAgent, ControlClient
+from bridge.faults import LinkSpec
+from bridge.link import FaultyLink
+from bridge.messages import LinkControl, Stamper, Telemetry, encode
+from bridge.transport import MemoryBus, MemoryTransport
+
+from bridge_fixtures import wait_for, wait_routed, zenoh_pair
+
+FLEET = "ctl"
+KEY = keys.telemetry(FLEET, 0)
+BRIDGE = [sys.executable, "-m", "bridge.cli"]
+
+
+def tele(i):
+    return Telemetry(dbs=0, flight=0, step=i, node=1, x=0.0, y=0.0, energy_used_j=1.0, energy_return_j=2.0)
+
+
+def test_agent_set_clear_show_stats_in_memory():
+    bus = MemoryBus()
+    clock = ManualClock()
+    up = FaultyLink("air", "up", LinkSpec(delay=1.0), clock, transport=MemoryTransport(bus))
+    down = FaultyLink("air", "down", None, clock, transport=MemoryTransport(bus))
+    other = FaultyLink("sensing", "up", None, clock, transport=MemoryTransport(bus))
+    agent = ControlAgent(MemoryTransport(bus), FLEET, [up, down, other], endpoint="phys", clock=clock)
+    client = ControlClient(MemoryTransport(bus), FLEET)
+    acks = client.set("air", {"up": LinkSpec(loss=0.5)}, wait=0.2)
+    assert [a.endpoint for a in acks] == ["phys/air/up"] and acks[0].spec == {"loss": 0.5}
+    assert up.spec == LinkSpec(loss=0.5) and down.spec == LinkSpec() and other.spec == LinkSpec()
+    acks = client.show("air", wait=0.2)
+    assert {a.endpoint: a.spec_hash for a in acks} == {"phys/air/up": up.spec.spec_hash(),
+                                                       "phys/air/down": LinkSpec().spec_hash()}
+    acks = client.clear("air", wait=0.2)
+    assert len(acks) == 2 and up.spec == LinkSpec(delay=1.0)  # baseline restored
+    rows = client.stats("air", wait=0.2)
+    assert {r.endpoint for r in rows} == {"phys/air/up", "phys/air/down"} and "sent" in rows[0].counters
+    # a bad spec is refused, the old one stays, the ack says why
+    acks = client.request("air", "set", {"up": {"los": 0.1}}, wait=0.2)
+    assert "did you mean 'loss'" in acks[0].error and up.spec == LinkSpec(delay=1.0)
+    acks = client.request("air", "set", {"sideways": {}}, wait=0.2)
+    assert acks and all("unknown direction" in a.error for a in acks)
+    # garbage and wrong-key control messages are counted, never raised
+    MemoryTransport(bus).publish(keys.link_control(FLEET, "air"), b"\x00garbage")
+    MemoryTransport(bus).publish(keys.link_control(FLEET, "sensing"), encode(LinkControl(link="air", spec={})))
+    assert agent.counters["decode_errors"] == 1 and agent.counters["rejected"] >= 1
+    agent.close()
+
+
+def test_control_applies_within_100ms_over_zenoh():
+    with zenoh_pair() as (a, b, endpoint):
+        clock = ManualClock()
+        link = FaultyLink("air", "down", None, clock, transport=a, endpoint="twin")
+        agent = ControlAgent(a, FLEET, [link], endpoint="twin")
+        client = ControlClient(b, FLEET)
+        wait_routed(b, keys.link_control(FLEET, "air"))
+        worst = 0.0
+        for loss in (0.1, 0.2, 0.3):
+            t0 = time.monotonic()
+            acks = client.set("air", {"down": LinkSpec(loss=loss)}, wait=2.0, expect=1)
+            worst = max(worst, time.monotonic() - t0)
+            assert [x.endpoint for x in acks] == ["twin/air/down"] and link.spec.loss == loss
+        assert worst < 0.1, worst
+        agent.close()
+        link.close()
+
+
+def _run(args, endpoint, timeout=30):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run(BRIDGE + args + ["--connect", endpoint, "--fleet", FLEET], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.mark.timeout(120)
+def test_cli_fault_set_changes_a_running_stream():
+    with zenoh_pair() as (a, b, endpoint):
+        clock = ManualClock()
+        send = FaultyLink("air", "up", None, clock, rng_seed=3, transport=a, endpoint="phys")
+        recv = FaultyLink("air", "up", None, clock, transport=b, endpoint="twin")
+        agent = ControlAgent(a, FLEET, [send], endpoint="physical")
+        got = []
+        recv.subscribe(keys.telemetry(FLEET, "*"), lambda k, m: got.append(m))
+        wait_routed(a, KEY)
+        stamp = Stamper("phys", clock)
+        stop = threading.Event()
+
+        def stream():
+            i = 0
+            while not stop.is_set():
+                send.send(KEY, stamp(tele(i)))
+                i += 1
+                stop.wait(0.0005)
+
+        th = threading.Thread(target=stream)
+        th.start()
+        try:
+            assert wait_for(lambda: len(got) > 200)
+            assert send.stats()["dropped_loss"] == 0
+            res = _run(["fault", "set", "air", "--loss", "0.5", "--direction", "up", "--expect", "1",
+                        "--wait", "5"], endpoint)
+            assert res.returncode == 0, res.stderr
+            assert "physical/air/up" in res.stdout and "1 endpoint(s) acknowledged" in res.stdout
+            assert send.spec.loss == 0.5
+            base = send.stats()
+            assert wait_for(lambda: send.stats()["sent"] - base["sent"] >= 2000, timeout=30)
+            # statistics of the running stream changed: about half of the new messages are dropped
+            after = send.stats()
+            n = after["sent"] - base["sent"]
+            lost = after["dropped_loss"] - base["dropped_loss"]
+            assert stats.binomtest(lost, n, 0.5).pvalue > 0.001, (lost, n)
+            # stats and show from the CLI see the same endpoint
+            res = _run(["stats", "air", "--json", "--expect", "1", "--wait", "5"], endpoint)
+            assert res.returncode == 0, res.stderr
+            row = json.loads(res.stdout.splitlines()[0])
+            assert row["endpoint"] == "physical/air/up" and row["dropped_loss"] >= lost
+            res = _run(["fault", "show", "air", "--expect", "1", "--wait", "5"], endpoint)
+            assert res.returncode == 0 and '"loss": 0.5' in res.stdout
+            # a watcher in another process decodes the live stream
+            res = _run(["watch", keys.telemetry(FLEET, "*"), "--json", "--count", "5", "--duration", "20"], endpoint)
+            lines = [json.loads(x) for x in res.stdout.splitlines()]
+            assert res.returncode == 0 and len(lines) == 5 and all(x["kind"] == "telemetry" for x in lines)
+            res = _run(["fault", "clear", "air", "--expect", "1", "--wait", "5"], endpoint)
+            assert res.returncode == 0 and send.spec == LinkSpec()
+            base = send.stats()
+            assert wait_for(lambda: send.stats()["sent"] - base["sent"] >= 500, timeout=30)
+            assert send.stats()["dropped_loss"] == base["dropped_loss"]
+        finally:
+            stop.set()
+            th.join()
+            agent.close()
+            send.close()
+            recv.close()
+
+
+def test_cli_reports_no_endpoint_and_bad_input():
+    with zenoh_pair() as (a, b, endpoint):
+        res = _run(["fault", "set", "air", "--loss", "0.1", "--wait", "0.3"], endpoint)
+        assert res.returncode == 1 and "no endpoint" in res.stderr
+    for args, text in [(["fault", "set", "air", "--loss", "1.5"], "--loss: must be a probability"),
+                       (["fault", "set", "air", "--noise", "wind_x=1"], "did you mean 'wind_v'"),
+                       (["fault", "set", "air", "--noise", "x"], "FIELD=SIGMA"),
+                       (["fault", "set", "a/b"], "invalid link name"),
+                       (["fault", "set", "air", "--bogus"], "unrecognized arguments"),
+                       (["fault", "set", "air", "--delay", "x"], "expected a number"),
+                       (["watch"], "required"),
+                       (["stats", "--wait", "-1"], "must be > 0")]:
+        res = subprocess.run(BRIDGE + args, capture_output=True, text=True, timeout=30)
+        assert res.returncode == 2, (args, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1 and text in res.stderr and "Traceback" not in res.stderr
+
+
+def test_help_for_every_subcommand():
+    for args in ([], ["fault"], ["fault", "set"], ["fault", "clear"], ["fault", "show"], ["watch"], ["stats"]):
+        res = subprocess.run(BRIDGE + args + ["--help"], capture_output=True, text=True, timeout=30)
+        assert res.returncode == 0 and "usage: bridge" in res.stdout
