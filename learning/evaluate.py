@@ -1,0 +1,66 @@
+"""Evaluation on held-out worlds: learned policies and the baselines (exact planner, greedy,
+random), all scored with the normalised eq. 7 utility in the truth.
+
+Evaluation needs the intent to score, so it takes a physical-role scenario; the policies
+evaluated never see it.  A learned policy is any ``act(obs (N, D) float32, mask (N, C+1)
+bool) -> actions (N,)``; it decides on the pool's view (perfect knowledge, or a
+:class:`~learning.vec_env.Perception` snapshot) and flies in the truth.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from physical.core import utility_of
+from physical.planner import solve
+from physical.policies import greedy, make_random, rollout
+
+from .vec_env import Perception, VecEnv, WorldPool, eval_seeds
+
+ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def eval_pool(scenario, n_seeds: int, perception: Perception | None = None) -> WorldPool:
+    """The first ``n_seeds`` held-out worlds of a physical-role scenario."""
+    if scenario.intent is None:
+        raise ValueError("evaluation scores with the intent: load the scenario in the physical role")
+    return WorldPool(scenario, eval_seeds(scenario, n_seeds), perception, scenario.intent.weights)
+
+
+def evaluate_act(act: ActFn, pool: WorldPool) -> np.ndarray:
+    """Utilities (one per pool world) of the policy ``act`` flown once on every world."""
+    env = VecEnv(pool, len(pool), autoreset=False)
+    obs, mask = env.reset(worlds=np.arange(len(pool)))
+    util = np.full(len(pool), np.nan)
+    for _ in range(pool.n_clusters + 1):
+        a = np.asarray(act(obs, mask), dtype=np.int64)
+        obs, mask, _, done, info = env.step(a)
+        util = np.where(done, info["utility"], util)
+        if not np.isnan(util).any():
+            break
+    if np.isnan(util).any():  # every cluster visited and home never chosen: fly home
+        _, _, _, done, info = env.step(np.zeros(len(pool), np.int64))
+        util = np.where(done, info["utility"], util)
+    return util
+
+
+def evaluate_baseline(name: str, pool: WorldPool, seed: int = 0) -> np.ndarray:
+    """Utilities of ``planner`` (exact optimum on the pool's view, flown in the truth), ``greedy``
+    or ``random`` on every pool world."""
+    if name == "planner":
+        from physical.core import fly_sequences
+
+        seqs = [list(solve(pool.view, pool.weights, b=i).sequence) for i in range(len(pool))]
+        state, _ = fly_sequences(pool.truth, seqs, b=np.arange(len(pool)))
+        return utility_of(pool.truth, pool.weights, state)
+    if name == "greedy":
+        pol = greedy
+    elif name == "random":
+        pol = make_random(np.random.default_rng(seed))
+    else:
+        raise ValueError(f"unknown baseline {name!r} (planner, greedy, random)")
+    view = None if pool.view is pool.truth else pool.view
+    state, _ = rollout(pool.truth, pol, view=view)
+    return utility_of(pool.truth, pool.weights, state)

@@ -1,0 +1,280 @@
+"""GAIL: imitate the DBS's demonstrated flights without ever seeing its intent or a reward.
+
+The generator is PPO (:mod:`learning.ppo`); the discriminator ``D(s, a)``
+(:class:`learning.nets.Discriminator`, one logit per action) is trained to tell expert
+(s, a) pairs (label 1) from the generator's (label 0) with binary cross-entropy.
+
+Reward and termination.  The generator's reward for a step is the discriminator's logit
+``logits_expert_is_high(s, a) = log D(s, a) - log(1 - D(s, a))`` (``D`` = probability
+"expert"), given to every decision *including the final home action*.  Its sign is not
+fixed: a step that looks like the expert's earns a positive reward, one that does not a
+negative one.  The usual ``-log(1 - D)`` (always > 0) would pay the policy for flying
+longer, ``log D`` (always < 0) for going home early; with the logit neither episode length
+is favoured a priori, and because demonstrations end with a recorded home action, when to
+stop is itself judged by the discriminator.  Nothing is bootstrapped past home.
+
+No path to the intent: :class:`GailTrainer` takes a scenario loaded in the *twin* role
+(``scenario.intent is None``; a physical-role scenario is refused), builds its worlds
+without weights, so its environment's reward is identically 0, and learns only from
+:class:`~learning.experts.Demo` records (obs, action, mask).  Held-out utility, which does
+need the intent, is computed by whoever holds it (the CLI, the experiments), not here.
+
+The trainer is incremental and thread-safe for one training thread plus any number of
+threads calling :meth:`GailTrainer.add_demonstrations` / :meth:`GailTrainer.policy_act`
+(the twin's actuator uses a copy of the policy swapped in at the end of each epoch).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .experts import Demo, stack_demos
+from .nets import ActorCritic, Discriminator, export_torchscript, masked_logits
+from .ppo import PPOConfig, collect_rollout, entropy_coef, ppo_update
+from .vec_env import Perception, VecEnv, WorldPool, train_seeds
+
+
+@dataclass(frozen=True)
+class GAILConfig:
+    """GAIL hyperparameters (defaults: the paper's training table unless noted)."""
+
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """The generator's PPO hyperparameters (lr 3e-4, gamma 0.99, GAE 0.95, clip 0.2, ...)."""
+    disc_lr: float = 1e-4
+    """Discriminator Adam learning rate."""
+    disc_hidden: tuple = (256, 256)
+    """Discriminator hidden layers."""
+    disc_dropout: float = 0.3
+    """Discriminator dropout rate."""
+    disc_updates: int = 30
+    """Discriminator updates per epoch."""
+    expert_batch_size: int = 512
+    """Expert minibatch size per discriminator update (the generator minibatch has the same size)."""
+    replay_size: int = 20000
+    """Generator (s, a) replay buffer the discriminator samples from (most recent steps)."""
+    reward_clip: float = 10.0
+    """The logit reward is clipped to [-reward_clip, reward_clip] (not in the paper)."""
+    bc_epochs: int = 0
+    """Optional behaviour-cloning warm start of the policy on the demos, in passes (not in
+    the paper; 0 = off, the reported runs use 0)."""
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GAILConfig":
+        d = dict(d)
+        if "ppo" in d:
+            d["ppo"] = PPOConfig.from_dict(d["ppo"])
+        if "disc_hidden" in d:
+            d["disc_hidden"] = tuple(d["disc_hidden"])
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+def discriminator_loss(logits_expert, logits_policy):
+    """BCE with expert = 1, policy = 0 on ``logits_expert_is_high`` -> (loss, accuracy dict)."""
+    loss = (F.binary_cross_entropy_with_logits(logits_expert, torch.ones_like(logits_expert))
+            + F.binary_cross_entropy_with_logits(logits_policy, torch.zeros_like(logits_policy)))
+    with torch.no_grad():
+        acc_e = (logits_expert > 0).float().mean().item()
+        acc_p = (logits_policy < 0).float().mean().item()
+    return loss, {"disc_acc_expert": acc_e, "disc_acc_policy": acc_p, "disc_acc": 0.5 * (acc_e + acc_p)}
+
+
+def reward_from_logits_expert_is_high(logits, clip: float | None = None):
+    """The generator's reward ``log D - log(1 - D)`` = the expert-is-high logit itself."""
+    r = logits if clip is None else logits.clamp(-clip, clip)
+    return r
+
+
+class GailTrainer:
+    """Incremental GAIL on a twin-role scenario (see the module docstring).
+
+    ``add_demonstrations(demos)``; ``train_epoch() -> metrics``; ``policy_act(obs, mask)``
+    greedy actions; ``save(dir)`` / ``load(dir)``; ``export_torchscript(path)``.
+    """
+
+    algo = "gail"
+
+    def __init__(self, scenario, config: GAILConfig = GAILConfig(), seed: int = 0,
+                 perception: Perception | None = None):
+        if scenario.intent is not None:
+            raise ValueError("GAIL never sees the intent: build the trainer from the twin-role scenario "
+                             "(physical.scenario.load(path, role='twin'))")
+        cfg = config.ppo
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg, self.seed = config, seed
+        self.torch_gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        pool = WorldPool(scenario, train_seeds(scenario, cfg.train_worlds), perception, weights=None)
+        assert pool.weights is None
+        self.env = VecEnv(pool, cfg.n_envs, seed=seed)
+        self.env.reset()
+        self.n_steps = -(-cfg.steps_per_epoch // cfg.n_envs)
+        D, A = self.env.obs_dim, self.env.n_actions
+        self.model = ActorCritic(D, A, cfg.hidden)
+        self.disc = Discriminator(D, A, config.disc_hidden, config.disc_dropout)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, eps=1e-5)
+        self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=config.disc_lr)
+        self.replay_obs = np.zeros((config.replay_size, D), np.float32)
+        self.replay_act = np.zeros(config.replay_size, np.int64)
+        self.replay_n = 0
+        self.replay_i = 0
+        self.demos: list[Demo] = []
+        self._expert = None
+        self._lock = threading.Lock()
+        self._actor = copy.deepcopy(self.model.actor).eval()
+        self.epoch = 0
+        self._bc_done = False
+
+    # -- demonstrations -------------------------------------------------------------------
+    def add_demonstrations(self, demos) -> int:
+        """Add completed flights (``Demo`` or their ``to_msg()`` dicts); -> total count."""
+        demos = [d if isinstance(d, Demo) else Demo.from_msg(d) for d in demos]
+        for d in demos:
+            if d.obs.shape[1] != self.env.obs_dim or d.masks.shape[1] != self.env.n_actions:
+                raise ValueError("demo does not match this scenario's observation / action sizes")
+        with self._lock:
+            self.demos.extend(demos)
+            self._expert = None
+            return len(self.demos)
+
+    def _expert_arrays(self):
+        with self._lock:
+            if self._expert is None and self.demos:
+                o, a, _ = stack_demos(self.demos)
+                self._expert = (torch.from_numpy(o), torch.from_numpy(a))
+            return self._expert
+
+    # -- training -------------------------------------------------------------------------
+    def _add_replay(self, obs, act):
+        n = len(act)
+        cap = len(self.replay_act)
+        idx = (self.replay_i + np.arange(n)) % cap
+        self.replay_obs[idx], self.replay_act[idx] = obs, act
+        self.replay_i = (self.replay_i + n) % cap
+        self.replay_n = min(self.replay_n + n, cap)
+
+    def _bc(self, eo, ea, passes):
+        masks = torch.from_numpy(stack_demos(self.demos)[2])
+        n = len(ea)
+        for _ in range(passes):
+            perm = torch.randperm(n, generator=self.torch_gen)
+            for s in range(0, n, self.cfg.ppo.minibatch_size):
+                i = perm[s:s + self.cfg.ppo.minibatch_size]
+                loss = F.cross_entropy(self.model.logits(eo[i], masks[i]), ea[i])
+                self.opt.zero_grad()
+                loss.backward()
+                self.opt.step()
+
+    def train_epoch(self) -> dict:
+        """One epoch: generator rollout, ``disc_updates`` discriminator steps, PPO on the logit reward."""
+        expert = self._expert_arrays()
+        if expert is None:
+            raise RuntimeError("no demonstrations yet: call add_demonstrations() first")
+        eo, ea = expert
+        c, pc = self.cfg, self.cfg.ppo
+        if c.bc_epochs and not self._bc_done:
+            self._bc(eo, ea, c.bc_epochs)
+            self._bc_done = True
+        self.model.train()
+        ro = collect_rollout(self.env, self.model, self.n_steps, self.torch_gen)
+        T, N = ro.actions.shape
+        flat_o, flat_a = ro.obs.reshape(T * N, -1), ro.actions.reshape(-1)
+        self._add_replay(flat_o, flat_a)
+        # discriminator
+        self.disc.train()
+        stats: dict[str, float] = {}
+        bs = c.expert_batch_size
+        for _ in range(c.disc_updates):
+            ie = torch.randint(len(ea), (bs,), generator=self.torch_gen)
+            ip = torch.from_numpy(self.rng.integers(0, self.replay_n, size=bs))
+            le = self.disc.logits_expert_is_high(eo[ie], ea[ie])
+            lp = self.disc.logits_expert_is_high(torch.from_numpy(self.replay_obs[ip.numpy()]),
+                                                 torch.from_numpy(self.replay_act[ip.numpy()]))
+            loss, acc = discriminator_loss(le, lp)
+            self.disc_opt.zero_grad()
+            loss.backward()
+            self.disc_opt.step()
+            for k, v in {"disc_loss": loss.item(), **acc}.items():
+                stats[k] = stats.get(k, 0.0) + v / c.disc_updates
+        # generator reward from the discriminator (eval mode: no dropout)
+        self.disc.eval()
+        with torch.no_grad():
+            lg = self.disc.logits_expert_is_high(torch.from_numpy(flat_o), torch.from_numpy(flat_a))
+            rew = reward_from_logits_expert_is_high(lg, c.reward_clip).numpy().reshape(T, N).astype(np.float64)
+        parts = ppo_update(self.model, self.opt, ro, rew, pc, entropy_coef(pc, self.epoch), self.torch_gen)
+        self.epoch += 1
+        with self._lock:
+            self._actor = copy.deepcopy(self.model.actor).eval()
+        agree = self.expert_agreement()
+        return {"epoch": self.epoch, "disc_reward": float(rew.mean()),
+                "episode_length": float(ro.lengths.mean()) if len(ro.lengths) else float("nan"),
+                "expert_agreement": agree, **stats, **parts}
+
+    # -- using the policy -----------------------------------------------------------------
+    @torch.no_grad()
+    def policy_act(self, obs, mask) -> np.ndarray:
+        """Greedy actions (argmax of masked logits) of the last completed epoch's policy."""
+        with self._lock:
+            actor = self._actor
+        lg = masked_logits(actor(torch.as_tensor(obs, dtype=torch.float32)), torch.as_tensor(mask, dtype=torch.bool))
+        return lg.argmax(-1).numpy()
+
+    def expert_agreement(self) -> float:
+        """Fraction of demonstrated decisions where the greedy policy picks the expert's action."""
+        with self._lock:
+            demos = list(self.demos)
+        if not demos:
+            return float("nan")
+        o, a, m = stack_demos(demos)
+        return float((self.policy_act(o, m) == a).mean())
+
+    def export_torchscript(self, path) -> Path:
+        return export_torchscript(self.model, path)
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def save(self, directory) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        with self._lock:
+            demos = [d.to_msg() for d in self.demos]
+        state = {"model": self.model.state_dict(), "disc": self.disc.state_dict(), "opt": self.opt.state_dict(),
+                 "disc_opt": self.disc_opt.state_dict(), "epoch": self.epoch, "torch_gen": self.torch_gen.get_state(),
+                 "rng": self.rng.bit_generator.state, "env_rng": self.env.rng.bit_generator.state,
+                 "replay": (self.replay_obs[: self.replay_n].copy(), self.replay_act[: self.replay_n].copy(),
+                            self.replay_i), "bc_done": self._bc_done, "demos": demos,
+                 "config": dataclasses.asdict(self.cfg), "seed": self.seed}
+        torch.save(state, directory / "checkpoint.pt")
+        (directory / "hyperparameters.json").write_text(self.cfg.to_json())
+        return directory / "checkpoint.pt"
+
+    def load(self, directory) -> None:
+        d = torch.load(Path(directory) / "checkpoint.pt", weights_only=False)
+        self.model.load_state_dict(d["model"])
+        self.disc.load_state_dict(d["disc"])
+        self.opt.load_state_dict(d["opt"])
+        self.disc_opt.load_state_dict(d["disc_opt"])
+        self.epoch = d["epoch"]
+        self.torch_gen.set_state(d["torch_gen"])
+        self.rng.bit_generator.state = d["rng"]
+        self.env.rng.bit_generator.state = d["env_rng"]
+        ro, ra, ri = d["replay"]
+        self.replay_n = len(ra)
+        self.replay_obs[: self.replay_n], self.replay_act[: self.replay_n], self.replay_i = ro, ra, ri
+        self._bc_done = d["bc_done"]
+        with self._lock:
+            self.demos = [Demo.from_msg(m) for m in d["demos"]]
+            self._expert = None
+            self._actor = copy.deepcopy(self.model.actor).eval()
+        self.env.reset()

@@ -1,0 +1,270 @@
+"""PPO: the paper's full-knowledge baseline, and the generator of GAIL.
+
+Pure pieces first (``compute_gae``, ``ppo_loss``, ``collect_rollout``, ``ppo_update``),
+then :class:`PPOTrainer`, which reads top to bottom: collect ``steps_per_epoch`` steps from
+a :class:`~learning.vec_env.VecEnv` whose pool carries the intent (reward ``w_k mu_k``),
+compute GAE, run ``update_epochs`` passes of clipped-surrogate minibatch updates.
+GAIL (:mod:`learning.gail`) reuses ``collect_rollout`` / ``ppo_update`` with the
+discriminator's reward in place of the environment's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .nets import ActorCritic
+from .vec_env import Perception, VecEnv, WorldPool, train_seeds
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's training table unless noted)."""
+
+    lr: float = 3e-4
+    """Actor-critic Adam learning rate."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE coefficient lambda."""
+    clip: float = 0.2
+    """PPO clipping parameter epsilon."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    ent_coef: float = 0.05
+    """Entropy coefficient."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping norm."""
+    minibatch_size: int = 128
+    """PPO minibatch size."""
+    update_epochs: int = 10
+    """PPO update repetitions over each rollout."""
+    epochs: int = 300
+    """Training epochs."""
+    steps_per_epoch: int = 4000
+    """Environment steps per epoch (n_envs x rollout length, rounded up)."""
+    n_envs: int = 80
+    """Parallel episodes in the vectorized core (not in the paper)."""
+    hidden: tuple = (128, 64)
+    """Policy and critic hidden layers."""
+    train_worlds: int = 4096
+    """World realisations in the training pool (seeds from the training range; not in the paper)."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch (not in the paper; the common PPO default)."""
+    ent_coef_final: float | None = None
+    """If set, the entropy coefficient decays linearly to this over the epochs (not in the paper)."""
+    torch_threads: int = 1
+    """torch intra-op threads."""
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PPOConfig":
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+def compute_gae(rewards, values, dones, last_values, gamma: float, lam: float):
+    """Generalised advantage estimation over a (T, N) rollout.
+
+    ``dones[t]`` is True when the episode ended with the action of step t (the next
+    observation belongs to a new episode, so nothing is bootstrapped across it);
+    ``last_values`` (N,) is V of the observation after the last step.
+    Returns (advantages, returns), both (T, N).
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    dones = np.asarray(dones, dtype=bool)
+    T = rewards.shape[0]
+    adv = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:])
+    for t in reversed(range(T)):
+        nxt = last_values if t == T - 1 else values[t + 1]
+        nonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * nxt * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def ppo_loss(new_logp, old_logp, advantages, new_values, returns, entropy, clip: float, vf_coef: float,
+             ent_coef: float):
+    """Clipped-surrogate PPO loss -> (total, parts dict).
+
+    ``total = pg - ent_coef * mean(entropy) + vf_coef * 0.5 * mean((V - R)^2)`` with
+    ``pg = mean(max(-A r, -A clip(r, 1 - eps, 1 + eps)))``, ``r = exp(new_logp - old_logp)``.
+    """
+    ratio = torch.exp(new_logp - old_logp)
+    pg = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+    v = 0.5 * ((new_values - returns) ** 2).mean()
+    ent = entropy.mean()
+    total = pg - ent_coef * ent + vf_coef * v
+    with torch.no_grad():
+        clipfrac = ((ratio - 1).abs() > clip).float().mean()
+        approx_kl = ((ratio - 1) - torch.log(ratio)).mean()
+    return total, {"pg_loss": pg.item(), "v_loss": v.item(), "entropy": ent.item(), "clipfrac": clipfrac.item(),
+                   "approx_kl": approx_kl.item()}
+
+
+@dataclass
+class Rollout:
+    """A (T, N) rollout: observations, masks, actions, log-probs, values, rewards, dones,
+    plus the value after the last step and the utilities of episodes finished in it."""
+
+    obs: np.ndarray
+    mask: np.ndarray
+    actions: np.ndarray
+    logp: np.ndarray
+    values: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    last_values: np.ndarray
+    utilities: np.ndarray
+    lengths: np.ndarray
+
+
+def collect_rollout(env: VecEnv, model: ActorCritic, n_steps: int, generator: torch.Generator) -> Rollout:
+    """Step ``env`` ``n_steps`` times with the sampling policy (env must have been reset)."""
+    N, D, A = env.n_envs, env.obs_dim, env.n_actions
+    obs = np.zeros((n_steps, N, D), np.float32)
+    mask = np.zeros((n_steps, N, A), bool)
+    act = np.zeros((n_steps, N), np.int64)
+    logp = np.zeros((n_steps, N), np.float32)
+    val = np.zeros((n_steps, N), np.float32)
+    rew = np.zeros((n_steps, N))
+    done = np.zeros((n_steps, N), bool)
+    utils, lengths = [], []
+    o, m = env.obs, env.mask
+    for t in range(n_steps):
+        obs[t], mask[t] = o, m
+        a, lp, v = model.act(torch.from_numpy(o), torch.from_numpy(m), generator=generator)
+        act[t], logp[t], val[t] = a.numpy(), lp.numpy(), v.numpy()
+        o, m, r, d, info = env.step(act[t])
+        rew[t], done[t] = r, d
+        if d.any():
+            utils.append(info["utility"][d])
+            lengths.append(info["length"][d])
+    with torch.no_grad():
+        last = model.value(torch.from_numpy(o)).numpy()
+    cat = (lambda x: np.concatenate(x) if x else np.zeros(0))
+    return Rollout(obs, mask, act, logp, val, rew, done, last, cat(utils), cat(lengths))
+
+
+def ppo_update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, rewards, cfg, ent_coef: float,
+               generator: torch.Generator) -> dict:
+    """GAE on ``rewards`` (T, N) then ``cfg.update_epochs`` passes of minibatch PPO."""
+    adv, ret = compute_gae(rewards, ro.values, ro.dones, ro.last_values, cfg.gamma, cfg.gae_lambda)
+    n = adv.size
+    b_obs = torch.from_numpy(ro.obs.reshape(n, -1))
+    b_mask = torch.from_numpy(ro.mask.reshape(n, -1))
+    b_act = torch.from_numpy(ro.actions.reshape(n))
+    b_logp = torch.from_numpy(ro.logp.reshape(n))
+    b_adv = torch.from_numpy(adv.reshape(n).astype(np.float32))
+    b_ret = torch.from_numpy(ret.reshape(n).astype(np.float32))
+    parts_sum: dict[str, float] = {}
+    count = 0
+    for _ in range(cfg.update_epochs):
+        perm = torch.randperm(n, generator=generator)
+        for s in range(0, n, cfg.minibatch_size):
+            idx = perm[s:s + cfg.minibatch_size]
+            dist = model.dist(b_obs[idx], b_mask[idx])
+            new_logp = dist.log_prob(b_act[idx])
+            a = b_adv[idx]
+            if cfg.norm_adv and len(idx) > 1:
+                a = (a - a.mean()) / (a.std() + 1e-8)
+            loss, parts = ppo_loss(new_logp, b_logp[idx], a, model.value(b_obs[idx]), b_ret[idx], dist.entropy(),
+                                   cfg.clip, cfg.vf_coef, ent_coef)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            opt.step()
+            for k, v in parts.items():
+                parts_sum[k] = parts_sum.get(k, 0.0) + v
+            count += 1
+    return {k: v / max(count, 1) for k, v in parts_sum.items()}
+
+
+def entropy_coef(cfg, epoch: int) -> float:
+    if cfg.ent_coef_final is None or cfg.epochs <= 1:
+        return cfg.ent_coef
+    f = min(epoch / (cfg.epochs - 1), 1.0)
+    return cfg.ent_coef + f * (cfg.ent_coef_final - cfg.ent_coef)
+
+
+class PPOTrainer:
+    """PPO on the task reward: needs the intent (a physical-role scenario).
+
+    ``train_epoch()`` runs one epoch and returns a metrics dict; ``policy_act(obs, mask)``
+    is the greedy policy; ``save``/``load`` a directory; ``export_torchscript(path)``.
+    """
+
+    algo = "ppo"
+
+    def __init__(self, scenario, config: PPOConfig = PPOConfig(), seed: int = 0,
+                 perception: Perception | None = None, weights=None):
+        if weights is None:
+            if scenario.intent is None:
+                raise ValueError("PPO is the full-knowledge baseline: it needs the intent (physical role)")
+            weights = scenario.intent.weights
+        torch.set_num_threads(config.torch_threads)
+        self.cfg, self.seed, self.scenario = config, seed, scenario
+        self.torch_gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        pool = WorldPool(scenario, train_seeds(scenario, config.train_worlds), perception, weights)
+        self.env = VecEnv(pool, config.n_envs, seed=seed)
+        self.env.reset()
+        self.n_steps = -(-config.steps_per_epoch // config.n_envs)
+        self.model = ActorCritic(self.env.obs_dim, self.env.n_actions, config.hidden)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=config.lr, eps=1e-5)
+        self.epoch = 0
+
+    def train_epoch(self) -> dict:
+        self.model.train()
+        ro = collect_rollout(self.env, self.model, self.n_steps, self.torch_gen)
+        parts = ppo_update(self.model, self.opt, ro, ro.rewards, self.cfg, entropy_coef(self.cfg, self.epoch),
+                           self.torch_gen)
+        self.epoch += 1
+        return {"epoch": self.epoch, "train_utility": float(ro.utilities.mean()) if len(ro.utilities) else float("nan"),
+                "episodes": int(len(ro.utilities)), **parts}
+
+    @torch.no_grad()
+    def policy_act(self, obs, mask) -> np.ndarray:
+        """Greedy (argmax of masked logits) actions for obs (N, D) float32 and mask (N, C+1) bool."""
+        return self.model.logits(torch.as_tensor(obs, dtype=torch.float32),
+                                 torch.as_tensor(mask, dtype=torch.bool)).argmax(-1).numpy()
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
+                "torch_gen": self.torch_gen.get_state(), "env_rng": self.env.rng.bit_generator.state,
+                "config": dataclasses.asdict(self.cfg), "seed": self.seed}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.model.load_state_dict(d["model"])
+        self.opt.load_state_dict(d["opt"])
+        self.epoch = d["epoch"]
+        self.torch_gen.set_state(d["torch_gen"])
+        self.env.rng.bit_generator.state = d["env_rng"]
+        self.env.reset()
+
+    def save(self, directory) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.save(self.state_dict(), directory / "checkpoint.pt")
+        (directory / "hyperparameters.json").write_text(self.cfg.to_json())
+        return directory / "checkpoint.pt"
+
+    def load(self, directory) -> None:
+        self.load_state_dict(torch.load(Path(directory) / "checkpoint.pt", weights_only=False))
+
+    def export_torchscript(self, path) -> Path:
+        from .nets import export_torchscript
+
+        return export_torchscript(self.model, path)
