@@ -94,6 +94,11 @@ class LinkSpec:
         else:
             object.__setattr__(self, "noise", tuple(sorted((str(k), float(v)) for k, v in self.noise)))
         _validate(self, "spec")
+        defaults = _DEFAULTS or {}
+        clean = bool(defaults) and all(getattr(self, k) == v for k, v in defaults.items())
+        timing = self.delay > 0 or self.jitter > 0 or self.rate_msgs > 0 or self.rate_bytes > 0
+        object.__setattr__(self, "_clean", clean)
+        object.__setattr__(self, "_timing", timing)
 
     # ------------------------------------------------------------------ views
     @property
@@ -103,12 +108,12 @@ class LinkSpec:
     @property
     def is_clean(self) -> bool:
         """No fault at all: messages go out inline, unchanged."""
-        return self == LinkSpec()
+        return self._clean  # type: ignore[attr-defined]
 
     @property
     def has_timing(self) -> bool:
         """Delay, jitter or a rate limit: messages must be scheduled."""
-        return self.delay > 0 or self.jitter > 0 or self.rate_msgs > 0 or self.rate_bytes > 0
+        return self._timing  # type: ignore[attr-defined]
 
     def to_mapping(self) -> dict[str, Any]:
         """Plain dict (only non-default fields), the inverse of ``from_mapping``."""
@@ -146,6 +151,9 @@ class LinkSpec:
             raise ConfigError(str(exc).replace("spec.", f"{where}.", 1)) from None
         return spec
 
+
+_DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(LinkSpec)}
+_DEFAULTS["delay_dist"] = "constant"
 
 _FLOAT_FIELDS = {"delay", "jitter", "pareto_alpha", "loss", "ge_p", "ge_r", "ge_h", "ge_k", "corrupt",
                  "duplicate", "rate_msgs", "rate_bytes"}

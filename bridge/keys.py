@@ -11,6 +11,7 @@ All keys live under ``dronetwin/<fleet>/``::
     dronetwin/<fleet>/link/<link>/ack           endpoints' acknowledgements of control messages
     dronetwin/<fleet>/link/<link>/stats         endpoints' link counters
     dronetwin/<fleet>/alive/<role>              liveliness tokens, one per process role
+    dronetwin/<fleet>/clock/tick|ack            lockstep barrier (bridge.lockstep), never faulted
 
 Sensor report kinds used: ``wind`` (WindReport) and ``requests`` (RequestReport).
 Any function argument may be ``"*"`` to build a subscription expression, e.g.
@@ -102,6 +103,11 @@ def liveliness(fleet: str, role: str) -> str:
     return f"{fleet_root(fleet)}/alive/{chunk(role, 'role')}"
 
 
+def clock(fleet: str, what: str) -> str:
+    """Lockstep barrier keys: ``what`` is ``tick`` (master -> follower) or ``ack``."""
+    return f"{fleet_root(fleet)}/clock/{chunk(what, 'clock key')}"
+
+
 def parse(key: str) -> dict[str, str]:
     """Split a concrete key into its named parts, e.g. ``{'fleet': 'f', 'dbs': '0', 'topic': 'telemetry'}``.
 
@@ -119,6 +125,8 @@ def parse(key: str) -> dict[str, str]:
         return {"fleet": fleet, "link": rest[0], "topic": rest[1]}
     if area == "alive" and len(rest) == 1:
         return {"fleet": fleet, "role": rest[0]}
+    if area == "clock" and len(rest) == 1:
+        return {"fleet": fleet, "topic": rest[0]}
     raise KeyExprError(f"key outside the {ROOT} scheme: {key!r}")
 
 

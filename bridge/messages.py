@@ -78,9 +78,16 @@ def _check_plain(value: Any, name: str, depth: int = 0) -> Any:
 
 
 def _coerce(kind: str, value: Any, name: str) -> Any:
+    tp = type(value)
     if kind == "float":
+        if tp is float:
+            return value
+        if tp is int:
+            return float(value)
         return _as_float(value, name)
     if kind == "int":
+        if tp is int:
+            return value
         return _as_int(value, name)
     if kind == "str":
         if not isinstance(value, str):
@@ -95,11 +102,17 @@ def _coerce(kind: str, value: Any, name: str) -> Any:
             raise TypeError(f"field {name!r} must be a mapping, got {type(value).__name__}")
         return _check_plain(value, name)
     if kind == "list_int":
+        if tp is list and all(type(v) is int for v in value):
+            return list(value)
         return [_as_int(v, name) for v in _as_list(value, name)]
     if kind == "list_float":
+        if tp is list and all(type(v) is float for v in value):
+            return list(value)
         return [_as_float(v, name) for v in _as_list(value, name)]
     if kind == "list2_float":
         return [[_as_float(v, name) for v in _as_list(row, name)] for row in _as_list(value, name)]
+    if kind == "list2_int":
+        return [[_as_int(v, name) for v in _as_list(row, name)] for row in _as_list(value, name)]
     raise AssertionError(kind)
 
 
@@ -116,6 +129,8 @@ def _kind_of(tp: Any) -> str:
         return "list_float"
     if origin is list and typing.get_origin(args[0]) is list and typing.get_args(args[0]) == (float,):
         return "list2_float"
+    if origin is list and typing.get_origin(args[0]) is list and typing.get_args(args[0]) == (int,):
+        return "list2_int"
     raise TypeError(f"unsupported field type {tp!r}")
 
 
@@ -139,8 +154,9 @@ class Message:
     _fields: ClassVar[dict[str, str]] = {}
 
     def __post_init__(self) -> None:
+        setter = object.__setattr__
         for name, kind in self._schema().items():
-            object.__setattr__(self, name, _coerce(kind, getattr(self, name), name))
+            setter(self, name, _coerce(kind, getattr(self, name), name))
 
     @classmethod
     def _schema(cls) -> dict[str, str]:
@@ -182,6 +198,10 @@ class WindReport(Message):
     """East component, m/s."""
     wind_v: float
     """North component, m/s."""
+    flight: int = 0
+    """The flight (world realisation) the report belongs to."""
+    t_local: float = 0.0
+    """Measurement time in the flight's local scenario time (0 at launch)."""
 
 
 @register
@@ -193,8 +213,12 @@ class RequestReport(Message):
     cluster: int
     users: list[int]
     request_times: list[float]
-    """Scenario seconds at which each user's request starts."""
+    """Flight-local scenario seconds at which each user's request starts."""
     sizes_bits: list[float]
+    flight: int = 0
+    """The flight (world realisation) the announcement belongs to."""
+    t_local: float = 0.0
+    """Announcement time in the flight's local scenario time (0 at launch)."""
 
 
 @register
@@ -213,6 +237,13 @@ class Telemetry(Message):
     energy_used_j: float
     energy_return_j: float
     """Energy the DBS needs to fly home from here, J."""
+    t_decide: float = 0.0
+    """Flight-local time of the decision this telemetry asks for (launch: 0; else the
+    departure from the current cluster); energy_used_j is the energy at that time."""
+    visited: list[int] = field(default_factory=list)
+    """Per cluster, 1 if already visited."""
+    served: list[float] = field(default_factory=list)
+    """Per cluster, users served there so far."""
 
 
 @register
@@ -227,7 +258,8 @@ class Demonstration(Message):
     nodes: list[int]
     observations: list[list[float]]
     actions: list[int]
-    utility: float
+    masks: list[list[int]] = field(default_factory=list)
+    """Per decision, the action mask (1 allowed) over (home, cluster 1..C)."""
 
 
 @register
@@ -292,11 +324,28 @@ class LinkStats(Message):
 
 
 # --------------------------------------------------------------------------- codec
+_WIRE: dict[type, tuple[tuple[str, ...], Any, tuple[tuple[str, str], ...]]] = {}
+_CRC0 = b"\x00\x00\x00\x00"
+
+
+def _wire(cls: type) -> tuple[tuple[str, ...], Any, tuple[tuple[str, str], ...]]:
+    """(wire field names after v/kind, getter of their values, (name, kind) pairs) of a class."""
+    entry = _WIRE.get(cls)
+    if entry is None:
+        import operator
+
+        names = ("seq", "t", "src", *cls.body_fields())
+        schema = cls._schema()
+        entry = (names, operator.attrgetter(*names), tuple((n, schema[n]) for n in names))
+        _WIRE[cls] = entry
+    return entry
+
+
 def _body(msg: Message) -> dict:
-    out: dict[str, Any] = {"v": msg.v, "kind": msg.kind, "seq": msg.seq, "t": msg.t, "src": msg.src}
-    for name in msg.body_fields():
-        out[name] = getattr(msg, name)
-    out["crc"] = b"\x00\x00\x00\x00"
+    names, getter, _ = _wire(type(msg))
+    out: dict[str, Any] = {"v": msg.v, "kind": msg.kind}
+    out.update(zip(names, getter(msg)))
+    out["crc"] = _CRC0
     return out
 
 
@@ -336,6 +385,9 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     if cls is None:
         raise SchemaError(f"unknown message kind {obj.get('kind')!r}")
     del obj["v"], obj["kind"]
+    fast = _fast_build(cls, obj)
+    if fast is not None:
+        return fast
     expected = set(cls._schema())
     if set(obj) != expected:
         missing, extra = sorted(expected - set(obj)), sorted(set(obj) - expected)
@@ -344,6 +396,43 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         return cls(**obj)
     except (TypeError, ValueError) as exc:
         raise SchemaError(f"{cls.kind}: {exc}") from None
+
+
+def _fast_build(cls: type, obj: dict) -> Message | None:
+    """Build without the dataclass __init__ when every field is present with its exact type."""
+    names, _, kinds = _wire(cls)
+    if len(obj) != len(names):
+        return None
+    for name, kind in kinds:
+        if name not in obj:
+            return None
+        v = obj[name]
+        tp = type(v)
+        if kind == "float":
+            if tp is int:
+                obj[name] = float(v)
+            elif tp is not float:
+                return None
+        elif kind == "int":
+            if tp is not int:
+                return None
+        elif kind == "str":
+            if tp is not str:
+                return None
+        elif kind == "bytes":
+            if tp is not bytes:
+                return None
+        elif kind == "list_int":
+            if tp is not list or not all(type(x) is int for x in v):
+                return None
+        elif kind == "list_float":
+            if tp is not list or not all(type(x) is float for x in v):
+                return None
+        else:  # dict and nested lists: the full path validates them
+            return None
+    msg = object.__new__(cls)
+    msg.__dict__.update(obj)
+    return msg
 
 
 def to_dict(msg: Message) -> dict:

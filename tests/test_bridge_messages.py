@@ -10,17 +10,20 @@ from bridge.errors import ChecksumError, DecodeError, KeyExprError, SchemaError
 from bridge.messages import (REGISTRY, Actuation, Demonstration, LinkAck, LinkControl, LinkStats, RequestReport,
                              Telemetry, WindReport, decode, encode, to_dict, Stamper)
 from bridge.clock import ManualClock
+from bridge.lockstep import ClockAck, ClockTick
 
 SAMPLES = [
     WindReport(3, 1.5, -2.0, 4.0, 0.5, seq=1, t=2.0, src="physical"),
     RequestReport(cluster=2, users=[1, 2, 3], request_times=[0.0, 1.5, 2.5], sizes_bits=[1e6, 2e6, 3e6], seq=2),
     Telemetry(dbs=0, flight=4, step=2, node=3, x=10.0, y=-5.0, energy_used_j=1234.5, energy_return_j=99.0),
     Demonstration(dbs=0, flight=1, world_seed=42, nodes=[0, 2, 1, 0], observations=[[0.1, 0.2], [0.3, 0.4]],
-                  actions=[2, 1], utility=0.75),
+                  actions=[2, 1], masks=[[1, 1, 1], [1, 0, 1]]),
     Actuation(dbs=1, flight=2, step=3, next_node=4, perception_t=5.5, tag=b"\x01" * 32, seq=9, t=6.0, src="twin"),
     LinkControl(link="air", spec={"up": {"loss": 0.3}}, action="set"),
     LinkAck(link="air", endpoint="twin/air/down", spec_hash="abc", spec={"loss": 0.3}),
     LinkStats(link="air", endpoint="e", counters={"sent": 3, "dropped": {"loss": 1}, "delay_p50": None}),
+    ClockTick(n=3, sent={"air/up": 5}, t=1.0, src="physical"),
+    ClockAck(n=3, endpoint="twin", sent={"air/down": 2}, next_due=4.5),
 ]
 
 
@@ -41,8 +44,8 @@ def test_numbers_coerced_to_plain_floats_and_lists():
     m = Telemetry(dbs=np.int64(0), flight=1, step=2, node=3, x=np.float32(1.5), y=2, energy_used_j=3,
                   energy_return_j=4)
     assert type(m.x) is float and type(m.y) is float and type(m.dbs) is int
-    d = Demonstration(0, 1, 2, np.array([1, 2]), np.ones((2, 3)), (1,), 1)
-    assert d.observations == [[1.0] * 3] * 2 and type(d.nodes) is list and type(d.utility) is float
+    d = Demonstration(0, 1, 2, np.array([1, 2]), np.ones((2, 3)), (1,), np.ones((2, 3), dtype=np.int64))
+    assert d.observations == [[1.0] * 3] * 2 and type(d.nodes) is list and type(d.masks[0][0]) is int
     with pytest.raises(TypeError):
         Telemetry(dbs="a", flight=1, step=2, node=3, x=1, y=2, energy_used_j=3, energy_return_j=4)
     with pytest.raises(TypeError):

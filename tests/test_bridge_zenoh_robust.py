@@ -26,7 +26,8 @@ EVERY_KEY = [keys.sensing(FLEET, "wind"), keys.backhaul(FLEET, "requests"), keys
              keys.demo(FLEET, 0), keys.actuation(FLEET, 0), keys.link_control(FLEET, "air"),
              keys.link_ack(FLEET, "air"), keys.link_stats(FLEET, "air"), keys.liveliness(FLEET, "x")]
 VALID = [encode(WindReport(1, 0.0, 1.0, 2.0, 3.0, seq=1)),
-         encode(Demonstration(0, 1, 2, [0, 1], [[0.5, 0.5]], [1], 0.5, seq=2)),
+         encode(Demonstration(dbs=0, flight=1, world_seed=2, nodes=[0, 1], observations=[[0.5, 0.5]], actions=[1],
+                              seq=2)),
          encode(Actuation(dbs=0, flight=1, step=2, next_node=3, perception_t=1.0, tag=b"\x07" * 32, seq=3))]
 
 

@@ -1,0 +1,224 @@
+"""Lockstep: a barrier between two processes so a run is deterministic and as fast as the CPU
+allows, while every message still crosses the transport and the faulty links.
+
+One process is the *master* (it owns the scenario clock), the other the *follower*.  Each
+step, on ``dronetwin/<fleet>/clock/tick`` and ``.../clock/ack``::
+
+    master                                         follower
+    clock.set(t)  (its links publish what is due)
+    handles its own events at t, sends
+    Tick(n, t, sent={link/dir: transmitted})  ---> waits until it has received that many
+                                                   payloads on each of those links,
+                                                   clock.set(t) (its links publish what is due),
+                                                   handles its inbox at t, sends
+    waits for the Ack, then until it has       <--- Ack(n, sent={...}, next_due)
+    received that many payloads per link
+    next t = min(own next event, links' next due, follower's next due, t + max_step)
+
+Counting payloads *transmitted* (after loss, before corruption is detected) against payloads
+*received* makes the message set of every step exact, so the same seeds give the same run.
+The master waits only while the follower is present (its liveliness token, or a caller's
+``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
+that comes back joins at the next tick.  Waits have a wall-time limit, after which the master
+logs and goes on (no deadlock on a lost payload).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, ClassVar, Mapping
+
+from . import keys
+from .errors import DecodeError
+from .messages import Message, decode, encode, register
+
+log = logging.getLogger(__name__)
+
+
+@register
+@dataclass(frozen=True)
+class ClockTick(Message):
+    """Master -> follower: step ``n`` is at scenario time ``t``; ``sent`` counts payloads the
+    master has transmitted so far per ``link/direction``."""
+
+    kind: ClassVar[str] = "clock_tick"
+    n: int
+    sent: dict
+
+
+@register
+@dataclass(frozen=True)
+class ClockAck(Message):
+    """Follower -> master: step ``n`` handled; ``sent`` as in the tick; ``next_due`` the
+    follower's next scheduled delivery (-1: none)."""
+
+    kind: ClassVar[str] = "clock_ack"
+    n: int
+    endpoint: str
+    sent: dict
+    next_due: float = -1.0
+
+
+def link_id(link: Any) -> str:
+    return f"{link.name}/{link.direction}"
+
+
+def transmitted(links: Mapping[str, Any]) -> dict:
+    return {k: int(l.stats()["transmitted"]) for k, l in links.items()}
+
+
+def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], deadline: float) -> bool:
+    while True:
+        short = [k for k, n in sent.items() if k in links and links[k].stats()["received"] < n]
+        if not short:
+            return True
+        if time.monotonic() > deadline:
+            log.warning("lockstep: still missing payloads on %s after the wait limit", short)
+            return False
+        time.sleep(0.0002)
+
+
+class LockstepMaster:
+    """The clock owner's side of the barrier."""
+
+    def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
+                 in_links: Mapping[str, Any], present: Callable[[], bool], wait_s: float = 30.0,
+                 endpoint: str = "master") -> None:
+        self.transport, self.fleet, self.clock = transport, fleet, clock
+        self.out_links, self.in_links = dict(out_links), dict(in_links)
+        self.present = present
+        self.wait_s = wait_s
+        self.endpoint = endpoint
+        self.n = 0
+        self.follower_next_due: float | None = None
+        self.missed = 0
+        self._acks: dict[int, ClockAck] = {}
+        self._cond = threading.Condition()
+        self._sub = transport.subscribe(keys.clock(fleet, "ack"), self._on_ack)
+
+    def _on_ack(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload)
+        except DecodeError:
+            return
+        if isinstance(msg, ClockAck):
+            with self._cond:
+                self._acks[msg.n] = msg
+                self._cond.notify_all()
+
+    def sync(self) -> bool:
+        """Publish this step's tick and wait for the follower (if present). True if it acked."""
+        self.n += 1
+        n = self.n
+        tick = ClockTick(n=n, sent=transmitted(self.out_links), t=self.clock.now(), src=self.endpoint, seq=n)
+        self.transport.publish(keys.clock(self.fleet, "tick"), encode(tick))
+        if not self.present():
+            self.follower_next_due = None
+            return False
+        deadline = time.monotonic() + self.wait_s
+        with self._cond:
+            while n not in self._acks:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self.present():
+                    self.missed += 1
+                    if left <= 0:
+                        log.warning("lockstep: no ack for step %d within %.0f s", n, self.wait_s)
+                    self.follower_next_due = None
+                    return False
+                self._cond.wait(min(left, 0.05))
+            ack = self._acks.pop(n)
+            for old in [k for k in self._acks if k < n]:
+                del self._acks[old]
+        _wait_received(self.in_links, ack.sent, time.monotonic() + self.wait_s)
+        self.follower_next_due = ack.next_due if ack.next_due >= 0 else None
+        return True
+
+    def close(self) -> None:
+        self._sub.close()
+
+
+class LockstepFollower:
+    """The follower's side: ``on_step(t)`` runs for each tick, after the clock moved to ``t``
+    and every payload the master sent before the tick has arrived."""
+
+    def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
+                 in_links: Mapping[str, Any], on_step: Callable[[float], None], wait_s: float = 30.0,
+                 endpoint: str = "follower") -> None:
+        self.transport, self.fleet, self.clock = transport, fleet, clock
+        self.out_links, self.in_links = dict(out_links), dict(in_links)
+        self.on_step = on_step
+        self.wait_s = wait_s
+        self.endpoint = endpoint
+        self.steps = 0
+        self.last_tick_wall = None
+        self._ticks: list[ClockTick] = []
+        self._cond = threading.Condition()
+        self._closed = False
+        self._sub = transport.subscribe(keys.clock(fleet, "tick"), self._on_tick)
+
+    def _on_tick(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload)
+        except DecodeError:
+            return
+        if isinstance(msg, ClockTick):
+            with self._cond:
+                self._ticks.append(msg)
+                self._cond.notify_all()
+
+    def run_once(self, timeout: float = 0.1) -> bool:
+        """Handle the next tick if one comes within ``timeout`` wall seconds."""
+        with self._cond:
+            if not self._ticks:
+                self._cond.wait(timeout)
+            if not self._ticks:
+                return False
+            tick = self._ticks.pop(0)
+        _wait_received(self.in_links, tick.sent, time.monotonic() + self.wait_s)
+        if tick.t > self.clock.now():
+            self.clock.set(tick.t)
+        self.on_step(tick.t)
+        nd = self.clock.next_due() if hasattr(self.clock, "next_due") else None
+        ack = ClockAck(n=tick.n, endpoint=self.endpoint, sent=transmitted(self.out_links),
+                       next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd),
+                       t=self.clock.now(), src=self.endpoint, seq=tick.n)
+        self.transport.publish(keys.clock(self.fleet, "ack"), encode(ack))
+        self.steps += 1
+        self.last_tick_wall = time.monotonic()
+        return True
+
+    def close(self) -> None:
+        self._sub.close()
+
+
+def watch_liveliness(transport: Any, keyexpr: str, on_change: Callable[[str, bool], None]) -> Any:
+    """Call ``on_change(key, alive)`` as liveliness tokens matching ``keyexpr`` appear and go.
+
+    Needs a zenoh transport (``transport.session``); returns the subscriber (undeclare it, or
+    close the transport, before exit)."""
+    import zenoh
+
+    def cb(sample: Any) -> None:
+        try:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except Exception:  # never escape into zenoh's thread
+            log.exception("liveliness callback failed")
+
+    sub = transport.session.liveliness().declare_subscriber(keyexpr, cb, history=True)
+    if hasattr(transport, "_subs"):
+        class _Handle:
+            def close(self_inner) -> None:
+                try:
+                    sub.undeclare()
+                except Exception as exc:  # session already closed
+                    log.debug("liveliness undeclare: %s", exc)
+        transport._subs.append(_Handle())
+    return sub
+
+
+__all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "watch_liveliness", "link_id",
+           "transmitted"]
