@@ -27,6 +27,7 @@ episode, so one call steps episodes of many worlds.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -100,7 +101,28 @@ class Batch:
         return self.centers.shape[1]
 
     def wind(self, b, xy, t):
-        return wind_at(self.wind_values, self.wind_t0, self.wind_dt, self.params.area_m, b, xy, t)
+        """Wind at positions ``xy`` (N, 2), times ``t`` (N,) of worlds ``b`` (N,): the same
+        numbers as :func:`physical.world.wind_at`, computed with flat gathers (faster)."""
+        g = self.wind_values.shape[2]
+        if g == 1:
+            return wind_at(self.wind_values, self.wind_t0, self.wind_dt, self.params.area_m, b, xy, t)
+        n_t = self.wind_values.shape[1]
+        ti = np.clip(np.floor((t - self.wind_t0[b]) / self.wind_dt).astype(np.int64), 0, n_t - 1)
+        s = np.clip(xy / self.params.area_m * g - 0.5, 0.0, g - 1.0)
+        i0 = np.minimum(np.floor(s).astype(np.int64), g - 2)
+        f = s - i0
+        fx, fy = f[:, 0], f[:, 1]
+        w00, w10, w01, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+        base = ((b * n_t + ti) * g + i0[:, 0]) * g + i0[:, 1]
+        out = np.empty((len(base), 2))
+        for c, v in enumerate(self._wind_flat):
+            out[:, c] = w00 * v.take(base) + w10 * v.take(base + g) + w01 * v.take(base + 1) + w11 * v.take(base + g + 1)
+        return out
+
+    @cached_property
+    def _wind_flat(self) -> tuple:
+        flat = self.wind_values.reshape(-1, 2)
+        return np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
 
 
 @dataclass
@@ -176,12 +198,15 @@ def evaluate_targets(batch: Batch, state: State, clusters=None) -> Targets:
     t_leg, e_leg = leg(batch, bb, src, dst, t0, p.cluster_radius)
     t_a = t0 + (t_leg - 2.0 * p.cluster_radius / p.ground_speed)
     t_cross_end = t0 + t_leg
-    rt = batch.req_t[bb, kk]  # (N*J, M)
-    kn = batch.known[bb, kk]
-    pending = kn & (rt <= t_cross_end[:, None]) & (rt + p.lifetime_s >= t_a[:, None])
+    M = batch.req_t.shape[2]
+    flat = bb * batch.n_clusters + kk  # row of (world, cluster) in the (B*C, M) request tables
+    rt = batch.req_t.reshape(-1, M).take(flat, axis=0)  # (N*J, M)
+    kn = batch.known.reshape(-1, M).take(flat, axis=0)
+    rt_end = rt + p.lifetime_s
+    pending = kn & (rt <= t_cross_end[:, None]) & (rt_end >= t_a[:, None])
     later = kn & (rt > t_cross_end[:, None]) & (rt <= p.horizon_s)
-    expired = kn & (rt + p.lifetime_s < t_a[:, None]) & (rt >= 0)
-    max_d = np.where(pending, batch.transfer_s[bb, kk], 0.0).max(axis=1)
+    expired = kn & (rt_end < t_a[:, None]) & (rt >= 0)
+    max_d = np.where(pending, batch.transfer_s.reshape(-1, M).take(flat, axis=0), 0.0).max(axis=1)
     hover = model.hover_time(max_d, p.cluster_radius, p.ground_speed)
     e_cir = model.circular_energy(hover, p.ground_speed, p.circle_radius, p.c1, p.c2)
     depart = t_cross_end + hover
@@ -193,8 +218,9 @@ def evaluate_targets(batch: Batch, state: State, clusters=None) -> Targets:
           & ~np.repeat(state.done, J))
     shape = (N, J)
     return Targets(t_a.reshape(shape), depart.reshape(shape), e_after.reshape(shape), e_home.reshape(shape),
-                   pending.sum(axis=1).reshape(shape).astype(float), later.sum(axis=1).reshape(shape).astype(float),
-                   expired.sum(axis=1).reshape(shape).astype(float), hover.reshape(shape), ok.reshape(shape))
+                   np.count_nonzero(pending, axis=1).reshape(shape).astype(float),
+                   np.count_nonzero(later, axis=1).reshape(shape).astype(float),
+                   np.count_nonzero(expired, axis=1).reshape(shape).astype(float), hover.reshape(shape), ok.reshape(shape))
 
 
 def home_leg(batch: Batch, state: State):
