@@ -17,6 +17,8 @@ step, on ``dronetwin/<fleet>/clock/tick`` and ``.../clock/ack``::
 
 Counting payloads *transmitted* (after loss, before corruption is detected) against payloads
 *received* makes the message set of every step exact, so the same seeds give the same run.
+While it waits, the master resends the tick every half second (a follower ignores a tick it
+has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
 The master waits only while the follower is present (its liveliness token, or a caller's
 ``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
 that comes back joins at the next tick.  Waits have a wall-time limit, after which the master
@@ -93,6 +95,7 @@ class LockstepMaster:
         self.present = present
         self.wait_s = wait_s
         self.endpoint = endpoint
+        self.resend_s = 0.5
         self.n = 0
         self.follower_next_due: float | None = None
         self.missed = 0
@@ -120,15 +123,20 @@ class LockstepMaster:
             self.follower_next_due = None
             return False
         deadline = time.monotonic() + self.wait_s
+        resend = time.monotonic() + self.resend_s
         with self._cond:
             while n not in self._acks:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0 or not self.present():
                     self.missed += 1
                     if left <= 0:
                         log.warning("lockstep: no ack for step %d within %.0f s", n, self.wait_s)
                     self.follower_next_due = None
                     return False
+                if now >= resend:  # a follower that (re)joined after the tick missed it
+                    self.transport.publish(keys.clock(self.fleet, "tick"), encode(tick))
+                    resend = now + self.resend_s
                 self._cond.wait(min(left, 0.05))
             ack = self._acks.pop(n)
             for old in [k for k in self._acks if k < n]:
@@ -154,6 +162,8 @@ class LockstepFollower:
         self.wait_s = wait_s
         self.endpoint = endpoint
         self.steps = 0
+        self.last_n = 0
+        self._last_ack: ClockAck | None = None
         self.last_tick_wall = None
         self._ticks: list[ClockTick] = []
         self._cond = threading.Condition()
@@ -178,6 +188,10 @@ class LockstepFollower:
             if not self._ticks:
                 return False
             tick = self._ticks.pop(0)
+        if tick.n <= self.last_n:  # a resent tick: repeat the ack if it was the last one
+            if tick.n == self.last_n and self._last_ack is not None:
+                self.transport.publish(keys.clock(self.fleet, "ack"), encode(self._last_ack))
+            return True
         _wait_received(self.in_links, tick.sent, time.monotonic() + self.wait_s)
         if tick.t > self.clock.now():
             self.clock.set(tick.t)
@@ -187,6 +201,7 @@ class LockstepFollower:
                        next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd),
                        t=self.clock.now(), src=self.endpoint, seq=tick.n)
         self.transport.publish(keys.clock(self.fleet, "ack"), encode(ack))
+        self.last_n, self._last_ack = tick.n, ack
         self.steps += 1
         self.last_tick_wall = time.monotonic()
         return True

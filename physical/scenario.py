@@ -131,6 +131,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "flights": _f(20, "Live flights to fly", t=int, lo=0),
         "report_interval_s": _f(60.0, "Interval of sensor reports", "s", 0.1, 1e6),
         "time_scale": _f(60.0, "Realtime clock: scenario seconds per wall second", "", 1e-3, 1e6),
+        "launch_lead_s": _f(20.0, "The DBS asks for its launch decision this long before launch", "s", 0.0, 1e5),
+        "actuation_max_age_s": _f(60.0, "An actuation older (or newer) than this is rejected as stale", "s", 0.0, 1e6),
+        "max_step_s": _f(30.0, "Lockstep: the longest clock step between two barriers", "s", 0.01, 1e5),
+        "hindsight_demos": _f(True, "After each live flight the DBS publishes its optimal flight of that world "
+                              "as a demonstration", t=bool),
+        "world_seed_offset": _f(3_000_000, "Live flight i flies world seed + offset + i, historical flight j "
+                                "seed + offset + 500000 + j: apart from learning's evaluation [0, 1e5), "
+                                "training [1e6, 2e6) and demonstration [2e6, 3e6) ranges", t=int, lo=0),
         "auth_key_env": _f("DRONETWIN_KEY", "Environment variable holding the actuation HMAC key", t=str),
         "auth_key_file": _f("", "File holding the actuation HMAC key (wins over the variable)", t=str),
     },

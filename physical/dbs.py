@@ -1,0 +1,187 @@
+"""The DBS: one live flight in the true world, decision by decision, and its onboard
+controller.
+
+A :class:`Flight` holds the true world of one flight and the DBS's state in the flight core
+(:mod:`physical.core`).  It moves through decision points: launch (t = 0) and every
+departure from a cluster.  At a decision point the DBS follows the twin's actuation for that
+step if a valid one is there; otherwise it holds (circling, eq. 5 energy; on the ground at
+the origin) for up to the actuation timeout, then falls back to its onboard controller,
+which sees only its own perception (what came over the `sensing` link).  Whatever the
+source, the DBS's energy guard (:func:`physical.core.step`) sends it home instead of a
+cluster it could not serve and still get home from.
+
+Every decision is logged with its source (``twin``, ``onboard``) and the perception age.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import model
+from .core import HOME, Batch, State, action_mask, evaluate_targets, step, utility_of
+from .observation import observe
+from .policies import greedy
+from .world import View, World
+
+
+def expert_flight(world: World, weights) -> tuple[tuple, list, list, list]:
+    """The DBS's own optimal flight (planner on perfect knowledge, true intent), recorded per
+    decision as the observation the policy encoding gives, the action and the action mask.
+    Returns (sequence, observations, actions, masks); the last action is home (0)."""
+    from .planner import solve
+
+    truth = Batch.stack([View.truth(world)])
+    plan = solve(truth, weights)
+    st = State.start([0], world.n_clusters)
+    q = list(plan.sequence)
+    obs, acts, masks = [], [], []
+    while not st.done[0]:
+        tg = evaluate_targets(truth, st)
+        while q and not tg.feasible[0, q[0]]:
+            q.pop(0)
+        a = q.pop(0) + 1 if q else HOME
+        obs.append(observe(truth, st, tg)[0])
+        masks.append(action_mask(tg)[0])
+        acts.append(a)
+        st, _, _ = step(truth, st, np.array([a]), tg)
+    return plan.sequence, obs, acts, masks
+
+
+def hold(batch: Batch, state: State, dt: float) -> State:
+    """Wait ``dt`` seconds at the current node: circling over a cluster costs eq. (5)
+    energy at ground speed; on the ground at the origin it costs nothing."""
+    p = batch.params
+    new = state.copy()
+    airborne = (state.node != HOME) & ~state.done
+    new.t = state.t + np.where(~state.done, dt, 0.0)
+    new.e = state.e + np.where(airborne, model.circular_energy(dt, p.ground_speed, p.circle_radius, p.c1, p.c2), 0.0)
+    return new
+
+
+class OnboardController:
+    """The DBS's own decision maker on its own perception.
+
+    ``policy`` is a TorchScript file path (``obs float32 [N, D], mask bool [N, C+1] ->
+    actions int64 [N]``), any callable with that signature, or None for greedy.
+    """
+
+    def __init__(self, policy=None):
+        self.kind = "greedy"
+        self._fn = None
+        if isinstance(policy, str):
+            import torch  # only to load the onboard policy file
+
+            mod = torch.jit.load(policy)
+            mod.eval()
+
+            def fn(obs, mask):
+                with torch.no_grad():
+                    return mod(torch.from_numpy(obs), torch.from_numpy(mask)).numpy()
+
+            self._fn, self.kind = fn, f"policy {policy}"
+        elif callable(policy):
+            self._fn, self.kind = policy, "policy"
+
+    def decide(self, view: View, state: State) -> int:
+        vb = Batch.stack([view])
+        tg = evaluate_targets(vb, state)
+        mask = action_mask(tg)
+        if self._fn is None:
+            return int(greedy(vb, state, tg, mask)[0])
+        a = int(np.asarray(self._fn(observe(vb, state, tg), mask)).reshape(-1)[0])
+        return a if mask[0, a] else HOME
+
+
+@dataclass
+class Decision:
+    step: int
+    t: float
+    action: int
+    source: str
+    perception_age: float
+    waited: float
+    overridden: bool
+
+
+@dataclass
+class Flight:
+    """One flight of the DBS in its true world (times flight-local: launch at 0)."""
+
+    flight: int
+    world: World
+    weights: np.ndarray
+    truth: Batch = field(init=False)
+    state: State = field(init=False)
+    step_no: int = 0
+    phase: str = "pre"  # pre -> deciding -> enroute -> ... -> done
+    decide_at: float = 0.0  # next decision time
+    arrive_at: float = np.inf  # next arrival (telemetry) time
+    waited: float = 0.0
+    decisions: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.truth = Batch.stack([View.truth(self.world)])
+        self.state = State.start([0], self.world.n_clusters)
+
+    @property
+    def done(self) -> bool:
+        return bool(self.state.done[0])
+
+    def utility(self) -> float:
+        return float(utility_of(self.truth, self.weights, self.state)[0])
+
+    def decide(self, action: int, source: str, perception_age: float) -> None:
+        """Take a decision at the current decision point and fly it."""
+        tg = evaluate_targets(self.truth, self.state)
+        new, _, over = step(self.truth, self.state, np.array([action]), tg)
+        self.decisions.append(Decision(self.step_no, float(self.state.t[0]), int(action), source,
+                                       float(perception_age), self.waited, bool(over[0])))
+        k = int(action) - 1
+        if new.done[0]:
+            self.phase, self.arrive_at, self.decide_at = "done", np.inf, np.inf
+        else:
+            self.phase = "enroute"
+            self.arrive_at = float(tg.arrive[0, k])
+            self.decide_at = float(new.t[0])
+        self.state = new
+        self.step_no += 1
+        self.waited = 0.0
+
+    def arrived(self) -> None:
+        self.phase = "deciding"
+        self.arrive_at = np.inf
+
+    def hold_until(self, t: float) -> None:
+        """Wait at the decision point until local time ``t`` (no actuation yet)."""
+        dt = t - float(self.state.t[0])
+        if dt > 0:
+            self.state = hold(self.truth, self.state, dt)
+            self.waited += dt
+            self.decide_at = float(self.state.t[0])
+
+    def home_still_feasible_after(self, dt: float) -> bool:
+        """Could the DBS still fly home within E and T after holding ``dt`` more seconds?"""
+        from .core import home_leg
+
+        st = hold(self.truth, self.state, dt)
+        t_h, e_h = home_leg(self.truth, st)
+        p = self.truth.params
+        return bool(model.energy_feasible(st.e, e_h, p.energy_j)[0] and st.t[0] + t_h[0] <= p.horizon_s)
+
+    def summary(self, counts_by: Callable | None = None) -> dict:
+        src = [d.source for d in self.decisions]
+        return {
+            "flight": self.flight,
+            "world_seed": self.world.seed,
+            "utility": round(self.utility(), 6),
+            "nodes": [d.action for d in self.decisions],
+            "twin": src.count("twin"),
+            "onboard": src.count("onboard"),
+            "overridden": sum(d.overridden for d in self.decisions),
+            "energy_wh": round(float(self.state.e[0]) / 3600.0, 3),
+            "duration_s": round(float(self.state.t[0]), 1),
+            "decisions": [d.__dict__ for d in self.decisions],
+        }

@@ -1,0 +1,137 @@
+"""A perception built from sensor reports that actually arrived over a link.
+
+Both the DBS's onboard perception (fed by the `sensing` link) and the twin's mirror (fed by
+`backhaul`) are a :class:`Perception`: the latest report of each wind station and every
+request announcement heard so far, per flight.  :meth:`Perception.view` turns it into a
+:class:`~physical.world.View` for the flight core, in the flight's local time (0 at
+launch).  Nothing here knows how the reports travelled.
+
+Request times and report times are carried in flight-local scenario seconds; reports name
+the flight they belong to.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .world import Params, View, WindField, cluster_sites, user_rates
+
+
+@dataclass
+class _FlightKnowledge:
+    wind: dict = field(default_factory=dict)  # station -> (t, u, v)
+    wind_hist: dict = field(default_factory=dict)  # station -> [sum_u, sum_v, n]
+    requests: dict = field(default_factory=dict)  # (cluster, user) -> (t_u, bits)
+    newest_t: float = -np.inf
+
+
+class Perception:
+    """What one observer has heard, per flight; thread-safe (callbacks add, the loop reads)."""
+
+    def __init__(self, sc, predict_wind: bool = False):
+        self.params = Params.from_scenario(sc)
+        self.centers = cluster_sites(sc)
+        self.origin = np.asarray(sc.area.origin_m, dtype=float)
+        self.grid = sc.wind.grid
+        self.dt = sc.wind.dt_s
+        self.horizon = sc.dbs.horizon_s
+        self.history = sc.wind.history_s
+        self.tau = sc.wind.ou_tau_s
+        # a perceiver does not know each user's path loss: it assumes the mean excess losses
+        # at a typical distance (d_r / sqrt 2 from the centre)
+        r0 = sc.clusters.radius_m / np.sqrt(2.0)
+        self.nominal_rate = float(user_rates(sc, np.array([[r0, 0.0]]), np.zeros((1, 2)),
+                                             sc.radio.excess_los_db[0], sc.radio.excess_nlos_db[0])[0])
+        self.predict_wind = predict_wind
+        self._flights: dict[int, _FlightKnowledge] = {}
+        self._lock = threading.Lock()
+        self._sc = sc
+
+    def _k(self, flight: int) -> _FlightKnowledge:
+        return self._flights.setdefault(int(flight), _FlightKnowledge())
+
+    def add_wind(self, flight: int, station: int, t: float, u: float, v: float) -> None:
+        with self._lock:
+            k = self._k(flight)
+            old = k.wind.get(station)
+            if old is None or t >= old[0]:
+                k.wind[station] = (t, u, v)
+            h = k.wind_hist.setdefault(station, [0.0, 0.0, 0])
+            h[0] += u
+            h[1] += v
+            h[2] += 1
+            k.newest_t = max(k.newest_t, t)
+
+    def add_requests(self, flight: int, t: float, cluster: int, users, times, sizes) -> None:
+        with self._lock:
+            k = self._k(flight)
+            for u, tu, b in zip(users, times, sizes):
+                k.requests[(int(cluster), int(u))] = (float(tu), float(b))
+            k.newest_t = max(k.newest_t, t)
+
+    def newest(self, flight: int) -> float:
+        """Scenario time (flight-local) of the newest report heard for a flight."""
+        with self._lock:
+            return self._k(flight).newest_t
+
+    def n_requests(self, flight: int) -> int:
+        with self._lock:
+            return len(self._k(flight).requests)
+
+    def forget_before(self, flight: int) -> None:
+        with self._lock:
+            for f in [f for f in self._flights if f < flight]:
+                del self._flights[f]
+
+    def view(self, flight: int, transfer_s_of=None) -> View:
+        """The perceived world of a flight.
+
+        Wind: each station's latest report (stations never heard of: 0), held constant; with
+        ``predict_wind`` it relaxes from the latest report toward the station's running mean
+        with the field's correlation time (an Ornstein-Uhlenbeck forecast).
+        Requests: every announcement heard; transfer times from ``transfer_s_of(cluster,
+        user, bits)`` when given, else from the request size at a nominal rate.
+        """
+        with self._lock:
+            k = self._k(flight)
+            wind = dict(k.wind)
+            hist = {s: tuple(v) for s, v in k.wind_hist.items()}
+            reqs = dict(k.requests)
+        g = self.grid
+        p = self.params
+        latest = np.zeros((g * g, 2))
+        mean = np.zeros((g * g, 2))
+        t_latest = np.zeros(g * g)
+        for s, (t, u, v) in wind.items():
+            if 0 <= s < g * g:
+                latest[s] = (u, v)
+                t_latest[s] = t
+                hu, hv, n = hist[s]
+                mean[s] = (hu / n, hv / n)
+        if self.predict_wind and wind:
+            n_t = int(np.ceil((self.horizon + self.history) / self.dt)) + 1
+            times = -self.history + np.arange(n_t) * self.dt
+            lag = np.maximum(times[:, None] - t_latest[None, :], 0.0)
+            decay = np.exp(-lag / self.tau)[..., None]
+            vals = mean[None] + (latest[None] - mean[None]) * decay
+            wf = WindField(-self.history, self.dt, p.area_m, vals.reshape(n_t, g, g, 2))
+        else:
+            wf = WindField(-self.history, self.dt, p.area_m, latest.reshape(1, g, g, 2))
+        C = p.n_clusters
+        per = [[] for _ in range(C)]
+        for (c, u), (tu, b) in sorted(reqs.items()):
+            if 0 <= c < C:
+                per[c].append((tu, b, u))
+        M = max([len(x) for x in per] + [1])
+        rt = np.zeros((C, M))
+        tr = np.zeros((C, M))
+        kn = np.zeros((C, M), dtype=bool)
+        for c, lst in enumerate(per):
+            for j, (tu, b, u) in enumerate(lst):
+                rt[c, j] = tu
+                tr[c, j] = transfer_s_of(c, u, b) if transfer_s_of is not None else b / self.nominal_rate
+                kn[c, j] = True
+        return View(p, self.origin, self.centers, rt, tr, kn, wf, float(max([t for t, _, _ in wind.values()] or [-np.inf])))

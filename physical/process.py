@@ -1,0 +1,272 @@
+"""The ``physical`` process: the world, its sensors and the DBS, over zenoh and the faulty links.
+
+It owns the scenario clock.  For every flight it draws a fresh world, streams sensor reports
+(every wind station, every request announcement) on the `sensing` link (to the DBS's own
+onboard perception, through its own zenoh session) and the `backhaul` link (to the twin),
+publishes DBS telemetry and demonstrations on `air`/up and takes authenticated actuations
+from `air`/down.  Flight i is preceded by ``wind.history_s`` of reports (the DBS charging at
+the origin), so perception at launch is as old as the links make it.
+
+Telemetry: at ``launch_lead_s`` before launch (step 0), and at each arrival at a cluster
+(for the decision at its departure), carrying the state the DBS will have when it decides;
+the twin answers before the DBS needs it when the `air` link allows.
+
+Demonstrations: ``live.historical_flights`` expert flights (planner, perfect knowledge, true
+intent) are published first; with ``live.hindsight_demos`` each live flight's world is also
+flown expertly afterwards and published.
+
+Persistence: one JSON line per finished flight in ``OUT/flights.jsonl`` (fsync'd).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+from collections import Counter
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from bridge import keys
+from bridge.auth import Verifier, load_key
+from bridge.control import ControlAgent
+from bridge.link import FaultyLink
+from bridge.lockstep import LockstepMaster, link_id
+from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport
+
+from .dbs import Flight, OnboardController, expert_flight
+from .perception import Perception
+from .scenario import Scenario
+from .world import make_world
+
+log = logging.getLogger("physical")
+
+
+def link_spec(sc: Scenario, name: str, direction: str):
+    return sc.links.get(name, {}).get(direction)
+
+
+def auth_key(sc: Scenario) -> bytes:
+    lv = sc.live
+    if lv.auth_key_file:
+        return load_key(path=str(Path(sc.path).parent / lv.auth_key_file))
+    return load_key(env=lv.auth_key_env)
+
+
+class PhysicalProcess:
+    """The physical side.  ``run()`` flies every flight and returns their summaries."""
+
+    def __init__(self, sc: Scenario, transport: Any, clock: Any, out_dir: str | Path, onboard=None,
+                 lockstep: bool = True, twin_present: Callable[[], bool] | None = None, dbs: int = 0,
+                 flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print):
+        if sc.intent is None:
+            raise ValueError("the physical process needs the physical-role scenario (the intent)")
+        self.sc, self.transport, self.clock = sc, transport, clock
+        self.fleet, self.dbs = sc.scenario.fleet, dbs
+        self.weights = np.asarray(sc.intent.weights, dtype=float)
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.echo = echo
+        self.n_flights = sc.live.flights if flights is None else flights
+        self.n_hist = sc.live.historical_flights if historical is None else historical
+        s = sc.scenario.seed
+        mk = lambda name, d, i: FaultyLink(name, d, link_spec(sc, name, d), clock, rng_seed=s * 16 + i,  # noqa: E731
+                                           transport=transport, endpoint="physical")
+        self.sense = mk("sensing", "up", 1)
+        self.back = mk("backhaul", "up", 2)
+        self.air_up = mk("air", "up", 3)
+        self.air_down = mk("air", "down", 4)  # receiving side of the twin's actuations
+        self.links = [self.sense, self.back, self.air_up, self.air_down]
+        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock)
+        self.stamp = Stamper("physical", clock)
+        self.perception = Perception(sc)
+        self.onboard = OnboardController(onboard)
+        self.verifier = Verifier(auth_key(sc), clock, max_age=sc.live.actuation_max_age_s)
+        self._inbox: dict[tuple[int, int], Any] = {}
+        self._lock = threading.Lock()
+        self.counters = Counter()
+        self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing)
+        self.air_down.subscribe(keys.actuation(self.fleet, dbs), self.verifier.guard(self._on_actuation))
+        self.lockstep = None
+        if lockstep:
+            self.lockstep = LockstepMaster(transport, self.fleet, clock,
+                                           out_links={link_id(l): l for l in (self.back, self.air_up)},
+                                           in_links={link_id(self.air_down): self.air_down},
+                                           present=twin_present or (lambda: False), endpoint="physical")
+        self.summaries: list[dict] = []
+
+    # ------------------------------------------------------------------ receiving
+    def _on_sensing(self, key: str, msg: Any) -> None:
+        if isinstance(msg, WindReport):
+            self.perception.add_wind(msg.flight, msg.station, msg.t_local, msg.wind_u, msg.wind_v)
+        elif isinstance(msg, RequestReport):
+            self.perception.add_requests(msg.flight, msg.t_local, msg.cluster, msg.users, msg.request_times,
+                                         msg.sizes_bits)
+
+    def _on_actuation(self, key: str, msg: Any) -> None:
+        with self._lock:
+            self._inbox[(msg.flight, msg.step)] = msg
+            self.counters["actuations"] += 1
+
+    def _take_actuation(self, flight: int, step: int):
+        with self._lock:
+            return self._inbox.pop((flight, step), None)
+
+    # ------------------------------------------------------------------ sending
+    def _report(self, flight: int, world, t_local: float, since: float) -> None:
+        """Wind stations now, and requests announced in (since, t_local]."""
+        wf = world.wind
+        xy = wf.station_xy()
+        w = wf.at(xy, np.full(len(xy), t_local))
+        for sidx in range(len(xy)):
+            msg = WindReport(station=sidx, x=float(xy[sidx, 0]), y=float(xy[sidx, 1]), wind_u=float(w[sidx, 0]),
+                             wind_v=float(w[sidx, 1]), flight=flight, t_local=t_local)
+            self._both(keys.sensing(self.fleet, "wind"), keys.backhaul(self.fleet, "wind"), msg)
+        new = (world.announce_t > since) & (world.announce_t <= t_local)
+        for c in np.unique(world.user_cluster[new]):
+            idx = np.flatnonzero(new & (world.user_cluster == c))
+            msg = RequestReport(cluster=int(c), users=[int(u) for u in idx],
+                                request_times=[float(world.request_t[u]) for u in idx],
+                                sizes_bits=[float(world.request_bits[u]) for u in idx], flight=flight,
+                                t_local=t_local)
+            self._both(keys.sensing(self.fleet, "requests"), keys.backhaul(self.fleet, "requests"), msg)
+
+    def _both(self, k_sense: str, k_back: str, msg: Any) -> None:
+        self.sense.send(k_sense, self.stamp(msg))
+        self.back.send(k_back, self.stamp(msg))
+
+    def _telemetry(self, f: Flight) -> None:
+        st = f.state
+        node = int(st.node[0])
+        xy = f.truth.nodes_xy[0, node]
+        from .core import home_leg
+
+        _, e_home = home_leg(f.truth, st)
+        msg = Telemetry(dbs=self.dbs, flight=f.flight, step=f.step_no, node=node, x=float(xy[0]), y=float(xy[1]),
+                        energy_used_j=float(st.e[0]), energy_return_j=float(e_home[0]), t_decide=float(f.decide_at),
+                        visited=[int(v) for v in st.visited[0]], served=[float(v) for v in st.served[0]])
+        self.air_up.send(keys.telemetry(self.fleet, self.dbs), self.stamp(msg))
+        self.counters["telemetry"] += 1
+
+    def _demo(self, flight: int, world) -> None:
+        seq, obs, acts, masks = expert_flight(world, self.weights)
+        msg = Demonstration(dbs=self.dbs, flight=flight, world_seed=int(world.seed), nodes=[int(a) for a in acts],
+                            observations=[[float(x) for x in o] for o in obs], actions=[int(a) for a in acts],
+                            masks=[[int(m) for m in row] for row in masks])
+        self.air_up.send(keys.demo(self.fleet, self.dbs), self.stamp(msg))
+        self.counters["demos"] += 1
+
+    # ------------------------------------------------------------------ time
+    def _advance(self, t_next: float) -> None:
+        if t_next > self.clock.now():
+            self.clock.set(t_next) if hasattr(self.clock, "set") else None
+        if self.lockstep is not None:
+            self.lockstep.sync()
+        else:  # realtime: wait for the wall clock
+            import time
+
+            while self.clock.now() < t_next:
+                time.sleep(min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9))))
+
+    def _next_time(self, t: float, candidates: list[float]) -> float:
+        cands = [c for c in candidates if c is not None and math.isfinite(c) and c > t + 1e-9]
+        nd = self.clock.next_due() if hasattr(self.clock, "next_due") else None
+        if nd is not None and math.isfinite(nd) and nd > t + 1e-9:
+            cands.append(nd)
+        if self.lockstep is not None and self.lockstep.follower_next_due is not None:
+            fd = self.lockstep.follower_next_due
+            if fd > t + 1e-9:
+                cands.append(fd)
+        cands.append(t + self.sc.live.max_step_s)
+        return min(cands)
+
+    # ------------------------------------------------------------------ running
+    def run(self) -> list[dict]:
+        sc = self.sc
+        lv = sc.live
+        base = sc.scenario.seed + lv.world_seed_offset
+        hist_base = sc.scenario.seed + lv.world_seed_offset + 500_000
+        self.echo(f"physical: publishing {self.n_hist} historical expert flights as demonstrations")
+        for i in range(self.n_hist):
+            self._demo(-1 - i, make_world(sc, hist_base + i))
+        history = sc.wind.history_s
+        interval = lv.report_interval_s
+        launch = self.clock.now() + history
+        for fi in range(self.n_flights):
+            world = make_world(sc, base + fi)
+            f = Flight(fi, world, self.weights)
+            self.perception.forget_before(fi)
+            t_local = -history
+            last_report = -np.inf
+            next_report = -history
+            telemetry_at = -lv.launch_lead_s
+            while not f.done:
+                now_local = self.clock.now() - launch
+                if now_local >= next_report - 1e-9:
+                    self._report(fi, world, now_local, last_report)
+                    last_report, next_report = now_local, next_report + interval
+                if telemetry_at is not None and now_local >= telemetry_at - 1e-9:
+                    self._telemetry(f)
+                    telemetry_at = None
+                if f.phase == "enroute" and now_local >= f.arrive_at - 1e-9:
+                    f.arrived()
+                    self._telemetry(f)
+                if f.phase == "pre" and now_local >= -1e-9:
+                    f.phase = "deciding"
+                if f.phase == "deciding" and now_local >= f.decide_at - 1e-9:
+                    self._decide(f, now_local)
+                if f.done:
+                    break
+                targets = [next_report, f.arrive_at, f.decide_at, telemetry_at]
+                if f.phase == "deciding":
+                    targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)
+                nxt = self._next_time(now_local, [x for x in targets if x is not None])
+                self._advance(launch + nxt)
+            summary = self._finish(f)
+            if lv.hindsight_demos:
+                self._demo(fi, world)
+            launch = launch + f.state.t[0] + history
+            self._advance(launch - history)
+        self._advance(self.clock.now() + 5.0)  # let the last messages go out
+        return self.summaries
+
+    def _decide(self, f: Flight, now_local: float) -> None:
+        lv = self.sc.live
+        if now_local > f.decide_at + 1e-9:
+            f.hold_until(now_local)
+        act = self._take_actuation(f.flight, f.step_no)
+        if act is not None:
+            f.decide(int(act.next_node), "twin", now_local - float(act.perception_t))
+            return
+        timed_out = f.waited >= lv.actuation_timeout_s - 1e-9
+        if timed_out or not f.home_still_feasible_after(lv.max_step_s):
+            view = self.perception.view(f.flight)
+            a = self.onboard.decide(view, f.state)
+            f.decide(a, "onboard", now_local - self.perception.newest(f.flight))
+
+    def _finish(self, f: Flight) -> dict:
+        s = f.summary()
+        s["links"] = {link_id(l): {k: v for k, v in l.stats().items() if isinstance(v, (int, float))}
+                      for l in self.links}
+        s["auth"] = self.verifier.stats()
+        self.summaries.append(s)
+        with open(self.out / "flights.jsonl", "a") as fh:
+            fh.write(json.dumps(s) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        ages = [d["perception_age"] for d in s["decisions"]]
+        self.echo(f"physical: flight {f.flight:3d} utility {s['utility']:.3f} decisions twin {s['twin']} "
+                  f"onboard {s['onboard']} overridden {s['overridden']} energy {s['energy_wh']:.1f} Wh "
+                  f"perception age max {max(ages) if ages else 0:.0f} s")
+        return s
+
+    def close(self) -> None:
+        if self.lockstep is not None:
+            self.lockstep.close()
+        self.control.close()
+        for l in self.links:
+            l.close()

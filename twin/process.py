@@ -1,0 +1,290 @@
+"""The ``twin`` process: mirror, predictor, demonstrations store, GAIL trainer, actuator.
+
+It loads the scenario in the twin role (no intent), mirrors the world from `backhaul`
+reports and the DBS from `air`/up telemetry, stores every demonstration it receives (fsync'd,
+reloaded on restart), trains GAIL on them (:class:`learning.gail.GailTrainer`, which never
+sees a reward), checkpoints, and once a policy exists answers each telemetry with a signed
+actuation on `air`/down for the DBS's predicted state at its decision time.
+
+Training: with the lockstep clock it runs ``warmup_epochs`` once enough demonstrations are
+in, then ``epochs_per_train`` epochs every ``train_every_s`` scenario seconds, inside the barrier (so a run is deterministic); with the
+realtime clock a background thread trains continuously.  A checkpoint is written every
+``checkpoint_every`` epochs (atomically: a new directory renamed into place), with a
+TorchScript export of the policy (``policy.pt``) that an onboard controller can load.
+
+State directory: ``demos.bin`` (the store), ``ckpt/`` (trainer checkpoint, policy.pt),
+``seq`` (last actuation sequence number, so a restarted twin is not taken for a replay),
+``metrics.csv`` (one line per epoch), ``twin.log``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import shutil
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from bridge import keys
+from bridge.auth import Signer
+from bridge.control import ControlAgent
+from bridge.link import FaultyLink
+from bridge.lockstep import LockstepFollower, link_id
+from bridge.messages import Actuation, Demonstration, RequestReport, Stamper, Telemetry, WindReport
+from learning.experts import Demo
+from learning.gail import GAILConfig, GailTrainer
+from physical.process import auth_key, link_spec
+
+from .mirror import Mirror
+from .store import DemoStore
+
+log = logging.getLogger("twin")
+
+
+def demo_record(msg: Demonstration) -> dict:
+    return {"dbs": msg.dbs, "flight": msg.flight, "world_seed": msg.world_seed, "obs": msg.observations,
+            "actions": msg.actions, "masks": msg.masks, "seed": msg.world_seed}
+
+
+def record_demo(rec: dict) -> Demo:
+    return Demo.from_msg({"obs": rec["obs"], "actions": rec["actions"], "masks": rec["masks"],
+                          "seed": rec.get("seed", -1)})
+
+
+class TwinProcess:
+    def __init__(self, sc, transport: Any, clock: Any, state_dir: str | Path, lockstep: bool = True,
+                 config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
+                 epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
+                 max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
+                 dbs: int = 0):
+        if sc.intent is not None:
+            raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
+        self.sc, self.transport, self.clock = sc, transport, clock
+        self.fleet, self.dbs = sc.scenario.fleet, dbs
+        self.state_dir = Path(state_dir)
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.echo = echo
+        self.min_demos, self.min_epochs = min_demos, min_epochs
+        self.epochs_per_train, self.train_every_s = epochs_per_train, train_every_s
+        self.checkpoint_every, self.max_epochs = checkpoint_every, max_epochs
+        self.warmup_epochs = warmup_epochs
+        s = sc.scenario.seed
+        mk = lambda name, d, i: FaultyLink(name, d, link_spec(sc, name, d), clock, rng_seed=s * 16 + i,  # noqa: E731
+                                           transport=transport, endpoint="twin")
+        self.back = mk("backhaul", "up", 8)  # receiving side
+        self.air_up = mk("air", "up", 9)  # receiving side
+        self.air_down = mk("air", "down", 10)  # sending side: actuations
+        self.links = [self.back, self.air_up, self.air_down]
+        # the liveliness token is declared last, once every subscription is in place
+        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False)
+        self.mirror = Mirror(sc)
+        self.store = DemoStore(self.state_dir / "demos.bin")
+        self.trainer = GailTrainer(sc, config or GAILConfig(), seed=seed)
+        self.counters = Counter()
+        self._pending: dict[tuple[int, int], Telemetry] = {}
+        self._answered: set = set()
+        self._lock = threading.Lock()
+        self._train_lock = threading.Lock()
+        self._last_train_t = -math.inf
+        self._metrics_fh = None
+        self._restore()
+        self.signer = Signer(auth_key(sc))
+        self.stamp = Stamper("twin", clock, start=self._read_seq() + 1)
+        self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report)
+        self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry)
+        self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo)
+        self.follower = None
+        if lockstep:
+            self.follower = LockstepFollower(transport, self.fleet, clock,
+                                             out_links={link_id(self.air_down): self.air_down},
+                                             in_links={link_id(self.back): self.back,
+                                                       link_id(self.air_up): self.air_up},
+                                             on_step=self.step, endpoint="twin")
+        self._stop = threading.Event()
+        self._thread = None
+        if hasattr(transport, "declare_token"):
+            transport.declare_token(keys.liveliness(self.fleet, "twin"))
+
+    # ------------------------------------------------------------------ persistence
+    def _ckpt_dir(self) -> Path:
+        return self.state_dir / "ckpt"
+
+    def _restore(self) -> None:
+        ck = self._ckpt_dir()
+        if not (ck / "checkpoint.pt").exists() and (self.state_dir / "ckpt.old" / "checkpoint.pt").exists():
+            ck = self.state_dir / "ckpt.old"
+        n_ck = 0
+        if (ck / "checkpoint.pt").exists():
+            self.trainer.load(ck)
+            n_ck = len(self.trainer.demos)
+            self.echo(f"twin: restored checkpoint at epoch {self.trainer.epoch} ({n_ck} demonstrations in it)")
+        recs = self.store.records
+        if len(recs) > n_ck:
+            self.trainer.add_demonstrations([record_demo(r) for r in recs[n_ck:]])
+        self.echo(f"twin: {len(recs)} stored demonstrations reloaded")
+
+    def _read_seq(self) -> int:
+        try:
+            return int((self.state_dir / "seq").read_text().strip() or 0)
+        except (FileNotFoundError, ValueError):
+            return 0
+
+    def _write_seq(self, seq: int) -> None:
+        p = self.state_dir / "seq.tmp"
+        with open(p, "w") as fh:
+            fh.write(str(seq))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(p, self.state_dir / "seq")
+
+    def checkpoint(self) -> None:
+        new, cur, old = self.state_dir / "ckpt.new", self._ckpt_dir(), self.state_dir / "ckpt.old"
+        shutil.rmtree(new, ignore_errors=True)
+        self.trainer.save(new)
+        self.trainer.export_torchscript(new / "policy.pt")
+        shutil.rmtree(old, ignore_errors=True)
+        if cur.exists():
+            os.replace(cur, old)
+        os.replace(new, cur)
+        shutil.rmtree(old, ignore_errors=True)
+
+    # ------------------------------------------------------------------ receiving
+    def _on_report(self, key: str, msg: Any) -> None:
+        if isinstance(msg, WindReport):
+            self.mirror.on_wind(msg)
+        elif isinstance(msg, RequestReport):
+            self.mirror.on_requests(msg)
+
+    def _on_telemetry(self, key: str, msg: Any) -> None:
+        if isinstance(msg, Telemetry):
+            with self._lock:
+                self._pending[(msg.flight, msg.step)] = msg
+                self.counters["telemetry"] += 1
+
+    def _on_demo(self, key: str, msg: Any) -> None:
+        if not isinstance(msg, Demonstration):
+            return
+        rec = demo_record(msg)
+        try:
+            demo = record_demo(rec)
+        except ValueError:
+            self.counters["bad_demos"] += 1
+            return
+        if self.store.append(rec):
+            self.trainer.add_demonstrations([demo])
+            self.counters["demos"] += 1
+
+    # ------------------------------------------------------------------ acting
+    @property
+    def ready(self) -> bool:
+        return self.trainer.epoch >= self.min_epochs
+
+    def actuate(self) -> int:
+        """Answer every pending telemetry with an actuation (once a policy exists)."""
+        with self._lock:
+            pending = sorted(self._pending.items())
+            self._pending.clear()
+        if not self.ready:
+            self.counters["unanswered"] += len(pending)
+            return 0
+        sent = 0
+        for (flight, step), tel in pending:
+            if (flight, step) in self._answered:
+                continue
+            self.mirror.perception.forget_before(flight)
+            obs, mask, perceived_t = self.mirror.decision_input(tel)
+            a = int(self.trainer.policy_act(obs, mask)[0])
+            msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
+                                       perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
+            msg = self.signer.sign(msg)
+            self._write_seq(msg.seq)
+            self.air_down.send(keys.actuation(self.fleet, tel.dbs), msg)
+            self._answered.add((flight, step))
+            sent += 1
+        self.counters["actuations"] += sent
+        return sent
+
+    # ------------------------------------------------------------------ training
+    def train(self, epochs: int) -> None:
+        with self._train_lock:
+            for _ in range(epochs):
+                if len(self.trainer.demos) < self.min_demos:
+                    return
+                if self.max_epochs is not None and self.trainer.epoch >= self.max_epochs:
+                    return
+                t0 = time.monotonic()
+                m = self.trainer.train_epoch()
+                self._log_metrics(m, time.monotonic() - t0)
+                if self.trainer.epoch % self.checkpoint_every == 0:
+                    self.checkpoint()
+
+    def _log_metrics(self, m: dict, wall: float) -> None:
+        path = self.state_dir / "metrics.csv"
+        new = not path.exists()
+        with open(path, "a", newline="") as fh:
+            w = csv.writer(fh)
+            cols = ["epoch", "demos", "expert_agreement", "disc_acc", "disc_reward", "episode_length", "wall_s"]
+            if new:
+                w.writerow(cols)
+            w.writerow([m.get("epoch"), len(self.trainer.demos), f"{m.get('expert_agreement', float('nan')):.4f}",
+                        f"{m.get('disc_acc', float('nan')):.4f}", f"{m.get('disc_reward', float('nan')):.4f}",
+                        f"{m.get('episode_length', float('nan')):.3f}", f"{wall:.3f}"])
+        self.echo(f"twin: epoch {m.get('epoch')} demos {len(self.trainer.demos)} expert agreement "
+                  f"{m.get('expert_agreement', float('nan')):.3f} discriminator accuracy "
+                  f"{m.get('disc_acc', float('nan')):.3f} ({wall:.1f} s)")
+
+    def step(self, t: float) -> None:
+        """One lockstep step at scenario time t: train if due, then actuate.
+
+        Training is due every ``train_every_s``; the first time enough demonstrations are
+        there it runs up to ``warmup_epochs`` at once."""
+        if len(self.trainer.demos) >= self.min_demos and self.trainer.epoch < self.warmup_epochs:
+            self._last_train_t = t
+            self.train(self.warmup_epochs - self.trainer.epoch)
+        elif t - self._last_train_t >= self.train_every_s and len(self.trainer.demos) >= self.min_demos:
+            self._last_train_t = t
+            self.train(self.epochs_per_train)
+        self.actuate()
+
+    # ------------------------------------------------------------------ running
+    def run(self, stop: threading.Event | None = None, idle_exit_s: float | None = None) -> None:
+        """Serve until ``stop`` is set (or, with ``idle_exit_s``, no tick came for that long)."""
+        stop = stop or self._stop
+        last = time.monotonic()
+        if self.follower is None:
+            self._thread = threading.Thread(target=self._train_forever, args=(stop,), daemon=True)
+            self._thread.start()
+        while not stop.is_set():
+            if self.follower is not None:
+                if self.follower.run_once(0.1):
+                    last = time.monotonic()
+                elif idle_exit_s is not None and time.monotonic() - last > idle_exit_s:
+                    break
+            else:
+                self.actuate()
+                time.sleep(0.02)
+        if self._thread is not None:
+            self._thread.join(timeout=60)
+
+    def _train_forever(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            if len(self.trainer.demos) >= self.min_demos and (
+                    self.max_epochs is None or self.trainer.epoch < self.max_epochs):
+                self.train(1)
+            else:
+                stop.wait(0.2)
+
+    def close(self) -> None:
+        if self.follower is not None:
+            self.follower.close()
+        self.control.close()
+        for l in self.links:
+            l.close()
+        self.store.close()
