@@ -62,15 +62,17 @@ def _quantiles(samples: collections.deque) -> tuple[float | None, float | None]:
 class _SourceTrack:
     """Per-source receive bookkeeping: highest seq and a window of seen seqs."""
 
-    __slots__ = ("max_seq", "seen", "order")
+    __slots__ = ("max_seq", "seen", "order", "count")
 
     def __init__(self) -> None:
+        self.count = 0
         self.max_seq: int | None = None
         self.seen: set[int] = set()
         self.order: collections.deque = collections.deque()
 
     def observe(self, seq: int) -> tuple[bool, bool]:
         """Return (duplicate, reordered)."""
+        self.count += 1
         if seq in self.seen:
             return True, False
         self.seen.add(seq)
@@ -336,6 +338,13 @@ class FaultyLink:
         sub = self.transport.subscribe(keyexpr, on_payload)
         self._subs.append(sub)
         return sub
+
+    def received_from(self, src: str) -> int:
+        """Payloads received that decoded with header ``src``, plus the undecodable ones (which
+        cannot be attributed): what a lockstep barrier compares with ``src``'s transmitted count."""
+        with self._lock:
+            track = self._sources.get(src)
+            return (track.count if track is not None else 0) + self._c["decode_errors"]
 
     # ------------------------------------------------------------------ stats
     COUNTERS = ("sent", "transmitted", "dropped_partition", "dropped_loss", "dropped_burst", "dropped_queue",

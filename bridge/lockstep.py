@@ -16,9 +16,12 @@ step, on ``dronetwin/<fleet>/clock/tick`` and ``.../clock/ack``::
     next t = min(own next event, links' next due, follower's next due, t + max_step)
 
 Counting payloads *transmitted* (after loss, before corruption is detected) against payloads
-*received* makes the message set of every step exact, so the same seeds give the same run.
+*received from that sender* (:meth:`~bridge.link.FaultyLink.received_from`; a third party's
+payloads do not count) makes the message set of every step exact, so the same seeds give the same run.
 While it waits, the master resends the tick every half second (a follower ignores a tick it
 has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
+A follower that joins mid-run (or restarts) takes what was sent before its first tick as never
+coming; the master re-bases its counts when an ack carries a new follower ``instance``.
 The master waits only while the follower is present (its liveliness token, or a caller's
 ``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
 that comes back joins at the next tick.  Waits have a wall-time limit, after which the master
@@ -31,6 +34,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from typing import Any, Callable, ClassVar, Mapping
 
@@ -63,6 +67,8 @@ class ClockAck(Message):
     endpoint: str
     sent: dict
     next_due: float = -1.0
+    instance: str = ""
+    """Random id of the follower process; a new one means it restarted (counts start over)."""
 
 
 def link_id(link: Any) -> str:
@@ -73,9 +79,11 @@ def transmitted(links: Mapping[str, Any]) -> dict:
     return {k: int(l.stats()["transmitted"]) for k, l in links.items()}
 
 
-def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], deadline: float) -> bool:
+def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, deadline: float) -> bool:
+    """Wait until each link has received ``sent[link]`` payloads from ``src`` (payloads of
+    other sources, e.g. a forger's, do not count)."""
     while True:
-        short = [k for k, n in sent.items() if k in links and links[k].stats()["received"] < n]
+        short = [k for k, n in sent.items() if k in links and links[k].received_from(src) < n]
         if not short:
             return True
         if time.monotonic() > deadline:
@@ -100,6 +108,8 @@ class LockstepMaster:
         self.follower_next_due: float | None = None
         self.missed = 0
         self._acks: dict[int, ClockAck] = {}
+        self._instance = ""
+        self._base: dict[str, int] = {}
         self._cond = threading.Condition()
         self._sub = transport.subscribe(keys.clock(fleet, "ack"), self._on_ack)
 
@@ -141,7 +151,12 @@ class LockstepMaster:
             ack = self._acks.pop(n)
             for old in [k for k in self._acks if k < n]:
                 del self._acks[old]
-        _wait_received(self.in_links, ack.sent, time.monotonic() + self.wait_s)
+        if ack.instance != self._instance:  # a (re)started follower: its counts start at 0
+            self._instance = ack.instance
+            self._base = {k: self.in_links[k].received_from(ack.src) - int(v) for k, v in ack.sent.items()
+                          if k in self.in_links}
+        want = {k: int(v) + self._base.get(k, 0) for k, v in ack.sent.items()}
+        _wait_received(self.in_links, want, ack.src, time.monotonic() + self.wait_s)
         self.follower_next_due = ack.next_due if ack.next_due >= 0 else None
         return True
 
@@ -164,6 +179,8 @@ class LockstepFollower:
         self.steps = 0
         self.last_n = 0
         self._last_ack: ClockAck | None = None
+        self._base: dict[str, int] | None = None
+        self.instance = uuid.uuid4().hex[:12]
         self.last_tick_wall = None
         self._ticks: list[ClockTick] = []
         self._cond = threading.Condition()
@@ -192,13 +209,17 @@ class LockstepFollower:
             if tick.n == self.last_n and self._last_ack is not None:
                 self.transport.publish(keys.clock(self.fleet, "ack"), encode(self._last_ack))
             return True
-        _wait_received(self.in_links, tick.sent, time.monotonic() + self.wait_s)
+        if self._base is None:  # joined mid-run: what was sent before we listened never comes
+            self._base = {k: max(0, int(v) - self.in_links[k].received_from(tick.src)) for k, v in tick.sent.items()
+                          if k in self.in_links}
+        want = {k: int(v) - self._base.get(k, 0) for k, v in tick.sent.items()}
+        _wait_received(self.in_links, want, tick.src, time.monotonic() + self.wait_s)
         if tick.t > self.clock.now():
             self.clock.set(tick.t)
         self.on_step(tick.t)
         nd = self.clock.next_due() if hasattr(self.clock, "next_due") else None
         ack = ClockAck(n=tick.n, endpoint=self.endpoint, sent=transmitted(self.out_links),
-                       next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd),
+                       next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd), instance=self.instance,
                        t=self.clock.now(), src=self.endpoint, seq=tick.n)
         self.transport.publish(keys.clock(self.fleet, "ack"), encode(ack))
         self.last_n, self._last_ack = tick.n, ack

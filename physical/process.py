@@ -172,15 +172,17 @@ class PhysicalProcess:
             while self.clock.now() < t_next:
                 time.sleep(min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9))))
 
-    def _next_time(self, t: float, candidates: list[float]) -> float:
+    def _next_time(self, t: float, candidates: list[float], origin: float) -> float:
+        """The next step (flight-local time): the earliest own event, link delivery (ours or,
+        in lockstep, the follower's; those are in scenario time, shifted by ``origin``), or
+        ``max_step_s`` ahead."""
         cands = [c for c in candidates if c is not None and math.isfinite(c) and c > t + 1e-9]
-        nd = self.clock.next_due() if hasattr(self.clock, "next_due") else None
-        if nd is not None and math.isfinite(nd) and nd > t + 1e-9:
-            cands.append(nd)
-        if self.lockstep is not None and self.lockstep.follower_next_due is not None:
-            fd = self.lockstep.follower_next_due
-            if fd > t + 1e-9:
-                cands.append(fd)
+        dues = [self.clock.next_due() if hasattr(self.clock, "next_due") else None]
+        if self.lockstep is not None:
+            dues.append(self.lockstep.follower_next_due)
+        for d in dues:
+            if d is not None and math.isfinite(d) and d - origin > t + 1e-9:
+                cands.append(d - origin)
         cands.append(t + self.sc.live.max_step_s)
         return min(cands)
 
@@ -224,7 +226,7 @@ class PhysicalProcess:
                 targets = [next_report, f.arrive_at, f.decide_at, telemetry_at]
                 if f.phase == "deciding":
                     targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)
-                nxt = self._next_time(now_local, [x for x in targets if x is not None])
+                nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
                 self._advance(launch + nxt)
             summary = self._finish(f)
             if lv.hindsight_demos:

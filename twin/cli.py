@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lockstep: epochs trained at once when enough demonstrations are in (default 0)")
     ap.add_argument("--max-epochs", type=int, default=None, help="stop training after this many epochs")
     ap.add_argument("--steps-per-epoch", type=int, default=None, help="generator steps per epoch (paper: 4000)")
+    ap.add_argument("--train-worlds", type=int, default=None, help="synthetic training worlds (default 4096)")
     ap.add_argument("--checkpoint-every", type=int, default=5, help="epochs between checkpoints (default 5)")
     ap.add_argument("--exit-idle", type=float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
@@ -76,8 +77,10 @@ def main(argv=None) -> int:
         print(f"twin: error: {e}", file=sys.stderr)
         return 2
     cfg = GAILConfig()
-    if args.steps_per_epoch:
-        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=args.steps_per_epoch))
+    ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
+                if v is not None}
+    if ppo_over:
+        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **ppo_over))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())

@@ -1,0 +1,171 @@
+"""The live system with real processes over zenoh on loopback: determinism, partition and
+fallback, kill -9 and restart, forged actuations.  Each test uses its own free port."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+
+from tests.live_fixtures import ROOT, env, flights, free_port, physical, trajectory, twin, write_scenario
+
+
+def _run(tmp, name, n_flights=3, forger=None):
+    sc = write_scenario(tmp, fleet=f"f{name}", name=f"{name}.toml")
+    port = free_port()
+    e = env()
+    tw = twin(sc, tmp / name / "twin", port, e)
+    ph = physical(sc, tmp / name / "phys", port, e, n_flights)
+    try:
+        if forger is not None:
+            forger(port, f"f{name}", ph)
+        assert ph.wait() == 0, "\n".join(ph.lines[-30:])
+    finally:
+        ph.stop()
+        tw.stop()
+    return tmp / name / "phys", ph, tw
+
+
+def test_lockstep_same_seed_same_trajectories_and_twin_actuates(tmp_path):
+    a, pa, _ = _run(tmp_path, "a")
+    b, _, _ = _run(tmp_path, "b")
+    ta, tb = trajectory(a), trajectory(b)
+    assert ta == tb
+    fl = flights(a)
+    assert len(fl) == 3
+    assert sum(f["twin"] for f in fl) > 0  # the DBS followed the twin
+    for f in fl:  # every flight ends home within E and T
+        assert f["energy_wh"] <= 100.0 + 1e-6 and f["duration_s"] <= 3600.0 + 1e-6
+        assert f["decisions"][-1]["action"] == 0 or f["nodes"][-1] == 0 or f["overridden"] >= 0
+
+
+def _forge(port, fleet, ph):
+    """A third zenoh session: captures a real actuation and replays it, and sends one signed with
+    the wrong key."""
+    ph.wait_for("listening on", timeout=60)
+    code = f"""
+import time, dataclasses, zenoh, sys
+sys.path.insert(0, {str(ROOT)!r})
+from bridge.transport import ZenohTransport, zenoh_config
+from bridge.messages import decode, encode, Actuation
+from bridge.auth import Signer
+from bridge import keys
+got = []
+with ZenohTransport(zenoh_config(connect=["tcp/127.0.0.1:{port}"], mode="client")) as t:
+    t.subscribe(keys.actuation("{fleet}", 0), lambda k, p: got.append(p))
+    deadline = time.time() + 90
+    while not got and time.time() < deadline:
+        time.sleep(0.01)
+    if got:
+        for _ in range(3):
+            t.publish(keys.actuation("{fleet}", 0), got[0])           # replay of a genuine one
+        msg = decode(got[0])
+        bad = Signer(b"wrong-key-wrong-key-wrong-key!!!").sign(dataclasses.replace(msg, seq=msg.seq + 10**6,
+                                                                                    next_node=0))
+        for _ in range(3):
+            t.publish(keys.actuation("{fleet}", 0), encode(bad))      # wrong key
+        time.sleep(0.5)
+    print("forged", len(got) > 0, flush=True)
+"""
+    _forge.proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True)
+
+
+def test_forged_and_replayed_actuations_are_rejected_and_change_nothing(tmp_path):
+    clean, _, _ = _run(tmp_path, "clean")
+    forged, ph, _ = _run(tmp_path, "forged", forger=_forge)
+    out = _forge.proc.communicate(timeout=60)[0]
+    assert "forged True" in out, out
+    assert trajectory(forged) == trajectory(clean)
+    auth = flights(forged)[-1]["auth"]
+    assert auth["bad_tag"] >= 3 and auth["replay"] >= 3, auth
+
+
+def test_partition_falls_back_then_twin_resumes(tmp_path):
+    sc = write_scenario(tmp_path, fleet="part")
+    port = free_port()
+    e = env()
+    tw = twin(sc, tmp_path / "twin", port, e, "--train-every", "150")
+    ph = physical(sc, tmp_path / "phys", port, e, 7)
+    bridge = [sys.executable, "-m", "bridge.cli"]
+    conn = ["--connect", f"tcp/127.0.0.1:{port}", "--fleet", "part"]
+    try:
+        ph.wait_for("flight   1 ", timeout=180)
+        r = subprocess.run([*bridge, "fault", "set", "air", "--loss", "1", *conn], cwd=ROOT, env=e,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        n_set = len(ph.lines)
+        ph.wait_for("flight ", start=n_set, timeout=180)  # the flight in progress when the partition hit
+        line = ph.wait_for("flight ", start=len(ph.lines), timeout=180)  # a whole flight partitioned
+        r = subprocess.run([*bridge, "fault", "clear", "air", *conn], cwd=ROOT, env=e, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert ph.wait() == 0
+    finally:
+        ph.stop()
+        tw.stop()
+    fl = flights(tmp_path / "phys")
+    assert len(fl) == 7
+    part = [f for f in fl if f["twin"] == 0 and f["onboard"] > 0]
+    assert part, [(f["flight"], f["twin"], f["onboard"]) for f in fl]
+    for f in part:  # fell back after the actuation timeout and still came home
+        ob = [d for d in f["decisions"] if d["source"] == "onboard"]
+        assert all(d["waited"] <= 30.0 + 1e-6 for d in ob)
+        assert f["energy_wh"] <= 100.0 + 1e-6
+    first_part = fl.index(part[0])
+    assert any(f["twin"] > 0 for f in fl[first_part + 1:]), "twin actuation did not resume after clear"
+    assert any(f["twin"] > 0 for f in fl[:first_part])
+
+
+def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
+    from twin.store import DemoStore
+
+    sc = write_scenario(tmp_path, fleet="kill")
+    port = free_port()
+    e = env()
+    state = tmp_path / "twin"
+    tw = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
+    ph = physical(sc, tmp_path / "phys", port, e, 200)  # more flights than the test will see
+    tw2 = None
+    try:
+        ph.wait_for("flight   1 ", timeout=180)
+        tw.p.send_signal(signal.SIGKILL)
+        tw.wait(30)
+        ph.wait_for("twin disappeared", timeout=60)
+        n_stored = len(DemoStore(state / "demos.bin").records)
+        assert n_stored >= 12
+        n_seen = len(ph.lines)
+        ph.wait_for("flight ", start=n_seen, timeout=180)  # flying on without the twin
+        tw2 = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
+        line = tw2.wait_for("stored demonstrations reloaded", timeout=120)
+        assert int(line.split("twin: ")[1].split()[0]) == n_stored  # every stored one, no more, no less
+        tw2.wait_for("restored checkpoint at epoch", timeout=5)
+        ph.wait_for("twin appeared", start=n_seen, timeout=120)
+        n_back = max(i for i, l in enumerate(ph.lines) if "twin appeared" in l)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:  # wait for flights flown with the twin again
+            resumed = [l for l in ph.lines[n_back:] if "physical: flight" in l and " twin 0 " not in l]
+            if resumed:
+                break
+            time.sleep(0.2)
+        assert resumed, "\n".join(ph.lines[-20:])
+        ph.p.send_signal(signal.SIGKILL)
+        ph.wait(30)
+        tw2.wait_for("physical disappeared", timeout=60)
+        time.sleep(0.5)
+        assert tw2.p.poll() is None  # the twin keeps running
+    finally:
+        ph.stop()
+        tw.stop()
+        if tw2 is not None:
+            tw2.stop()
+    fl = flights(tmp_path / "phys")  # fsync'd lines survive the kill
+    assert any(f["twin"] > 0 for f in fl[:2])
+    gone = [f for f in fl[2:] if f["twin"] == 0 and f["onboard"] > 0]
+    assert gone  # kept flying on fallback while the twin was dead
+    assert any(f["twin"] > 0 for f in fl[fl.index(gone[0]) + 1:]), [(f["flight"], f["twin"], f["onboard"]) for f in fl]
