@@ -187,13 +187,13 @@ class TwinProcess:
         return self.trainer.epoch >= self.min_epochs
 
     def actuate(self) -> int:
-        """Answer every pending telemetry with an actuation (once a policy exists)."""
+        """Answer every pending telemetry with an actuation once a policy exists (until then
+        telemetry waits: the DBS may still be holding for an answer)."""
+        if not self.ready:
+            return 0
         with self._lock:
             pending = sorted(self._pending.items())
             self._pending.clear()
-        if not self.ready:
-            self.counters["unanswered"] += len(pending)
-            return 0
         sent = 0
         for (flight, step), tel in pending:
             if (flight, step) in self._answered:

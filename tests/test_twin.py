@@ -1,0 +1,146 @@
+"""The twin in-process: intent privacy, the demonstrations store, the mirror's prediction."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import secrets
+
+import numpy as np
+import pytest
+import torch
+
+from bridge import keys
+from bridge.clock import ManualClock
+from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport, decode
+from bridge.transport import MemoryBus, MemoryTransport
+from learning.gail import GAILConfig
+from physical.dbs import expert_flight
+from physical.scenario import load
+from physical.world import make_world
+from tests.live_fixtures import write_scenario
+from twin.store import DemoStore
+
+KEY = "hex:" + secrets.token_hex(32)
+
+
+@pytest.fixture(autouse=True)
+def _key(monkeypatch):
+    monkeypatch.setenv("DRONETWIN_KEY", KEY)
+
+
+def _small_cfg():
+    cfg = GAILConfig()
+    return dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=200, train_worlds=32))
+
+
+def _feed(sc_phys, tr, clock, n_demos):
+    """Sensor reports, a telemetry and demonstrations as the physical side would publish them."""
+    stamp = Stamper("physical", clock)
+    w = make_world(sc_phys, 123)
+    xy = w.wind.station_xy()
+    for s in range(len(xy)):
+        u, v = w.wind.at(xy[s], -60.0)
+        tr.publish(keys.backhaul("test", "wind"), _enc(stamp(WindReport(s, *xy[s], u, v, flight=0, t_local=-60.0))))
+    idx = np.flatnonzero(w.announce_t <= -60.0)
+    for c in np.unique(w.user_cluster[idx]):
+        ii = idx[w.user_cluster[idx] == c]
+        tr.publish(keys.backhaul("test", "requests"), _enc(stamp(RequestReport(
+            cluster=int(c), users=ii.tolist(), request_times=w.request_t[ii].tolist(),
+            sizes_bits=w.request_bits[ii].tolist(), flight=0, t_local=-60.0))))
+    tel = Telemetry(dbs=0, flight=0, step=0, node=0, x=0.0, y=0.0, energy_used_j=0.0, energy_return_j=0.0,
+                    t_decide=0.0, visited=[0] * 5, served=[0.0] * 5)
+    tr.publish(keys.telemetry("test", 0), _enc(stamp(tel)))
+    for i in range(n_demos):
+        _, obs, acts, masks = expert_flight(make_world(sc_phys, 500 + i), np.asarray(sc_phys.intent.weights))
+        tr.publish(keys.demo("test", 0), _enc(stamp(Demonstration(
+            dbs=0, flight=-1 - i, world_seed=500 + i, nodes=acts, observations=[list(map(float, o)) for o in obs],
+            actions=acts, masks=[[int(m) for m in row] for row in masks]))))
+
+
+def _enc(msg):
+    from bridge.messages import encode
+
+    return encode(msg)
+
+
+def _twin_run(tmp_path, name, intent_line, demos_from):
+    from twin.process import TwinProcess
+
+    sc_file = write_scenario(tmp_path, fleet="test", name=f"{name}.toml",
+                             extra=f"\n[physical.intent]\n{intent_line}\n")
+    sc_twin = load(sc_file, role="twin")
+    assert sc_twin.intent is None
+    bus = MemoryBus()
+    clock = ManualClock()
+    twin_tr, phys_tr = MemoryTransport(bus), MemoryTransport(bus)
+    out = []
+    phys_tr.subscribe(keys.actuation("test", "*"), lambda k, p: out.append(p))
+    torch.manual_seed(0)
+    tw = TwinProcess(sc_twin, twin_tr, clock, tmp_path / name, lockstep=False, config=_small_cfg(), seed=0,
+                     min_demos=2, echo=lambda s: None)
+    try:
+        clock.set(1.0)
+        before = [p.detach().clone() for p in tw.trainer.model.parameters()]
+        _feed(demos_from, phys_tr, clock, n_demos=0)
+        tw.actuate()
+        clock.advance(10.0)
+        silent = list(out)  # no demonstration yet: no policy, nothing published
+        _feed(demos_from, phys_tr, clock, n_demos=3)
+        tw.train(2)
+        tw.actuate()
+        clock.advance(10.0)  # the air link's delay: deliver what is due
+        params = [p.detach().clone() for p in tw.trainer.model.parameters()]
+        return before, silent, list(out), params, (tmp_path / name / "metrics.csv").read_text()
+    finally:
+        tw.close()
+
+
+def test_twin_output_identical_when_only_the_intent_differs(tmp_path):
+    phys = load(write_scenario(tmp_path, fleet="test", name="demos.toml"))  # one DBS publishes the demos
+    a = _twin_run(tmp_path, "a", "weights = [1.0, 0.2, 0.7, 0.1, 0.5]", phys)
+    b = _twin_run(tmp_path, "b", "weights = [0.1, 0.9, 0.3, 1.0, 0.2]", phys)
+    assert a[1] == [] and b[1] == []  # nothing before the first demonstration
+    for pa, pb in zip(a[0], b[0]):
+        assert torch.equal(pa, pb)
+    assert a[2] == b[2] and len(a[2]) == 1  # the same actuation bytes
+    for pa, pb in zip(a[3], b[3]):
+        assert torch.equal(pa, pb)
+    strip_wall = lambda text: [line.rsplit(",", 1)[0] for line in text.splitlines()]  # noqa: E731
+    assert strip_wall(a[4]) == strip_wall(b[4])  # same metrics (but for the wall time column)
+
+
+def test_demo_store_survives_a_torn_write_and_dedupes(tmp_path):
+    p = tmp_path / "demos.bin"
+    s = DemoStore(p)
+    assert s.append({"dbs": 0, "flight": 1, "world_seed": 7, "obs": [[0.5]], "actions": [0], "masks": [[1]]})
+    assert not s.append({"dbs": 0, "flight": 1, "world_seed": 7, "obs": [[0.5]], "actions": [0], "masks": [[1]]})
+    assert s.append({"dbs": 0, "flight": 2, "world_seed": 8, "obs": [[0.25]], "actions": [0], "masks": [[1]]})
+    s.close()
+    with open(p, "ab") as fh:  # a crash in the middle of the next record
+        fh.write(b"\x00\x00\x01\x00partial")
+    s2 = DemoStore(p)
+    assert [r["flight"] for r in s2.records] == [1, 2]
+    assert s2.append({"dbs": 0, "flight": 3, "world_seed": 9, "obs": [[1.0]], "actions": [0], "masks": [[1]]})
+    s2.close()
+    assert [r["flight"] for r in DemoStore(p).records] == [1, 2, 3]
+
+
+def test_mirror_predicts_state_at_decision_time(tmp_path):
+    from twin.mirror import Mirror
+
+    sc = load(write_scenario(tmp_path, fleet="test"), role="twin")
+    m = Mirror(sc)
+    tel = Telemetry(dbs=0, flight=3, step=2, node=4, x=0.0, y=0.0, energy_used_j=1.5e5, energy_return_j=0.0,
+                    t_decide=1234.0, visited=[0, 0, 0, 1, 0], served=[0, 0, 0, 4.0, 0])
+    st = m.predicted_state(tel)
+    assert st.t[0] == 1234.0 and st.e[0] == 1.5e5 and st.node[0] == 4 and st.visited[0, 3] and st.served[0, 3] == 4
+    m.on_wind(WindReport(0, 2500.0, 2500.0, 8.0, 0.0, flight=3, t_local=1000.0))
+    m.on_wind(WindReport(0, 2500.0, 2500.0, 2.0, 0.0, flight=3, t_local=1100.0))
+    v = m.perception.view(3)
+    # the forecast relaxes from the last report (2 m/s) toward the running mean (5 m/s)
+    w_now = v.wind.at([2500.0, 2500.0], 1100.0)[0]
+    w_later = v.wind.at([2500.0, 2500.0], 1100.0 + 3 * sc.wind.ou_tau_s)[0]
+    assert w_now == pytest.approx(2.0, abs=0.3) and w_later == pytest.approx(5.0, abs=0.3)
+    obs, mask, pt = m.decision_input(tel)
+    assert obs.shape == (1, 71) and mask.shape == (1, 6) and not mask[0, 4] and pt == 1100.0
