@@ -24,8 +24,9 @@ A follower that joins mid-run (or restarts) takes what was sent before its first
 coming; the master re-bases its counts when an ack carries a new follower ``instance``.
 The master waits only while the follower is present (its liveliness token, or a caller's
 ``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
-that comes back joins at the next tick.  Waits have a wall-time limit, after which the master
-logs and goes on (no deadlock on a lost payload).
+that comes back joins at the next tick.  Waits have a wall-time limit (the master's ``wait_s``, 10 min by default: a follower may train
+inside a step; one that dies is noticed at once through its liveliness), after which the
+master logs and goes on (no deadlock on a lost payload).
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ class LockstepMaster:
     """The clock owner's side of the barrier."""
 
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
-                 in_links: Mapping[str, Any], present: Callable[[], bool], wait_s: float = 30.0,
+                 in_links: Mapping[str, Any], present: Callable[[], bool], wait_s: float = 600.0,
                  endpoint: str = "master") -> None:
         self.transport, self.fleet, self.clock = transport, fleet, clock
         self.out_links, self.in_links = dict(out_links), dict(in_links)
