@@ -21,6 +21,7 @@ fault (loss, bursts, noise, corruption, delay, duplication), so the same seed gi
 fault pattern, and switching one fault on does not change the pattern of another.
 
 ``stats()`` counters (sender side): ``sent`` (send calls), ``transmitted`` (copies published),
+``transmitted_distinct`` (messages published at least once: a duplicate copy is not counted),
 ``dropped`` by cause (``partition``, ``loss``, ``burst``, ``queue``), ``corrupted``, ``noised``,
 ``duplicated``, ``delay_p50``/``delay_p99`` (scheduled one-way delay, s), ``queued`` (in flight).
 Receiver side: ``received`` (payloads off the wire), ``delivered`` (decoded, handed to the
@@ -72,9 +73,9 @@ class _SourceTrack:
 
     def observe(self, seq: int) -> tuple[bool, bool]:
         """Return (duplicate, reordered)."""
-        self.count += 1
         if seq in self.seen:
             return True, False
+        self.count += 1
         self.seen.add(seq)
         self.order.append(seq)
         if len(self.order) > _SEEN_WINDOW:
@@ -105,7 +106,7 @@ class FaultyLink:
         self._ge_bad = False
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
-        self._heap: list[tuple[float, int, str, bytes]] = []
+        self._heap: list[tuple[float, int, str, bytes, bool]] = []
         self._order = itertools.count()
         self._last_due = -float("inf")
         self._busy_until = -float("inf")
@@ -159,15 +160,16 @@ class FaultyLink:
                 self._c["duplicated"] += 1
             if spec.is_clean or (not spec.has_timing and not self._heap):
                 self._c["transmitted"] += copies
+                self._c["transmitted_distinct"] += 1
                 inline = True
             else:
                 inline = False
                 now = self.clock.now()
-                for _ in range(copies):
+                for copy in range(copies):
                     if spec.queue_limit and len(self._heap) >= spec.queue_limit:
                         self._drop("queue")
                         continue
-                    self._schedule(key, payload, now, spec)
+                    self._schedule(key, payload, now, spec, first=copy == 0)
         if inline:
             for _ in range(copies):
                 self._delays.append(0.0)
@@ -229,7 +231,7 @@ class FaultyLink:
             d = spec.delay + spec.jitter * rng.pareto(spec.pareto_alpha)
         return max(0.0, float(d))
 
-    def _schedule(self, key: str, payload: bytes, now: float, spec: LinkSpec) -> None:
+    def _schedule(self, key: str, payload: bytes, now: float, spec: LinkSpec, first: bool = True) -> None:
         depart = now
         if spec.rate_msgs > 0 or spec.rate_bytes > 0:
             tx = (1.0 / spec.rate_msgs if spec.rate_msgs > 0 else 0.0) + \
@@ -241,7 +243,7 @@ class FaultyLink:
             due = max(due, self._last_due)
         self._last_due = max(self._last_due, due)
         self._delays.append(due - now)
-        heapq.heappush(self._heap, (due, next(self._order), key, payload))
+        heapq.heappush(self._heap, (due, next(self._order), key, payload, first))
 
     # ------------------------------------------------------------------ delivery
     def next_due(self) -> float | None:
@@ -258,8 +260,9 @@ class FaultyLink:
         out = []
         with self._lock:
             while self._heap and self._heap[0][0] <= now:
-                _, _, key, payload = heapq.heappop(self._heap)
+                _, _, key, payload, first = heapq.heappop(self._heap)
                 out.append((key, payload))
+                self._c["transmitted_distinct"] += first
             self._c["transmitted"] += len(out)
         for key, payload in out:
             self.transport.publish(key, payload)
@@ -340,14 +343,15 @@ class FaultyLink:
         return sub
 
     def received_from(self, src: str) -> int:
-        """Payloads received that decoded with header ``src``, plus the undecodable ones (which
-        cannot be attributed): what a lockstep barrier compares with ``src``'s transmitted count."""
+        """Distinct payloads (duplicates of a seen ``seq`` excluded: a replay does not count)
+        received that decoded with header ``src``, plus the undecodable ones (which cannot be
+        attributed): what a lockstep barrier compares with ``src``'s transmitted count."""
         with self._lock:
             track = self._sources.get(src)
             return (track.count if track is not None else 0) + self._c["decode_errors"]
 
     # ------------------------------------------------------------------ stats
-    COUNTERS = ("sent", "transmitted", "dropped_partition", "dropped_loss", "dropped_burst", "dropped_queue",
+    COUNTERS = ("sent", "transmitted", "transmitted_distinct", "dropped_partition", "dropped_loss", "dropped_burst", "dropped_queue",
                 "corrupted", "noised", "duplicated", "publish_errors", "received", "delivered", "decode_errors",
                 "checksum_errors", "duplicates", "reordered", "callback_errors")
 

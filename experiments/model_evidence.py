@@ -7,7 +7,7 @@ perception costs.
    knowledge), nearest-neighbour greedy, uniformly random feasible.
 2. Staleness: at each hop the DBS replans exactly on the perception it has, reports made
    ``d`` scenario-seconds earlier (announced requests only, wind frozen at that time), and
-   flies the first hop in the true world; d in {0, 60, 300, 600}.
+   flies the first hop in the true world; d in {0, 60, 300, 600, 900}.
 3. Noise: the same with Gaussian value noise on perceived wind and request times.
 
 Writes ``evidence.csv``, ``staleness.png`` and ``report.md`` under ``--out``.
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     rows["greedy"] = utility_of(truth, w, rollout(truth, greedy)[0])
     rows["random"] = utility_of(truth, w, rollout(truth, make_random(np.random.default_rng(0)))[0])
     print(f"baselines done in {time.time() - t0:.1f} s", flush=True)
-    settings = [(f"delay {d:g} s", d, 0.0, 0.0) for d in (0.0, 60.0, 300.0, 600.0)]
+    settings = [(f"delay {d:g} s", d, 0.0, 0.0) for d in (0.0, 60.0, 300.0, 600.0, 900.0)]
     pn = sc.perception
     settings += [(f"wind noise {pn.wind_noise_mps:g} m/s", 0.0, pn.wind_noise_mps, 0.0),
                  (f"time noise {pn.request_time_noise_s:g} s", 0.0, 0.0, pn.request_time_noise_s),
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        ds = [0, 60, 300, 600]
+        ds = [0, 60, 300, 600, 900]
         ms = [rows[f"replan, delay {d:g} s"].mean() for d in ds]
         cis = [mean_ci(rows[f"replan, delay {d:g} s"])[1] for d in ds]
         fig, ax = plt.subplots(figsize=(5.5, 3.6))

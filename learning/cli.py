@@ -76,7 +76,7 @@ def cmd_train(args) -> int:
         cfg = ppo_cfg
         trainer = PPOTrainer(sc_phys, cfg, seed=args.seed)
     else:
-        cfg = GAILConfig(ppo=ppo_cfg)
+        cfg = GAILConfig(ppo=ppo_cfg, reward=args.reward)
         trainer = GailTrainer(load(args.scenario, role="twin"), cfg, seed=args.seed)
     epochs = ppo_cfg.epochs
     if args.resume:
@@ -202,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--eval-every", type=int, default=10)
     t.add_argument("--train-worlds", type=int, default=None, help="default: 4096 training worlds")
     t.add_argument("--steps-per-epoch", type=int, default=None, help="default: the paper's 4000")
+    t.add_argument("--reward", choices=["logit", "positive"], default="logit",
+                   help="GAIL reward: logit = log D - log(1 - D) (default), positive = -log(1 - D)")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("evaluate", help="mean utility of a policy on held-out worlds")
     e.add_argument("--scenario", required=True)

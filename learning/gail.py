@@ -63,6 +63,9 @@ class GAILConfig:
     """Generator (s, a) replay buffer the discriminator samples from (most recent steps)."""
     reward_clip: float = 10.0
     """The logit reward is clipped to [-reward_clip, reward_clip] (not in the paper)."""
+    reward: str = "logit"
+    """Generator reward from ``D``: ``logit`` = log D - log(1 - D) (either sign), ``positive`` =
+    -log(1 - D) (> 0: never pays for ending early; the energy guard bounds episode length)."""
     bc_epochs: int = 0
     """Optional behaviour-cloning warm start of the policy on the demos, in passes (not in
     the paper; 0 = off, the reported runs use 0)."""
@@ -90,10 +93,16 @@ def discriminator_loss(logits_expert, logits_policy):
     return loss, {"disc_acc_expert": acc_e, "disc_acc_policy": acc_p, "disc_acc": 0.5 * (acc_e + acc_p)}
 
 
-def reward_from_logits_expert_is_high(logits, clip: float | None = None):
-    """The generator's reward ``log D - log(1 - D)`` = the expert-is-high logit itself."""
-    r = logits if clip is None else logits.clamp(-clip, clip)
-    return r
+def reward_from_logits_expert_is_high(logits, clip: float | None = None, kind: str = "logit"):
+    """The generator's reward from the expert-is-high logit ``l = log D - log(1 - D)``:
+    ``logit``: ``l`` itself; ``positive``: ``-log(1 - D) = softplus(l)``."""
+    if kind == "positive":
+        r = F.softplus(logits)
+    elif kind == "logit":
+        r = logits
+    else:
+        raise ValueError(f"unknown GAIL reward {kind!r}: use logit or positive")
+    return r if clip is None else r.clamp(-clip, clip)
 
 
 class GailTrainer:
@@ -212,7 +221,7 @@ class GailTrainer:
         self.disc.eval()
         with torch.no_grad():
             lg = self.disc.logits_expert_is_high(torch.from_numpy(flat_o), torch.from_numpy(flat_a))
-            rew = reward_from_logits_expert_is_high(lg, c.reward_clip).numpy().reshape(T, N).astype(np.float64)
+            rew = reward_from_logits_expert_is_high(lg, c.reward_clip, c.reward).numpy().reshape(T, N).astype(np.float64)
         parts = ppo_update(self.model, self.opt, ro, rew, pc, entropy_coef(pc, self.epoch), self.torch_gen)
         self.epoch += 1
         with self._lock:

@@ -63,28 +63,17 @@ def main(argv=None) -> int:
         return 2
     if args.check:
         return _check(sc, args.seed)
-    from bridge.errors import BridgeError, ConfigError
-
-    try:
-        from .process import auth_key
-
-        auth_key(sc)
-    except ConfigError as e:
-        print(f"physical: error: {args.scenario}: live.auth_key_*: {e}", file=sys.stderr)
-        return 2
     from bridge.clock import ManualClock, RealtimeClock
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
-    from bridge.transport import ZenohTransport, zenoh_config
 
-    from .process import PhysicalProcess
+    from .process import PhysicalProcess, StartError, open_endpoint
 
-    listen = args.listen or ([] if args.connect else ["tcp/127.0.0.1:7447"])
     try:
-        conf = zenoh_config(listen=listen, connect=args.connect, mode="router", file=args.zenoh_config)
-        transport = ZenohTransport(conf, name="physical")
-    except BridgeError as e:
-        print(f"physical: error: {e}", file=sys.stderr)
+        sc, transport, listen = open_endpoint("physical", args.scenario, "physical", args.listen, args.connect,
+                                              "router", args.zenoh_config)
+    except StartError as e:
+        print(e, file=sys.stderr)
         return 2
     twin_alive = threading.Event()
 

@@ -50,6 +50,43 @@ def link_spec(sc: Scenario, name: str, direction: str):
     return sc.links.get(name, {}).get(direction)
 
 
+class StartError(Exception):
+    """A process cannot start: bad scenario, key or zenoh config (one line, exit code 2)."""
+
+
+def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connect: list, mode: str,
+                  config_file: str | None, default: str = "tcp/127.0.0.1:7447"):
+    """Load the scenario in ``role``, check the actuation key, open the zenoh session.
+
+    Returns (scenario, transport, endpoints); raises :class:`StartError` with a one-line
+    message naming the file and key.  The router listens on ``default`` unless told
+    otherwise; a peer or client connects to it."""
+    from bridge.errors import BridgeError, ConfigError
+    from bridge.transport import ZenohTransport, zenoh_config
+
+    from .scenario import ScenarioError, load
+
+    try:
+        sc = load(scenario_path, role=role)
+    except ScenarioError as e:
+        raise StartError(f"{prog}: error: {e}") from None
+    try:
+        auth_key(sc)
+    except ConfigError as e:
+        raise StartError(f"{prog}: error: {scenario_path}: live.auth_key_*: {e}") from None
+    if mode == "router":
+        listen = list(listen) or ([] if connect else [default])
+        shown = listen
+    else:
+        connect = list(connect) or ([] if listen else [default])
+        shown = connect
+    try:
+        transport = ZenohTransport(zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file), name=prog)
+    except BridgeError as e:
+        raise StartError(f"{prog}: error: {e}") from None
+    return sc, transport, shown
+
+
 def auth_key(sc: Scenario) -> bytes:
     lv = sc.live
     if lv.auth_key_file:
@@ -202,7 +239,6 @@ class PhysicalProcess:
             world = make_world(sc, base + fi)
             f = Flight(fi, world, self.weights)
             self.perception.forget_before(fi)
-            t_local = -history
             last_report = -np.inf
             next_report = -history
             telemetry_at = -lv.launch_lead_s
@@ -228,7 +264,7 @@ class PhysicalProcess:
                     targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)
                 nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
                 self._advance(launch + nxt)
-            summary = self._finish(f)
+            self._finish(f)
             if lv.hindsight_demos:
                 self._demo(fi, world)
             launch = launch + f.state.t[0] + history

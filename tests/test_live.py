@@ -31,19 +31,6 @@ def _run(tmp, name, n_flights=3, forger=None):
     return tmp / name / "phys", ph, tw
 
 
-def test_lockstep_same_seed_same_trajectories_and_twin_actuates(tmp_path):
-    a, pa, _ = _run(tmp_path, "a")
-    b, _, _ = _run(tmp_path, "b")
-    ta, tb = trajectory(a), trajectory(b)
-    assert ta == tb
-    fl = flights(a)
-    assert len(fl) == 3
-    assert sum(f["twin"] for f in fl) > 0  # the DBS followed the twin
-    for f in fl:  # every flight ends home within E and T
-        assert f["energy_wh"] <= 100.0 + 1e-6 and f["duration_s"] <= 3600.0 + 1e-6
-        assert f["decisions"][-1]["action"] == 0 or f["nodes"][-1] == 0 or f["overridden"] >= 0
-
-
 def _forge(port, fleet, ph):
     """A third zenoh session: captures a real actuation and replays it, and sends one signed with
     the wrong key."""
@@ -76,14 +63,23 @@ with ZenohTransport(zenoh_config(connect=["tcp/127.0.0.1:{port}"], mode="client"
                                    stderr=subprocess.STDOUT, text=True)
 
 
-def test_forged_and_replayed_actuations_are_rejected_and_change_nothing(tmp_path):
+def test_same_seed_same_trajectories_and_forged_actuations_change_nothing(tmp_path):
+    """Two lockstep runs with the same seeds, the second with a third zenoh session replaying a
+    captured genuine actuation and sending one signed with the wrong key: identical trajectories
+    (so the run is reproducible and the forgeries had no effect), every forgery counted."""
     clean, _, _ = _run(tmp_path, "clean")
     forged, ph, _ = _run(tmp_path, "forged", forger=_forge)
     out = _forge.proc.communicate(timeout=60)[0]
     assert "forged True" in out, out
     assert trajectory(forged) == trajectory(clean)
+    fl = flights(clean)
+    assert len(fl) == 3
+    assert sum(f["twin"] for f in fl) > 0  # the DBS followed the twin
+    for f in fl:  # every flight ends home within E and T
+        assert f["energy_wh"] <= 100.0 + 1e-6 and f["duration_s"] <= 3600.0 + 1e-6
     auth = flights(forged)[-1]["auth"]
     assert auth["bad_tag"] >= 3 and auth["replay"] >= 3, auth
+    assert flights(clean)[-1]["auth"]["bad_tag"] == 0
 
 
 def test_partition_falls_back_then_twin_resumes(tmp_path):

@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lockstep: epochs trained at once when enough demonstrations are in (default 0)")
     ap.add_argument("--max-epochs", type=int, default=None, help="stop training after this many epochs")
     ap.add_argument("--steps-per-epoch", type=int, default=None, help="generator steps per epoch (paper: 4000)")
+    ap.add_argument("--reward", choices=("positive", "logit"), default="positive",
+                    help="GAIL reward: positive = -log(1 - D) (default: with few demonstrations the logit "
+                         "reward, negative once the discriminator wins, teaches the policy to end at launch)")
     ap.add_argument("--train-worlds", type=int, default=None, help="synthetic training worlds (default 4096)")
     ap.add_argument("--checkpoint-every", type=int, default=5, help="epochs between checkpoints (default 5)")
     ap.add_argument("--exit-idle", type=float, default=None, metavar="S",
@@ -43,40 +46,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from physical.scenario import ScenarioError, load
-
-    try:
-        sc = load(args.scenario, role="twin")
-    except ScenarioError as e:
-        print(f"twin: error: {e}", file=sys.stderr)
-        return 2
-    from bridge.errors import BridgeError, ConfigError
-
-    try:
-        from physical.process import auth_key
-
-        auth_key(sc)
-    except ConfigError as e:
-        print(f"twin: error: {args.scenario}: live.auth_key_*: {e}", file=sys.stderr)
-        return 2
     import dataclasses
 
     from bridge.clock import ManualClock, RealtimeClock
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
-    from bridge.transport import ZenohTransport, zenoh_config
     from learning.gail import GAILConfig
+    from physical.process import StartError, open_endpoint
 
     from .process import TwinProcess
 
-    connect = args.connect or ([] if args.listen else ["tcp/127.0.0.1:7447"])
     try:
-        conf = zenoh_config(listen=args.listen, connect=connect, mode="peer", file=args.zenoh_config)
-        transport = ZenohTransport(conf, name="twin")
-    except BridgeError as e:
-        print(f"twin: error: {e}", file=sys.stderr)
+        sc, transport, connect = open_endpoint("twin", args.scenario, "twin", args.listen, args.connect, "peer",
+                                               args.zenoh_config)
+    except StartError as e:
+        print(e, file=sys.stderr)
         return 2
-    cfg = GAILConfig()
+    cfg = GAILConfig(reward=args.reward)
     ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
                 if v is not None}
     if ppo_over:

@@ -30,7 +30,6 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
 from bridge import keys
 from bridge.auth import Signer
