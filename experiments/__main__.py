@@ -1,0 +1,99 @@
+"""``python -m experiments all|fig1..fig8|report [--quick | --size S] [--out DIR]``
+
+Runs the paper's evaluation through the live system and writes ``results/<run>/report.md``
+(the claims table first), with one directory per figure holding its CSV, PNG and numbers.
+``--quick`` is the smoke-test size (tiny models, few flights, a few minutes).
+
+Exit codes: 0 done, 2 bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+FIGS = {"fig1": "fig_trajectory", "fig2": "fig_shift", "fig3": "fig_cdf", "fig4": "fig_convergence",
+        "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links"}
+ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5"]  # fig5 also writes fig7
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__.splitlines()[0])
+    ap.add_argument("what", nargs="+", help="all, report, or figures fig1..fig8")
+    ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
+    ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
+    ap.add_argument("--out", default=None, metavar="DIR", help="run directory (default results/<size>)")
+    ap.add_argument("--reuse", default=None, metavar="DIR", help="copy trained PPO models from DIR/models if present")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from .common import SIZES, Context
+    from .harness import ROOT, UsageError, ensure_key, log
+
+    try:
+        size = "quick" if args.quick else (args.size or "full")
+        if args.quick and args.size not in (None, "quick"):
+            raise UsageError(f"--quick and --size {args.size} disagree")
+        if size not in SIZES:
+            raise UsageError(f"--size: unknown size {size!r} (one of {', '.join(SIZES)})")
+        what = []
+        for w in args.what:
+            if w == "all":
+                what += ORDER_ALL
+            elif w == "report":
+                continue
+            elif w in FIGS:
+                what.append("fig5" if w == "fig7" else w)
+            else:
+                raise UsageError(f"unknown figure {w!r} (all, report, {', '.join(FIGS)})")
+        out = Path(args.out) if args.out else ROOT / "results" / size
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out {out}: not a directory")
+        reuse = Path(args.reuse) if args.reuse else None
+        if reuse is not None and not reuse.is_dir():
+            raise UsageError(f"--reuse {reuse}: no such directory")
+    except UsageError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
+    import importlib
+    import json
+
+    ensure_key()
+    ctx = Context(SIZES[size], out, reuse)
+    walls = {}
+    wall_file = out / "wall_times.json"
+    if wall_file.is_file():
+        walls = json.loads(wall_file.read_text())
+    t_all = time.monotonic()
+    seen = []
+    for w in what:
+        if w in seen:
+            continue
+        seen.append(w)
+        mod = importlib.import_module(f".{FIGS[w]}", __package__)
+        log(f"{w} ({FIGS[w]}) ...")
+        t0 = time.monotonic()
+        mod.run(ctx)
+        walls[w] = round(time.monotonic() - t0, 1)
+        log(f"{w} done in {walls[w]:.0f} s")
+        wall_file.write_text(json.dumps(walls, indent=2))
+    from . import report
+
+    total = round(time.monotonic() - t_all, 1)
+    header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
+              f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; "
+              f"wall time of this invocation {total:.0f} s on this machine; per figure (s): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in walls.items()) + ". Sizes: experiments/common.py.")
+    path = report.write(out, header)
+    log(f"report: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""What the figure scripts share: run sizes, the run directory, trained models (cached per
+run), and writing CSV / PNG / report sections.
+
+Sizes: ``quick`` (the smoke test: tiny models, few flights, minutes), ``medium`` (what fits an
+hour on two cores) and ``full`` (the paper's sizes where the text gives them).  Every number
+in a report is measured in that run; the report says which size produced it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .harness import ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train
+
+PAPER = ROOT / "scenarios" / "paper.toml"
+CLUSTERS10 = ROOT / "scenarios" / "clusters10.toml"
+SHIFT = ROOT / "scenarios" / "shift_requests.toml"
+
+
+@dataclass(frozen=True)
+class Size:
+    name: str
+    seeds: tuple = (0, 1, 2)
+    """Training seeds (PPO and the twin's GAIL): confidence intervals are across them."""
+    ppo: TrainSpec = field(default_factory=TrainSpec)
+    """PPO training (offline, with the intent)."""
+    twin_epochs: int = 60
+    """GAIL epochs the twin trains once the historical demonstrations have arrived over `air`."""
+    twin_steps: int = 4000
+    twin_worlds: int = 4096
+    historical: int = 500
+    """Expert flights the DBS publishes over `air` before flying (the twin's demonstrations)."""
+    eval_every: int = 5
+    eval_seeds: int = 200
+    cdf_flights: int = 500
+    """Fig. 3: live flights per method in total (split across the seeds, distinct worlds)."""
+    flights: int = 40
+    """Live flights per point of the sweeps (figs. 5, 6 and the link sweeps)."""
+    shift_pre: int = 100
+    shift_post: int = 60
+    shift_demos: int = 200
+    clusters: tuple = (2, 3, 4, 5, 6, 7, 8, 9, 10)
+    live_seeds: tuple = (0, 1, 2)
+    """Training seeds whose models fly the live sweeps (Fig. 6 and the link sweeps)."""
+    sweep_seeds: tuple = (0, 1, 2)
+    sweep_epochs: int = 60
+    sweep_demos: int = 300
+    portions: tuple = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+    delays: tuple = (0.0, 150.0, 300.0, 600.0, 1200.0)
+    noises: tuple = (0.0, 0.5, 1.0, 2.0, 3.0)
+    air_losses: tuple = (0.0, 0.2, 0.5, 0.8, 1.0)
+
+
+SIZES = {
+    "quick": Size("quick", seeds=(0, 1, 2), ppo=TrainSpec(epochs=4, steps_per_epoch=800, train_worlds=128,
+                                                              eval_every=2, eval_seeds=40),
+                  twin_epochs=4, twin_steps=800, twin_worlds=128, historical=24, eval_every=2, eval_seeds=40,
+                  cdf_flights=24, flights=3, shift_pre=4, shift_post=4, shift_demos=24, clusters=(2, 6, 10),
+                  live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=3, sweep_demos=24, portions=(0.0, 0.6, 1.0),
+                  delays=(0.0, 600.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0)),
+    "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=40, steps_per_epoch=4000, train_worlds=2048,
+                                                                eval_every=5, eval_seeds=200),
+                   twin_epochs=40, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
+                   eval_seeds=200, cdf_flights=300, flights=20, shift_pre=40, shift_post=30, shift_demos=150,
+                   clusters=(2, 4, 6, 8, 10), sweep_seeds=(0,), sweep_epochs=30, sweep_demos=150,
+                   portions=(0.0, 0.2, 0.4, 0.6, 0.8, 1.0), delays=(0.0, 300.0, 600.0, 1200.0),
+                   noises=(0.0, 1.0, 2.0, 3.0), air_losses=(0.0, 0.5, 1.0)),
+    "full": Size("full", ppo=TrainSpec(epochs=150, eval_every=5, eval_seeds=200), twin_epochs=150),
+}
+
+
+class Context:
+    """One run: ``results/<run>/``, the size, and a cache of trained models."""
+
+    def __init__(self, size: Size, out: Path, reuse: Path | None = None):
+        self.size, self.out = size, Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.models = self.out / "models"
+        self.reuse = reuse
+        self.t0 = time.monotonic()
+        self.numbers: dict[str, dict] = {}
+
+    # -------------------------------------------------------------- models
+    def ppo(self, seed: int, scenario: Path = PAPER, tag: str = "paper", spec: TrainSpec | None = None) -> dict:
+        """A PPO policy (trained once per run and cached): ``{"policy", "curve", ...}``."""
+        d = self.models / f"ppo_{tag}_s{seed}"
+        meta = d / "meta.json"
+        if meta.is_file():
+            return json.loads(meta.read_text())
+        if self.reuse is not None and (self.reuse / d.name / "meta.json").is_file():
+            shutil.copytree(self.reuse / d.name, d)
+            return json.loads(meta.read_text())
+        r = train("ppo", scenario, d, seed, spec or self.size.ppo, progress=f"[{tag}] ")
+        meta.write_text(json.dumps(r))
+        return r
+
+    def twin(self, seed: int, scenario: Path = PAPER, tag: str = "paper", epochs: int | None = None,
+             historical: int | None = None) -> dict:
+        """The twin trained *live*: the DBS publishes ``historical`` expert flights over `air`,
+        the twin stores them and trains ``twin_epochs`` GAIL epochs inside the lockstep
+        barrier, then actuates one flight.  The experiment evaluates the twin's policy on the
+        held-out worlds every ``eval_every`` epochs (scoring needs the intent, which only the
+        experiment holds; the twin never sees the scores).  Cached: ``{"ckpt_dir", "curve"}``."""
+        from learning.evaluate import eval_pool, evaluate_act
+        from physical.scenario import load
+
+        d = self.models / f"twin_{tag}_s{seed}"
+        meta = d / "meta.json"
+        if meta.is_file():
+            return json.loads(meta.read_text())
+        sz = self.size
+        n_ep = sz.twin_epochs if epochs is None else epochs
+        n_hist = sz.historical if historical is None else historical
+        pool = eval_pool(load(scenario, role="physical"), sz.eval_seeds)
+        curve = []
+
+        def instrument(tw):
+            orig = tw.trainer.train_epoch
+            if not curve:
+                curve.append((0, float(evaluate_act(tw.trainer.policy_act, pool).mean())))
+
+            def train_epoch():
+                m = orig()
+                e = tw.trainer.epoch
+                if e % sz.eval_every == 0 or e == n_ep:
+                    curve.append((e, float(evaluate_act(tw.trainer.policy_act, pool).mean())))
+                    log(f"[{tag}] twin seed {seed}: epoch {e}/{n_ep} ({len(tw.trainer.demos)} demos "
+                        f"over the link) held-out utility {curve[-1][1]:.4f}")
+                return m
+
+            tw.trainer.train_epoch = train_epoch
+
+        opts = TwinOptions(steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds, warmup_epochs=n_ep,
+                           max_epochs=n_ep, min_demos=max(1, int(0.9 * n_hist)), seed=seed)
+        t0 = time.monotonic()
+        r = run_live(scenario, d / "live", flights=1, onboard=None, twin=opts, historical=n_hist,
+                     on_twin=instrument, checkpoint=True)
+        if r.twin_epochs < 1:
+            raise RuntimeError(f"the twin trained no epoch (demonstrations received: {r.twin_demos})")
+        res = {"ckpt_dir": str(d / "live" / "twin" / "ckpt"), "curve": curve, "epochs": r.twin_epochs,
+               "demos_received": r.twin_demos, "demos_sent": n_hist, "wall_s": time.monotonic() - t0}
+        meta.write_text(json.dumps(res))
+        return res
+
+    def twin_eval_options(self, twin: dict, seed: int) -> TwinOptions:
+        """A twin that restores a trained checkpoint and does not train further."""
+        return TwinOptions(steps_per_epoch=200, train_worlds=16, warmup_epochs=0, max_epochs=int(twin["epochs"]),
+                           min_demos=1, seed=seed, restore_from=Path(twin["ckpt_dir"]))
+
+    # -------------------------------------------------------------- output
+    def fig_dir(self, name: str) -> Path:
+        d = self.out / name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def record(self, name: str, numbers: dict, section: str) -> None:
+        d = self.fig_dir(name)
+        (d / "numbers.json").write_text(json.dumps(numbers, indent=2, default=float))
+        (d / "section.md").write_text(section)
+        self.numbers[name] = numbers
+
+
+def write_csv(path: Path, header: list[str], rows) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for r in rows:
+            w.writerow([f"{x:.6g}" if isinstance(x, (float, np.floating)) else x for x in r])
+
+
+def plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as p
+
+    return p
+
+
+def require(cond: bool, msg: str) -> None:
+    if not cond:
+        raise UsageError(msg)
+
+
+def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: Path = PAPER,
+                     methods=None, world_block: int | None = None, extra_tables: dict | None = None,
+                     events: list | None = None, delay: float | None = None, noise: float | None = None,
+                     ppo_tag: str = "paper", twin_tag: str = "paper", twin_info: dict | None = None,
+                     ppo_info: dict | None = None) -> dict:
+    """Every method (default: all five) on the same ``flights`` live worlds with the models of
+    training seed ``seed``.  ``world_block`` shifts the world seeds (distinct realisations per
+    block).  Returns ``{method: result dict}`` (see :func:`harness.run_method`)."""
+    from .harness import METHODS, run_method
+
+    methods = methods or METHODS
+    tables = dict(extra_tables or {})
+    if world_block is not None:
+        tables["live"] = {**tables.get("live", {}), "world_seed_offset": 3_000_000 + 100_000 * world_block}
+    ppo = ppo_info or ctx.ppo(seed, scenario, ppo_tag)
+    tw = None
+    if "proposed" in methods:
+        tw = twin_info or ctx.twin(seed, scenario, twin_tag)
+    out = {}
+    for m in methods:
+        d = ctx.out / "live" / tag / f"s{seed}" / m
+        r = run_method(m, scenario, d, flights, ppo_policy=ppo["policy"],
+                       twin=ctx.twin_eval_options(tw, seed) if m == "proposed" else None,
+                       delay=delay, noise=noise, extra_tables=tables, events=events)
+        out[m] = r
+    log(f"[{tag}] seed {seed}: " + ", ".join(f"{m} {np.mean(r['utilities']):.3f}" for m, r in out.items()))
+    return out

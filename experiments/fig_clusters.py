@@ -1,0 +1,107 @@
+"""Figs. 5 and 7 (paper "Sensitivity" and "Scalability"): every method's live utility vs the
+number of clusters (2..10, the first n sites and weights of ``scenarios/clusters10.toml``), and
+PPO's / the twin's epochs to converge vs the number of clusters.
+
+For each n: PPO is trained on the n-cluster scenario, the twin is trained live from the DBS's
+demonstrations over `air`, then all methods fly the same live worlds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .common import CLUSTERS10, Context, evaluate_methods, plt, write_csv
+from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci, write_scenario
+
+NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
+
+
+def variant(ctx: Context, n: int):
+    from physical.scenario import load
+
+    w = load(CLUSTERS10).intent.weights[:n]
+    return write_scenario(ctx.out / "scenarios" / f"clusters{n}.toml", CLUSTERS10,
+                          {"scenario": {"name": f"clusters{n}"}, "clusters": {"count": n},
+                           "physical.intent": {"weights": list(w)}})
+
+
+def sweep(ctx: Context) -> dict:
+    import dataclasses
+
+    sz = ctx.size
+    out = {}
+    for n in sz.clusters:
+        path = variant(ctx, n)
+        spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs)
+        for s in sz.sweep_seeds:
+            log(f"[clusters] n = {n}, seed {s}")
+            ppo = ctx.ppo(s, path, f"c{n}", spec)
+            tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos)
+            live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.flights, scenario=path, world_block=s,
+                                    ppo_info=ppo, twin_info=tw)
+            out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"],
+                           "u": {m: live[m]["utilities"] for m in METHODS}}
+    return out
+
+
+def run(ctx: Context, data: dict | None = None) -> dict:
+    sz = ctx.size
+    data = data or sweep(ctx)
+    d5, d7 = ctx.fig_dir(NAME5), ctx.fig_dir(NAME7)
+    rows = [(n, s, m, float(np.mean(data[(n, s)]["u"][m]))) for n in sz.clusters for s in sz.sweep_seeds
+            for m in METHODS]
+    write_csv(d5 / "utility_vs_clusters.csv", ["clusters", "seed", "method", "mean_utility"], rows)
+    mean = {m: {n: seed_ci([data[(n, s)]["u"][m] for s in sz.sweep_seeds]) for n in sz.clusters} for m in METHODS}
+    ratio = {}
+    for b in ("ppo_delayed", "ppo_erroneous", "ppo"):
+        r = [mean["proposed"][n][0] / max(mean[b][n][0], 1e-9) for n in sz.clusters]
+        ratio[b] = {"per_n": dict(zip(sz.clusters, r)), "mean": float(np.mean(r)), "max": float(np.max(r)),
+                    "min": float(np.min(r))}
+    nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in METHODS}, "proposed_over": ratio}
+    p = plt()
+    fig, ax = p.subplots(figsize=(6, 4))
+    for m in METHODS:
+        ax.errorbar(sz.clusters, [mean[m][n][0] for n in sz.clusters],
+                    yerr=[[mean[m][n][0] - mean[m][n][1] for n in sz.clusters],
+                          [mean[m][n][2] - mean[m][n][0] for n in sz.clusters]], marker="o", capsize=3,
+                    label=LABELS[m])
+    ax.set_xlabel("number of clusters")
+    ax.set_ylabel(f"mean live utility ({sz.flights} flights x {len(sz.sweep_seeds)} seeds)")
+    ax.set_title("Sensitivity to the number of clusters")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(d5 / "fig5_clusters.png", dpi=120)
+    p.close(fig)
+    lines = [f"## Fig. 5: utility vs number of clusters (seeds {list(sz.sweep_seeds)}, {sz.flights} live flights "
+             f"per point and method)", "", f"![clusters]({NAME5}/fig5_clusters.png)", "",
+             "| clusters | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(mean[m][n]) for m in METHODS) + " |" for n in sz.clusters]
+    lines += ["", "Proposed / baseline (mean over n; min..max): " + "; ".join(
+        f"{LABELS[b]} {ratio[b]['mean']:.2f} ({ratio[b]['min']:.2f}..{ratio[b]['max']:.2f})" for b in ratio), ""]
+    ctx.record(NAME5, nums5, "\n".join(lines))
+    # Fig. 7
+    conv = {a: {n: [epochs_to_converge(data[(n, s)][key]) for s in sz.sweep_seeds] for n in sz.clusters}
+            for a, key in (("ppo", "ppo_curve"), ("proposed", "twin_curve"))}
+    write_csv(d7 / "epochs_to_converge.csv", ["method", "clusters", "seed", "epochs"],
+              [(a, n, s, conv[a][n][i]) for a in conv for n in sz.clusters for i, s in enumerate(sz.sweep_seeds)])
+    lo, hi = sz.clusters[0], sz.clusters[-1]
+    growth = {a: float(np.mean(conv[a][hi]) / max(np.mean(conv[a][lo]), 1)) for a in conv}
+    nums7 = {"epochs": {a: {str(n): mean_ci(v) for n, v in conv[a].items()} for a in conv}, "growth": growth,
+             "from": lo, "to": hi}
+    fig, ax = p.subplots(figsize=(6, 4))
+    for a, lab in (("ppo", "PPO"), ("proposed", "proposed (twin GAIL)")):
+        ax.plot(sz.clusters, [np.mean(conv[a][n]) for n in sz.clusters], "-o", label=lab)
+    ax.set_xlabel("number of clusters")
+    ax.set_ylabel("epochs to converge (95% of plateau)")
+    ax.set_title(f"Scalability ({sz.sweep_epochs} epochs trained per point)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(d7 / "fig7_scalability.png", dpi=120)
+    p.close(fig)
+    lines = [f"## Fig. 7: epochs to converge vs number of clusters (seeds {list(sz.sweep_seeds)}, "
+             f"{sz.sweep_epochs} epochs per point, evaluated every {sz.eval_every})", "",
+             f"![scalability]({NAME7}/fig7_scalability.png)", "", "| clusters | PPO | proposed |", "|---|---|---|"]
+    lines += [f"| {n} | {np.mean(conv['ppo'][n]):.1f} | {np.mean(conv['proposed'][n]):.1f} |" for n in sz.clusters]
+    lines += ["", f"Growth from {lo} to {hi} clusters: PPO x{growth['ppo']:.2f}, proposed x{growth['proposed']:.2f}. "
+              f"With only {sz.sweep_epochs} epochs the plateau is the end of a short run, so these are rough.", ""]
+    ctx.record(NAME7, nums7, "\n".join(lines))
+    return {"fig5": nums5, "fig7": nums7}

@@ -1,0 +1,54 @@
+"""Fig. 4 (paper Fig. "Convergence"): held-out utility per training epoch of PPO (offline, with
+the intent) and of the proposed twin's GAIL (trained live from the demonstrations that crossed
+the `air` link); epochs to converge and the final utility, across training seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .common import Context, plt, write_csv
+from .harness import epochs_to_converge, fmt_ci, mean_ci
+
+NAME = "fig4_convergence"
+
+
+def run(ctx: Context) -> dict:
+    sz = ctx.size
+    curves = {"ppo": {s: ctx.ppo(s)["curve"] for s in sz.seeds}, "proposed": {s: ctx.twin(s)["curve"] for s in sz.seeds}}
+    d = ctx.fig_dir(NAME)
+    write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
+              [(m, s, e, u) for m, cs in curves.items() for s, c in cs.items() for e, u in c])
+    nums = {}
+    for m, cs in curves.items():
+        nums[m] = {"epochs_to_converge": mean_ci([epochs_to_converge(c) for c in cs.values()]),
+                   "final_utility": mean_ci([c[-1][1] for c in cs.values()])}
+    fin_p = np.array([curves["proposed"][s][-1][1] for s in sz.seeds])
+    fin_q = np.array([curves["ppo"][s][-1][1] for s in sz.seeds])
+    nums["proposed_below_ppo"] = mean_ci(1 - fin_p / fin_q)
+    ep_p = np.array([epochs_to_converge(curves["proposed"][s]) for s in sz.seeds], float)
+    ep_q = np.array([epochs_to_converge(curves["ppo"][s]) for s in sz.seeds], float)
+    nums["proposed_slower"] = mean_ci(ep_p / np.maximum(ep_q, 1) - 1)
+    p = plt()
+    fig, ax = p.subplots(figsize=(6, 4))
+    for m, lab in (("ppo", "PPO (intent, offline)"), ("proposed", "proposed: twin GAIL (demos over air)")):
+        ep = np.array([e for e, _ in next(iter(curves[m].values()))])
+        u = np.array([[x for _, x in c] for c in curves[m].values()])
+        ax.plot(ep, u.mean(0), label=lab)
+        ax.fill_between(ep, u.min(0), u.max(0), alpha=0.25)
+    ax.set_xlabel("training epoch")
+    ax.set_ylabel(f"held-out utility ({sz.eval_seeds} worlds)")
+    ax.set_title(f"Convergence (mean, min-max over seeds {list(sz.seeds)})")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(d / "fig4_convergence.png", dpi=120)
+    p.close(fig)
+    lines = [f"## Fig. 4: convergence (seeds {list(sz.seeds)}, held-out utility on {sz.eval_seeds} worlds)", "",
+             f"![convergence]({NAME}/fig4_convergence.png)", "",
+             "| method | epochs to converge (95% of plateau) | final utility |", "|---|---|---|",
+             f"| PPO | {fmt_ci(nums['ppo']['epochs_to_converge'], 1)} | {fmt_ci(nums['ppo']['final_utility'])} |",
+             f"| proposed | {fmt_ci(nums['proposed']['epochs_to_converge'], 1)} | "
+             f"{fmt_ci(nums['proposed']['final_utility'])} |", "",
+             f"Proposed below PPO (final): {fmt_ci(nums['proposed_below_ppo'])}; proposed slower to converge: "
+             f"{fmt_ci(nums['proposed_slower'])} (fractions).", ""]
+    ctx.record(NAME, nums, "\n".join(lines))
+    return nums

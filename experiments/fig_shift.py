@@ -1,0 +1,137 @@
+"""Fig. 2 (paper Fig. "Training performance under environment shift"): utility per epoch for
+PPO and the proposed method across an environment change after ``shift_pre`` epochs.
+
+Before the change both learn on ``scenarios/paper.toml``; at the change the world becomes
+``scenarios/shift_requests.toml`` (the request peaks of clusters 0 and 2 move 20 min later):
+PPO's training worlds switch to the shifted scenario (it keeps learning from the task reward);
+the twin's synthetic worlds switch too (it mirrors the changed PNO properties) and it receives
+``shift_demos`` new demonstrations, the DBS's expert flights in the changed world.  Utility is
+measured every epoch on held-out worlds of the *current* environment.  Both learners are the
+same trainers the live system uses, driven here epoch by epoch (the shift needs the training
+loop, not the link).
+
+The change lowers what any policy can reach (the exact planner's mean falls from about 0.41 to
+0.32 on these worlds), so the curves are also taken relative to the planner on the current
+environment's held-out worlds, R = U / U_planner, and the shift metrics are computed on R: per
+seed, R_pre = mean of the last 5 pre-change epochs; drop = (R_pre - min of the first 10
+post-change epochs) / R_pre; steps to recover = post-change epochs until R is back to 95% of
+the lower of R_pre and the post-change plateau (mean of the last 5 epochs); area of loss = sum
+over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .common import PAPER, SHIFT, Context, plt, write_csv
+from .harness import fmt_ci, log, mean_ci
+
+NAME = "fig2_shift"
+
+
+def curve(algo: str, seed: int, ctx: Context) -> list[tuple[int, float]]:
+    from learning.evaluate import eval_pool, evaluate_act
+    from learning.experts import expert_demos
+    from learning.gail import GAILConfig, GailTrainer
+    from learning.ppo import PPOConfig, PPOTrainer
+    from learning.vec_env import WorldPool, train_seeds
+    from physical.scenario import load
+
+    sz = ctx.size
+    before, after = load(PAPER), load(SHIFT)
+    cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
+                              train_worlds=sz.ppo.train_worlds)
+    if algo == "ppo":
+        tr = PPOTrainer(before, cfg, seed=seed)
+    else:
+        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg), seed=seed)
+        tr.add_demonstrations(expert_demos(before, n=sz.shift_demos))
+    pools = {"before": eval_pool(before, sz.eval_seeds), "after": eval_pool(after, sz.eval_seeds)}
+    out = []
+    for e in range(sz.shift_pre + sz.shift_post + 1):
+        if e == sz.shift_pre:
+            if algo == "ppo":
+                tr.env.set_pool(WorldPool(after, train_seeds(after, cfg.train_worlds), None, after.intent.weights))
+            else:
+                tw = load(SHIFT, role="twin")
+                tr.env.set_pool(WorldPool(tw, train_seeds(tw, cfg.train_worlds), None, None))
+                tr.add_demonstrations(expert_demos(after, n=sz.shift_demos))
+            tr.env.reset()
+        pool = pools["before" if e < sz.shift_pre else "after"]
+        out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
+        if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
+            log(f"[{NAME}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
+        if e < sz.shift_pre + sz.shift_post:
+            tr.train_epoch()
+    return out
+
+
+def planner_levels(ctx: Context) -> dict:
+    """The exact planner's mean utility on the held-out worlds before and after the change."""
+    from learning.evaluate import eval_pool, evaluate_baseline
+    from physical.scenario import load
+
+    return {k: float(evaluate_baseline("planner", eval_pool(load(f), ctx.size.eval_seeds)).mean())
+            for k, f in (("before", PAPER), ("after", SHIFT))}
+
+
+def shift_metrics(c: list[tuple[int, float]], pre: int, levels: dict) -> dict:
+    u = np.array([x for _, x in c])
+    r = u / np.where(np.arange(len(u)) < pre, levels["before"], levels["after"])
+    r_pre = float(r[max(0, pre - 5):pre].mean())
+    post = r[pre:]
+    plateau = float(post[-5:].mean())
+    target = 0.95 * min(r_pre, plateau)
+    rec = next((i for i, x in enumerate(post) if x >= target), len(post))
+    u_pre = float(u[max(0, pre - 5):pre].mean())
+    return {"r_pre": r_pre, "drop": float((r_pre - post[:10].min()) / r_pre), "recover_epochs": int(rec),
+            "area_loss": float(np.clip(r_pre - post, 0, None).sum()), "plateau_post": plateau, "u_pre": u_pre,
+            "drop_raw": float((u_pre - u[pre:pre + 10].min()) / u_pre)}
+
+
+def run(ctx: Context) -> dict:
+    sz = ctx.size
+    cs = {a: {s: curve(a, s, ctx) for s in sz.seeds} for a in ("ppo", "proposed")}
+    d = ctx.fig_dir(NAME)
+    write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
+              [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])
+    levels = planner_levels(ctx)
+    per = {a: {s: shift_metrics(cs[a][s], sz.shift_pre, levels) for s in sz.seeds} for a in cs}
+    nums = {a: {k: mean_ci([per[a][s][k] for s in sz.seeds]) for k in per[a][sz.seeds[0]]} for a in per}
+    # 1 - A_proposed / A_PPO on the seed means (undefined when PPO loses nothing)
+    a_p, a_q = nums["proposed"]["area_loss"][0], nums["ppo"]["area_loss"][0]
+    nums["less_loss"] = 1 - a_p / a_q if a_q > 1e-9 else float("nan")
+    nums["planner"] = levels
+    nums["per_seed"] = per
+    p = plt()
+    fig, ax = p.subplots(figsize=(6, 4))
+    for a, lab in (("ppo", "PPO"), ("proposed", "proposed (GAIL twin)")):
+        ep = np.array([e for e, _ in cs[a][sz.seeds[0]]])
+        u = np.array([[x for _, x in cs[a][s]] for s in sz.seeds])
+        ax.plot(ep, u.mean(0), label=lab)
+        ax.fill_between(ep, u.min(0), u.max(0), alpha=0.2)
+    ax.step([0, sz.shift_pre, sz.shift_pre + sz.shift_post], [levels["before"], levels["after"], levels["after"]],
+            where="post", color="k", ls=":", lw=1, label="exact planner")
+    ax.axvline(sz.shift_pre, color="grey", ls="--", lw=1)
+    ax.set_xlabel("training epoch (environment change at the dashed line)")
+    ax.set_ylabel(f"held-out utility ({sz.eval_seeds} worlds)")
+    ax.set_title("Training across an environment shift (requests)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(d / "fig2_shift.png", dpi=120)
+    p.close(fig)
+    rows = [("drop", "drop of R = U / U_planner (fraction of R_pre)"), ("recover_epochs", "epochs to recover (R)"),
+            ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
+            ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
+            ("drop_raw", "drop of U itself (includes the environment's own loss)")]
+    lines = [f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)})", "",
+             f"![shift]({NAME}/fig2_shift.png)", "", "| quantity | PPO | proposed |", "|---|---|---|"]
+    lines += [f"| {lab} | {fmt_ci(nums['ppo'][k])} | {fmt_ci(nums['proposed'][k])} |" for k, lab in rows]
+    lines += ["", f"Exact planner: {levels['before']:.3f} before, {levels['after']:.3f} after the change. "
+              f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
+              f"{nums['less_loss']:.2f}" + (" (PPO lost nothing: undefined)" if np.isnan(nums['less_loss']) else "")
+              + ".", ""]
+    ctx.record(NAME, nums, "\n".join(lines))
+    return nums

@@ -1,0 +1,405 @@
+"""Run the live system inside one Python process, for experiments.
+
+:func:`run_live` starts two real zenoh sessions on a free loopback port (the physical side
+as router, the twin as peer, multicast scouting off), one :class:`~bridge.clock.ManualClock`
+each, the twin's ``run(stop)`` in a thread and the physical ``run()`` in the calling thread,
+in the lockstep barrier: every sensor report, telemetry, demonstration and actuation still
+crosses zenoh and the scenario's faulty links.  Without a twin the DBS flies on its onboard
+controller, fed only by what the ``sensing`` link delivers.
+
+The methods (all on the same world seeds: flight i flies ``seed + live.world_seed_offset + i``):
+
+=================  ===============================================================================
+``brute_force``    exact planner on the true world with the true intent (no link, computed offline
+                   on the same seeds: perfect knowledge is what it stands for)
+``ppo``            onboard PPO policy, ``sensing`` link perfect (no delay, no noise)
+``ppo_erroneous``  onboard PPO policy, ``sensing`` link without delay but with value noise on the
+                   wind and request-time fields (sigmas from the scenario's ``[perception]``)
+``ppo_delayed``    onboard PPO policy, ``sensing`` link with the scenario's ``sensing_delay_s``
+``proposed``       the twin in the loop: it learns GAIL from the DBS's demonstrations received over
+                   ``air``, and the DBS follows its actuations (onboard PPO on the delayed
+                   ``sensing`` link only as the timeout fallback)
+=================  ===============================================================================
+
+Link settings are written as a small scenario file that ``extends`` the base scenario (so a
+run directory holds exactly what was flown).  The HMAC key comes from ``DRONETWIN_KEY``; it is
+set to a fresh random key when absent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import secrets
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+METHODS = ("brute_force", "ppo", "ppo_erroneous", "ppo_delayed", "proposed")
+LABELS = {"brute_force": "brute force", "ppo": "PPO", "ppo_erroneous": "PPO erroneous perception",
+          "ppo_delayed": "PPO delayed perception", "proposed": "proposed (twin GAIL)"}
+
+
+class UsageError(Exception):
+    """Bad input to an experiment (one line, exit 2)."""
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ensure_key() -> None:
+    os.environ.setdefault("DRONETWIN_KEY", "hex:" + secrets.token_hex(32))
+
+
+# ---------------------------------------------------------------------------- scenario files
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def write_scenario(path: Path, base: str | Path, tables: dict[str, dict], events: list[dict] | None = None) -> Path:
+    """A scenario file that extends ``base`` and overrides ``tables`` (e.g. ``{"links.sensing":
+    {"delay": 0.0}}``); ``events`` (if given) replace the base's ``[[events]]``."""
+    base = Path(base).resolve()
+    lines = ["[scenario]", f"extends = {json.dumps(str(base))}"]
+    for k, v in tables.get("scenario", {}).items():
+        lines.append(f"{k} = {_toml_value(v)}")
+    for name, vals in tables.items():
+        if name == "scenario":
+            continue
+        lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in vals.items()]
+    for ev in events or []:
+        lines += ["", "[[events]]"] + [f"{k} = {_toml_value(v)}" for k, v in ev.items()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def sensing_tables(sc, method: str, delay: float | None = None, noise: float | None = None) -> dict:
+    """The ``[links.sensing]`` override of a method.  ``noise`` scales the scenario's value-noise
+    sigmas (1 = the scenario's ``[perception]`` values)."""
+    p = sc.perception
+    if method == "ppo":
+        spec = {"delay": 0.0}
+    elif method == "ppo_erroneous":
+        k = 1.0 if noise is None else noise
+        spec = {"delay": 0.0, "noise": {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k,
+                                        "request_times": p.request_time_noise_s * k}}
+    elif method in ("ppo_delayed", "proposed"):
+        spec = {"delay": float(p.sensing_delay_s if delay is None else delay)}
+    else:
+        raise UsageError(f"no live run for method {method!r}")
+    if delay is not None:
+        spec["delay"] = float(delay)
+    return {"links.sensing": spec}
+
+
+# ---------------------------------------------------------------------------- the live run
+@dataclass
+class TwinOptions:
+    """How the twin is run in a live experiment."""
+
+    steps_per_epoch: int = 4000
+    train_worlds: int = 4096
+    warmup_epochs: int = 60
+    train_every_s: float = 1e9  # after warmup: no further training (a fixed policy per run)
+    epochs_per_train: int = 1
+    min_demos: int = 8
+    max_epochs: int | None = None
+    seed: int = 0
+    checkpoint_every: int = 10**9
+    restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
+
+
+@dataclass
+class LiveResult:
+    summaries: list[dict]
+    wall_s: float
+    twin_epochs: int = 0
+    twin_demos: int = 0
+    actuations: int = 0
+    out: Path | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def utilities(self) -> np.ndarray:
+        return np.array([s["utility"] for s in self.summaries], dtype=float)
+
+    @property
+    def world_seeds(self) -> list[int]:
+        return [int(s["world_seed"]) for s in self.summaries]
+
+
+def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=None, twin: TwinOptions | None = None,
+             historical: int = 0, quiet: bool = True, on_twin: Callable[[Any], None] | None = None,
+             checkpoint: bool = False) -> LiveResult:
+    """Fly ``flights`` flights of ``scenario`` through zenoh and the faulty links in lockstep.
+
+    ``onboard``: a TorchScript policy path, a callable, or None (greedy).  ``twin``: run the
+    twin (GAIL from the demonstrations that arrive over ``air``) or not.  ``historical``:
+    expert flights the DBS publishes before flying.  ``out_dir/physical`` and ``out_dir/twin`` are
+    replaced.  ``on_twin(twin_process)`` runs once the twin is built, before it serves (the
+    experiments use it to score the twin's policy during training).  ``checkpoint``: write the
+    twin's checkpoint (``out_dir/twin/ckpt``) at the end.  Returns the flight summaries."""
+    import shutil
+
+    from bridge.clock import ManualClock
+    from bridge.keys import liveliness
+    from bridge.lockstep import watch_liveliness
+    from bridge.transport import ZenohTransport, zenoh_config
+    from physical.process import PhysicalProcess
+    from physical.scenario import load
+
+    ensure_key()
+    out = Path(out_dir)
+    for sub in ("physical", "twin"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    sc_phys = load(scenario, role="physical")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    echo = (lambda s: None) if quiet else (lambda s: log(s))
+    t0 = time.monotonic()
+    tp = ZenohTransport(zenoh_config(listen=[ep], mode="router"), name="physical")
+    tt = None
+    phys = tw = th = None
+    stop = threading.Event()
+    alive = threading.Event()
+    res = LiveResult([], 0.0, out=out)
+    try:
+        if twin is not None:
+            from learning.gail import GAILConfig
+            from twin.process import TwinProcess
+
+            watch_liveliness(tp, liveliness(sc_phys.scenario.fleet, "twin"),
+                             lambda k, a: alive.set() if a else alive.clear())
+            state = out / "twin"
+            if twin.restore_from is not None:
+                shutil.copytree(twin.restore_from, state / "ckpt")
+            cfg = GAILConfig()
+            cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=twin.steps_per_epoch,
+                                                                   train_worlds=twin.train_worlds))
+            tt = ZenohTransport(zenoh_config(connect=[ep], mode="peer"), name="twin")
+            tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), state, lockstep=True, config=cfg,
+                             seed=twin.seed, min_demos=twin.min_demos, epochs_per_train=twin.epochs_per_train,
+                             train_every_s=twin.train_every_s, checkpoint_every=twin.checkpoint_every,
+                             max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo)
+            if on_twin is not None:
+                on_twin(tw)
+            th = threading.Thread(target=tw.run, args=(stop,), name="twin", daemon=True)
+            th.start()
+            if not alive.wait(30):
+                raise RuntimeError("the twin's liveliness token never arrived")
+        phys = PhysicalProcess(sc_phys, tp, ManualClock(), out / "physical", onboard=onboard, lockstep=True,
+                               twin_present=alive.is_set, flights=flights, historical=historical, echo=echo)
+        res.summaries = phys.run()
+    finally:
+        stop.set()
+        if th is not None:
+            th.join(120)
+        if tw is not None:
+            res.twin_epochs, res.twin_demos = tw.trainer.epoch, len(tw.trainer.demos)
+            res.actuations = tw.counters["actuations"]
+            if checkpoint and tw.trainer.epoch > 0:
+                tw.checkpoint()
+            tw.close()
+        if phys is not None:
+            phys.close()
+        if tt is not None:
+            tt.close()
+        tp.close()
+    res.wall_s = time.monotonic() - t0
+    return res
+
+
+def brute_force(scenario: str | Path, flights: int) -> tuple[np.ndarray, list[int]]:
+    """Exact planner utilities (perfect knowledge, true intent) on the live flights' world seeds."""
+    from physical.core import Batch
+    from physical.planner import solve
+    from physical.scenario import load
+    from physical.world import View, make_world
+
+    sc = load(scenario, role="physical")
+    base = sc.scenario.seed + sc.live.world_seed_offset
+    seeds = [base + i for i in range(flights)]
+    w = np.asarray(sc.intent.weights, float)
+    return np.array([solve(Batch.stack([View.truth(make_world(sc, s))]), w).utility for s in seeds]), seeds
+
+
+def brute_force_plans(scenario: str | Path, seeds: list[int]) -> list[list[int]]:
+    """The planner's cluster sequences (0-based clusters) for the given world seeds."""
+    from physical.core import Batch
+    from physical.planner import solve
+    from physical.scenario import load
+    from physical.world import View, make_world
+
+    sc = load(scenario, role="physical")
+    w = np.asarray(sc.intent.weights, float)
+    return [list(solve(Batch.stack([View.truth(make_world(sc, s))]), w).sequence) for s in seeds]
+
+
+def run_method(method: str, base_scenario: str | Path, out_dir: Path, flights: int, ppo_policy: str | None = None,
+               twin: TwinOptions | None = None, historical: int = 0, delay: float | None = None,
+               noise: float | None = None, extra_tables: dict | None = None, events: list | None = None) -> dict:
+    """One method on ``flights`` live flights of ``base_scenario``; returns a dict with
+    ``utilities``, ``world_seeds``, ``wall_s`` and the run's counters."""
+    from physical.scenario import load
+
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
+    out_dir = Path(out_dir)
+    if method == "brute_force":
+        tables = dict(extra_tables or {})
+        path = write_scenario(out_dir / "scenario.toml", base_scenario, tables, events) if (tables or events) \
+            else Path(base_scenario)
+        t0 = time.monotonic()
+        u, seeds = brute_force(path, flights)
+        return {"method": method, "utilities": u, "world_seeds": seeds, "wall_s": time.monotonic() - t0,
+                "twin_decisions": 0, "onboard_decisions": 0}
+    sc = load(base_scenario, role="physical")
+    tables = {**sensing_tables(sc, method, delay, noise), **(extra_tables or {})}
+    if "links.sensing" in (extra_tables or {}):
+        tables["links.sensing"] = {**sensing_tables(sc, method, delay, noise)["links.sensing"],
+                                   **extra_tables["links.sensing"]}
+    path = write_scenario(out_dir / "scenario.toml", base_scenario, tables, events)
+    if method == "proposed" and twin is None:
+        raise UsageError("the proposed method needs twin options")
+    r = run_live(path, out_dir, flights, onboard=ppo_policy, twin=twin if method == "proposed" else None,
+                 historical=historical if method == "proposed" else 0)
+    return {"method": method, "utilities": r.utilities, "world_seeds": r.world_seeds, "wall_s": r.wall_s,
+            "twin_decisions": sum(s["twin"] for s in r.summaries),
+            "onboard_decisions": sum(s["onboard"] for s in r.summaries), "twin_epochs": r.twin_epochs,
+            "twin_demos": r.twin_demos, "summaries": r.summaries}
+
+
+# ---------------------------------------------------------------------------- offline training
+@dataclass
+class TrainSpec:
+    epochs: int = 50
+    steps_per_epoch: int = 4000
+    train_worlds: int = 4096
+    eval_every: int = 5
+    eval_seeds: int = 200
+    demos: int = 500
+
+
+def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec, progress: str = "",
+          on_epoch: Callable[[Any, int], None] | None = None) -> dict:
+    """Train PPO (with the intent) or GAIL (from planner demonstrations, twin role) with the
+    learning package's trainers; evaluate on the held-out worlds every ``eval_every`` epochs.
+    Writes ``curve.csv``, ``checkpoint.pt`` and ``policy.pt`` into ``out``.  Returns
+    ``{"policy", "ckpt_dir", "curve": [(epoch, utility)], "wall_s"}``."""
+    import csv
+
+    from learning.evaluate import eval_pool, evaluate_act
+    from learning.experts import expert_demos
+    from learning.gail import GAILConfig, GailTrainer
+    from learning.ppo import PPOConfig, PPOTrainer
+    from physical.scenario import load
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = load(scenario, role="physical")
+    pcfg = dataclasses.replace(PPOConfig(), epochs=spec.epochs, steps_per_epoch=spec.steps_per_epoch,
+                               train_worlds=spec.train_worlds)
+    t0 = time.monotonic()
+    if algo == "ppo":
+        tr = PPOTrainer(sc, pcfg, seed=seed)
+    elif algo == "gail":
+        tr = GailTrainer(load(scenario, role="twin"), GAILConfig(ppo=pcfg), seed=seed)
+        tr.add_demonstrations(expert_demos(sc, n=spec.demos))
+    else:
+        raise UsageError(f"unknown algorithm {algo!r}")
+    pool = eval_pool(sc, spec.eval_seeds)
+    curve = [(0, float(evaluate_act(tr.policy_act, pool).mean()))]
+    while tr.epoch < spec.epochs:
+        tr.train_epoch()
+        if on_epoch is not None:
+            on_epoch(tr, tr.epoch)
+        if tr.epoch % spec.eval_every == 0 or tr.epoch == spec.epochs:
+            curve.append((tr.epoch, float(evaluate_act(tr.policy_act, pool).mean())))
+            log(f"{progress}{algo} seed {seed}: epoch {tr.epoch}/{spec.epochs} held-out utility {curve[-1][1]:.4f}")
+    tr.save(out)
+    tr.export_torchscript(out / "policy.pt")
+    with open(out / "curve.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["epoch", "eval_utility"])
+        w.writerows(curve)
+    return {"policy": str(out / "policy.pt"), "ckpt_dir": str(out), "curve": curve, "wall_s": time.monotonic() - t0}
+
+
+def epochs_to_converge(curve: list[tuple[int, float]], frac: float = 0.95) -> int:
+    """First evaluated epoch whose utility reaches ``frac`` of the curve's final plateau (the
+    mean of its last three evaluations) and stays there (at least ``frac`` at every later point)."""
+    ep = np.array([c[0] for c in curve])
+    u = np.array([c[1] for c in curve])
+    target = frac * float(np.mean(u[-3:]))
+    for i in range(len(u)):
+        if np.all(u[i:] >= target):
+            return int(ep[i])
+    return int(ep[-1])
+
+
+# ---------------------------------------------------------------------------- statistics
+def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean and a t-based confidence interval (lo, hi)."""
+    from scipy import stats
+
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return float("nan"), float("nan"), float("nan")
+    m = float(x.mean())
+    if len(x) < 2:
+        return m, m, m
+    h = float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+    return m, m - h, m + h
+
+
+def seed_ci(per_seed: list) -> tuple[float, float, float]:
+    """Mean with a 95% interval: t across training seeds (the mean of each seed's flights) when
+    there are at least 3 seeds, else t across the pooled flights."""
+    per_seed = [np.asarray(x, float) for x in per_seed]
+    if len(per_seed) >= 3:
+        return mean_ci([x.mean() for x in per_seed])
+    return mean_ci(np.concatenate(per_seed))
+
+
+def bootstrap_ci(x, fn=np.mean, n: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
+    x = np.asarray(x, float)
+    rng = np.random.default_rng(seed)
+    if len(x) < 2:
+        v = float(fn(x)) if len(x) else float("nan")
+        return v, v, v
+    bs = np.array([fn(x[rng.integers(0, len(x), len(x))]) for _ in range(n)])
+    a = (1 - level) / 2
+    return float(fn(x)), float(np.quantile(bs, a)), float(np.quantile(bs, 1 - a))
+
+
+def fmt_ci(t: tuple[float, float, float], digits: int = 3) -> str:
+    m, lo, hi = t
+    return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"

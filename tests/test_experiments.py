@@ -1,0 +1,95 @@
+"""The experiments: harness pieces, bad input, and the quick run of every figure end to end
+(live flights over zenoh on loopback; a few minutes)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.harness import epochs_to_converge, seed_ci, sensing_tables, write_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+FIGS = ["fig1_trajectory", "fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
+        "fig7_scalability", "fig8_links"]
+
+
+def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
+    from physical.scenario import load
+
+    base = load(ROOT / "scenarios" / "paper.toml")
+    tables = sensing_tables(base, "ppo_erroneous")
+    tables["links.air"] = {"loss": 0.5}
+    tables["live"] = {"world_seed_offset": 3_100_000}
+    ev = [{"kind": "request_shift", "t_s": 600.0, "clusters": [0, 1], "peak_shift_s": 1200.0}]
+    p = write_scenario(tmp_path / "s.toml", ROOT / "scenarios" / "paper.toml", tables, ev)
+    sc = load(p)
+    assert sc.raw_links["sensing"]["delay"] == 0.0
+    assert sc.raw_links["sensing"]["noise"] == {"wind_u": 3.0, "wind_v": 3.0, "request_times": 600.0}
+    assert sc.raw_links["air"]["loss"] == 0.5 and sc.raw_links["backhaul"]["delay"] == 2.0  # base kept
+    assert sc.live.world_seed_offset == 3_100_000 and len(sc.events) == 1
+    assert list(sc.intent.weights) == list(base.intent.weights)
+    assert load(p, role="twin").intent is None
+    assert sensing_tables(base, "ppo_delayed")["links.sensing"]["delay"] == base.perception.sensing_delay_s
+    assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0}
+
+
+def test_epochs_to_converge_and_intervals():
+    assert epochs_to_converge([(0, 0.1), (5, 0.2), (10, 0.5), (15, 0.49), (20, 0.5)]) == 10
+    # a dip below 95% of the plateau after reaching it pushes convergence later
+    assert epochs_to_converge([(0, 0.1), (5, 0.5), (10, 0.3), (15, 0.5), (20, 0.5), (25, 0.5)]) == 15
+    m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3]), np.array([0.5, 0.5])])
+    assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
+
+
+@pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"]])
+def test_bad_input_is_one_line_and_exit_2(args):
+    p = subprocess.run([sys.executable, "-m", "experiments", *args], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("experiments: error:")
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
+    out = tmp_path / "quick"
+    p = subprocess.run([sys.executable, "-m", "experiments", "all", "--quick", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                                                                          "OMP_NUM_THREADS": "1"})
+    assert p.returncode == 0, p.stderr[-3000:]
+    report = (out / "report.md").read_text()
+    assert report.index("## The paper's numbers beside ours") < report.index("## Fig. 1")
+    for claim in ("85%", "2.5x", "137% / 62%", "84%", "0.69", "40% vs 6%", "30 vs 15", "0.64 -> 0.25", "2.36x"):
+        assert claim in report, claim
+    assert "not run" not in report
+    for f in FIGS:
+        assert list((out / f).glob("*.png")) and list((out / f).glob("*.csv")), f
+        assert json.loads((out / f / "numbers.json").read_text())
+    # Fig. 3: every method flew the same worlds; the twin decided the proposed flights, never the others
+    rows = _rows(out / "fig3_cdf" / "utilities.csv")
+    by = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append((r["training_seed"], r["world_seed"]))
+    assert len({tuple(v) for v in by.values()}) == 1 and len(by) == 5
+    u = np.array([float(r["utility"]) for r in rows])
+    assert np.all((u >= 0) & (u <= 1))
+    n3 = json.loads((out / "fig3_cdf" / "numbers.json").read_text())["methods"]
+    assert n3["proposed"]["twin_decisions"] > 0 and n3["proposed"]["onboard_decisions"] == 0
+    assert all(n3[m]["twin_decisions"] == 0 for m in ("ppo", "ppo_erroneous", "ppo_delayed"))
+    # with the air link fully lossy the proposed DBS gets no actuation: it flies its onboard
+    # PPO on delayed perception, decision for decision the same as PPO delayed
+    links = _rows(out / "fig8_links" / "utility_vs_faults.csv")
+    air = {(r["value"], r["method"]): float(r["mean"]) for r in links if r["sweep"] == "air_loss"}
+    assert air[("1", "proposed")] == pytest.approx(air[("1", "ppo_delayed")])
+    # the trained models are the run's own: the twin learned from demonstrations over the link
+    twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
+    assert twin_meta["epochs"] >= 1 and 0 < twin_meta["demos_received"] <= twin_meta["demos_sent"]
