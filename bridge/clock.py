@@ -120,3 +120,10 @@ class RealtimeClock:
     def wall_seconds(self, scenario_seconds: float) -> float:
         """Wall-clock duration of a scenario duration."""
         return scenario_seconds / self.time_scale
+
+    def align(self, t: float) -> None:
+        """Move forward so that ``now() == t`` (never backward): how a process follows another
+        process's realtime clock (:func:`bridge.lockstep.follow_time`)."""
+        ahead = float(t) - self.now()
+        if ahead > 0:
+            self.start += ahead

@@ -22,6 +22,9 @@ While it waits, the master resends the tick every half second (a follower ignore
 has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
 A follower that joins mid-run (or restarts) takes what was sent before its first tick as never
 coming; the master re-bases its counts when an ack carries a new follower ``instance``.
+Realtime mode has no barrier: the master announces its clock on the same tick key
+(:func:`publish_time`) and a follower aligns its RealtimeClock to it (:func:`follow_time`),
+so both stamp messages in one scenario time.
 The master waits only while the follower is present (its liveliness token, or a caller's
 ``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
 that comes back joins at the next tick.  Waits have a wall-time limit (the master's ``wait_s``, 10 min by default: a follower may train
@@ -232,6 +235,25 @@ class LockstepFollower:
         self._sub.close()
 
 
+def publish_time(transport: Any, fleet: str, clock: Any, src: str, n: int = 0) -> None:
+    """Realtime mode: announce the clock (a tick nobody acks) so followers can align to it."""
+    transport.publish(keys.clock(fleet, "tick"), encode(ClockTick(n=n, sent={}, t=clock.now(), src=src, seq=n)))
+
+
+def follow_time(transport: Any, fleet: str, clock: Any) -> Any:
+    """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time."""
+
+    def on_tick(key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload)
+        except DecodeError:
+            return
+        if isinstance(msg, ClockTick):
+            clock.align(msg.t)
+
+    return transport.subscribe(keys.clock(fleet, "tick"), on_tick)
+
+
 def watch_liveliness(transport: Any, keyexpr: str, on_change: Callable[[str, bool], None]) -> Any:
     """Call ``on_change(key, alive)`` as liveliness tokens matching ``keyexpr`` appear and go.
 
@@ -258,4 +280,5 @@ def watch_liveliness(transport: Any, keyexpr: str, on_change: Callable[[str, boo
 
 
 __all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "watch_liveliness", "link_id",
+           "publish_time", "follow_time",
            "transmitted"]

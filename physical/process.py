@@ -35,7 +35,7 @@ from bridge import keys
 from bridge.auth import Verifier, load_key
 from bridge.control import ControlAgent
 from bridge.link import FaultyLink
-from bridge.lockstep import LockstepMaster, link_id
+from bridge.lockstep import LockstepMaster, link_id, publish_time
 from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport
 
 from .dbs import Flight, OnboardController, expert_flight
@@ -203,9 +203,10 @@ class PhysicalProcess:
             self.clock.set(t_next) if hasattr(self.clock, "set") else None
         if self.lockstep is not None:
             self.lockstep.sync()
-        else:  # realtime: wait for the wall clock
+        else:  # realtime: announce the clock, wait for the wall clock
             import time
 
+            publish_time(self.transport, self.fleet, self.clock, "physical")
             while self.clock.now() < t_next:
                 time.sleep(min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9))))
 

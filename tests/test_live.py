@@ -165,3 +165,19 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
     gone = [f for f in fl[2:] if f["twin"] == 0 and f["onboard"] > 0]
     assert gone  # kept flying on fallback while the twin was dead
     assert any(f["twin"] > 0 for f in fl[fl.index(gone[0]) + 1:]), [(f["flight"], f["twin"], f["onboard"]) for f in fl]
+
+
+def test_realtime_clock_twin_actuates_and_clocks_agree(tmp_path):
+    sc = write_scenario(tmp_path, fleet="rt")
+    port = free_port()
+    e = env()
+    tw = twin(sc, tmp_path / "twin", port, e, "--clock", "realtime", "--time-scale", "600")
+    ph = physical(sc, tmp_path / "phys", port, e, 1, "--clock", "realtime", "--time-scale", "600")
+    try:
+        assert ph.wait() == 0, "\n".join(ph.lines[-20:])
+    finally:
+        ph.stop()
+        tw.stop()
+    fl = flights(tmp_path / "phys")
+    assert fl[0]["twin"] > 0, fl[0]["decisions"]
+    assert fl[0]["auth"]["stale"] == 0 and fl[0]["auth"]["accepted"] >= fl[0]["twin"]

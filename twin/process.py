@@ -35,7 +35,7 @@ from bridge import keys
 from bridge.auth import Signer
 from bridge.control import ControlAgent
 from bridge.link import FaultyLink
-from bridge.lockstep import LockstepFollower, link_id
+from bridge.lockstep import LockstepFollower, follow_time, link_id
 from bridge.messages import Actuation, Demonstration, RequestReport, Stamper, Telemetry, WindReport
 from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
@@ -100,6 +100,8 @@ class TwinProcess:
         self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry)
         self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo)
         self.follower = None
+        if not lockstep and hasattr(clock, "align"):
+            follow_time(transport, self.fleet, clock)
         if lockstep:
             self.follower = LockstepFollower(transport, self.fleet, clock,
                                              out_links={link_id(self.air_down): self.air_down},
