@@ -92,6 +92,8 @@ class TwinProcess:
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
         self._last_train_t = -math.inf
+        self._last_demo_t = -math.inf
+        self.quiet_s = 10.0
         self._metrics_fh = None
         self._restore()
         self.signer = Signer(auth_key(sc))
@@ -181,6 +183,7 @@ class TwinProcess:
         if self.store.append(rec):
             self.trainer.add_demonstrations([demo])
             self.counters["demos"] += 1
+            self._last_demo_t = self.clock.now()
 
     # ------------------------------------------------------------------ acting
     @property
@@ -245,8 +248,10 @@ class TwinProcess:
         """One lockstep step at scenario time t: train if due, then actuate.
 
         Training is due every ``train_every_s``; the first time enough demonstrations are
-        there it runs up to ``warmup_epochs`` at once."""
-        if len(self.trainer.demos) >= self.min_demos and self.trainer.epoch < self.warmup_epochs:
+        there, and none arrived for ``quiet_s`` scenario seconds (a batch of historical flights
+        is in), it runs up to ``warmup_epochs`` at once."""
+        if (len(self.trainer.demos) >= self.min_demos and self.trainer.epoch < self.warmup_epochs
+                and t - self._last_demo_t >= self.quiet_s):
             self._last_train_t = t
             self.train(self.warmup_epochs - self.trainer.epoch)
         elif t - self._last_train_t >= self.train_every_s and len(self.trainer.demos) >= self.min_demos:
