@@ -47,31 +47,33 @@ class Size:
     shift_post: int = 60
     shift_demos: int = 200
     clusters: tuple = (2, 3, 4, 5, 6, 7, 8, 9, 10)
+    cluster_flights: int = 40
+    """Fig. 5: live flights per cluster count, seed and method."""
     live_seeds: tuple = (0, 1, 2)
     """Training seeds whose models fly the live sweeps (Fig. 6 and the link sweeps)."""
     sweep_seeds: tuple = (0, 1, 2)
     sweep_epochs: int = 60
     sweep_demos: int = 300
     portions: tuple = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-    delays: tuple = (0.0, 150.0, 300.0, 600.0, 1200.0)
+    delays: tuple = (0.0, 300.0, 600.0, 900.0, 1800.0)
     noises: tuple = (0.0, 0.5, 1.0, 2.0, 3.0)
     air_losses: tuple = (0.0, 0.2, 0.5, 0.8, 1.0)
 
 
 SIZES = {
     "quick": Size("quick", seeds=(0, 1, 2), ppo=TrainSpec(epochs=4, steps_per_epoch=800, train_worlds=128,
-                                                              eval_every=2, eval_seeds=40),
-                  twin_epochs=4, twin_steps=800, twin_worlds=128, historical=24, eval_every=2, eval_seeds=40,
-                  cdf_flights=24, flights=3, shift_pre=4, shift_post=4, shift_demos=24, clusters=(2, 6, 10),
+                                                              eval_every=2, eval_seeds=30),
+                  twin_epochs=4, twin_steps=800, twin_worlds=128, historical=24, eval_every=2, eval_seeds=30,
+                  cdf_flights=24, flights=3, shift_pre=3, shift_post=3, shift_demos=24, clusters=(2, 6, 10), cluster_flights=3,
                   live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=3, sweep_demos=24, portions=(0.0, 0.6, 1.0),
-                  delays=(0.0, 600.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0)),
-    "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=40, steps_per_epoch=4000, train_worlds=2048,
+                  delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0)),
+    "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
-                   twin_epochs=40, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
-                   eval_seeds=200, cdf_flights=300, flights=20, shift_pre=40, shift_post=30, shift_demos=150,
-                   clusters=(2, 4, 6, 8, 10), sweep_seeds=(0,), sweep_epochs=30, sweep_demos=150,
-                   portions=(0.0, 0.2, 0.4, 0.6, 0.8, 1.0), delays=(0.0, 300.0, 600.0, 1200.0),
-                   noises=(0.0, 1.0, 2.0, 3.0), air_losses=(0.0, 0.5, 1.0)),
+                   twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
+                   eval_seeds=200, cdf_flights=150, flights=6, shift_pre=25, shift_post=20, shift_demos=150,
+                   clusters=(2, 4, 6, 8, 10), live_seeds=(0, 1, 2), sweep_seeds=(0,), sweep_epochs=25,
+                   cluster_flights=8, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
+                   noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0)),
     "full": Size("full", ppo=TrainSpec(epochs=150, eval_every=5, eval_seeds=200), twin_epochs=150),
 }
 
@@ -214,5 +216,7 @@ def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: 
                        twin=ctx.twin_eval_options(tw, seed) if m == "proposed" else None,
                        delay=delay, noise=noise, extra_tables=tables, events=events)
         out[m] = r
+        if flights >= 20:
+            log(f"[{tag}] seed {seed}: {m} {flights} flights, mean {np.mean(r['utilities']):.3f} ({r['wall_s']:.0f} s)")
     log(f"[{tag}] seed {seed}: " + ", ".join(f"{m} {np.mean(r['utilities']):.3f}" for m, r in out.items()))
     return out

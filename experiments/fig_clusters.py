@@ -36,7 +36,7 @@ def sweep(ctx: Context) -> dict:
             log(f"[clusters] n = {n}, seed {s}")
             ppo = ctx.ppo(s, path, f"c{n}", spec)
             tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos)
-            live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.flights, scenario=path, world_block=s,
+            live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
             out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"],
                            "u": {m: live[m]["utilities"] for m in METHODS}}
@@ -65,13 +65,13 @@ def run(ctx: Context, data: dict | None = None) -> dict:
                           [mean[m][n][2] - mean[m][n][0] for n in sz.clusters]], marker="o", capsize=3,
                     label=LABELS[m])
     ax.set_xlabel("number of clusters")
-    ax.set_ylabel(f"mean live utility ({sz.flights} flights x {len(sz.sweep_seeds)} seeds)")
+    ax.set_ylabel(f"mean live utility ({sz.cluster_flights} flights x {len(sz.sweep_seeds)} seeds)")
     ax.set_title("Sensitivity to the number of clusters")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(d5 / "fig5_clusters.png", dpi=120)
     p.close(fig)
-    lines = [f"## Fig. 5: utility vs number of clusters (seeds {list(sz.sweep_seeds)}, {sz.flights} live flights "
+    lines = [f"## Fig. 5: utility vs number of clusters (seeds {list(sz.sweep_seeds)}, {sz.cluster_flights} live flights "
              f"per point and method)", "", f"![clusters]({NAME5}/fig5_clusters.png)", "",
              "| clusters | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(mean[m][n]) for m in METHODS) + " |" for n in sz.clusters]

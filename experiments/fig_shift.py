@@ -26,7 +26,7 @@ import dataclasses
 import numpy as np
 
 from .common import PAPER, SHIFT, Context, plt, write_csv
-from .harness import fmt_ci, log, mean_ci
+from .harness import TwinOptions, fmt_ci, log, mean_ci
 
 NAME = "fig2_shift"
 
@@ -46,7 +46,7 @@ def curve(algo: str, seed: int, ctx: Context) -> list[tuple[int, float]]:
     if algo == "ppo":
         tr = PPOTrainer(before, cfg, seed=seed)
     else:
-        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg), seed=seed)
+        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward), seed=seed)
         tr.add_demonstrations(expert_demos(before, n=sz.shift_demos))
     pools = {"before": eval_pool(before, sz.eval_seeds), "after": eval_pool(after, sz.eval_seeds)}
     out = []

@@ -131,6 +131,7 @@ class TwinOptions:
     min_demos: int = 8
     max_epochs: int | None = None
     seed: int = 0
+    reward: str = "positive"  # GAIL reward, as the twin CLI's default (docs/learning.md)
     checkpoint_every: int = 10**9
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
 
@@ -200,7 +201,7 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
             state = out / "twin"
             if twin.restore_from is not None:
                 shutil.copytree(twin.restore_from, state / "ckpt")
-            cfg = GAILConfig()
+            cfg = GAILConfig(reward=twin.reward)
             cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=twin.steps_per_epoch,
                                                                    train_worlds=twin.train_worlds))
             tt = ZenohTransport(zenoh_config(connect=[ep], mode="peer"), name="twin")

@@ -54,9 +54,8 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         r = f5["proposed_over"]
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
                      f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x",
-                     "Point estimates (ratio of means per cluster count). Our onboard baselines lose less to a "
-                     "300 s delay and the scenario's noise than the paper's do: requests are announced ~15 min "
-                     "ahead, so a 5 min old view still holds most of them."))
+                     "Point estimates (ratio of means per cluster count); see the discussion of the perception "
+                     "baselines in docs/experiments.md."))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
                      f"{100 * (r['ppo_delayed']['mean'] - 1):.0f}% / {100 * (r['ppo_erroneous']['mean'] - 1):.0f}%",
                      "As above; the twin also decides on a 2 s old mirror but with a GAIL policy that is "
