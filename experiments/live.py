@@ -131,11 +131,16 @@ def summary(sc, out: Path, wall: float) -> None:
     print(f"\n{'flight':>6} {'utility':>8} {'planner':>8} {'twin':>5} {'onboard':>7} {'guard':>5} "
           f"{'air up sent/out':>17} {'air down recv':>13} {'dropped':>7}")
     us, ps = [], []
+    prev_up, prev_down = {}, {}
     for f in flights:
         plan = solve(Batch.stack([View.truth(make_world(sc, f["world_seed"]))]), w).utility
         us.append(f["utility"])
         ps.append(plan)
-        up, down = f["links"].get("air/up", {}), f["links"].get("air/down", {})
+        cum_up, cum_down = f["links"].get("air/up", {}), f["links"].get("air/down", {})
+        # the counters are cumulative: show this flight's share
+        up = {k: v - prev_up.get(k, 0) for k, v in cum_up.items()}
+        down = {k: v - prev_down.get(k, 0) for k, v in cum_down.items()}
+        prev_up, prev_down = cum_up, cum_down
         drop = sum(v for k, v in up.items() if k.startswith("dropped"))
         print(f"{f['flight']:>6} {f['utility']:8.3f} {plan:8.3f} {f['twin']:>5} {f['onboard']:>7} {f['overridden']:>5} "
               f"{up.get('sent', 0):>8}/{up.get('transmitted', 0):<8} {down.get('delivered', 0):>13} {drop:>7}")
