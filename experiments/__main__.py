@@ -86,10 +86,11 @@ def main(argv=None) -> int:
     from . import report
 
     total = round(time.monotonic() - t_all, 1)
+    ran = f"wall time of this invocation {total:.0f} s" if what else "report rebuilt from the figures' outputs"
     header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
-              f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; "
-              f"wall time of this invocation {total:.0f} s on this machine; per figure (s): "
-              + ", ".join(f"{k} {v:.0f}" for k, v in walls.items()) + ". Sizes: experiments/common.py.")
+              f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; {ran}; "
+              f"per figure, as last run on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in walls.items())
+              + f" (sum {sum(walls.values()):.0f} s). Sizes: experiments/common.py.")
     path = report.write(out, header)
     log(f"report: {path}")
     return 0

@@ -146,8 +146,9 @@ class Context:
                      on_twin=instrument, checkpoint=True)
         if r.twin_epochs < 1:
             raise RuntimeError(f"the twin trained no epoch (demonstrations received: {r.twin_demos})")
+        sent = n_hist + (len(r.summaries) if load(scenario).live.hindsight_demos else 0)  # + each flight's own
         res = {"ckpt_dir": str(d / "live" / "twin" / "ckpt"), "curve": curve, "epochs": r.twin_epochs,
-               "demos_received": r.twin_demos, "demos_sent": n_hist, "wall_s": time.monotonic() - t0}
+               "demos_received": r.twin_demos, "demos_sent": sent, "historical": n_hist, "wall_s": time.monotonic() - t0}
         meta.write_text(json.dumps(res))
         return res
 

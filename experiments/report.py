@@ -26,90 +26,119 @@ def _ci(t, pct=False, d=2):
     return f"{m:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]"
 
 
+def _pct(x):
+    return f"{100 * x:.0f}%"
+
+
 def claims(n: dict) -> list[tuple[str, str, str, str]]:
-    """(claim, paper, ours, why) rows; "not run" where the figure is missing."""
+    """(claim, paper, ours, why) rows; "not run" where the figure is missing.  The "why" text
+    quotes measured numbers of the same run; where it names a cause it says so as a reading."""
     rows = []
     na = "not run"
     f2, f3, f4, f5, f6, f7 = (n.get(k) for k in ("fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters",
                                                  "fig6_reliability", "fig7_scalability"))
     if f2:
-        ll = f2["less_loss"]
+        ll, pl = f2["less_loss"], f2["planner"]
+        q, g = f2["ppo"], f2["proposed"]
+        small = max(q["drop"][0], g["drop"][0]) < 0.05
+        carry = ("Both learners carry over to the changed world almost at once, so there is little loss to "
+                 "compare: the observation encodes each cluster's pending requests, so a moved peak is seen "
+                 "rather than learned (our reading)." if small else
+                 "The proposed method also receives demonstrations of the changed world; PPO only its reward.")
         rows.append(("less performance loss across an environment change (area)", "85%",
                      "undefined (PPO lost nothing)" if ll != ll else f"{100 * ll:.0f}% (seed means)",
-                     "Our change (two clusters' request peaks 20 min later) costs both learners little when the "
-                     "policy's observation already carries the request times; the proposed method also gets new "
-                     "demonstrations of the changed world, PPO only its reward."))
+                     f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
+                     f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
+                     + carry))
         rows.append(("utility drop at the change: PPO vs proposed", "40% vs 6%",
-                     f"{_ci(f2['ppo']['drop'], True)} vs {_ci(f2['proposed']['drop'], True)}",
-                     "Drop of U / U_planner (the change itself lowers the planner's utility; the raw drop of U is "
-                     f"{100 * f2['ppo']['drop_raw'][0]:.0f}% vs {100 * f2['proposed']['drop_raw'][0]:.0f}%). "
-                     "Our trained policies generalise to the moved request peaks almost at once."))
+                     f"{_ci(q['drop'], True)} vs {_ci(g['drop'], True)}",
+                     f"Drop of R; the raw drop of U (which includes the environment's own loss) is "
+                     f"{_pct(q['drop_raw'][0])} vs {_pct(g['drop_raw'][0])}. The paper does not define its measure."))
         rows.append(("epochs to recover: PPO vs proposed", "30 vs 15",
-                     f"{_ci(f2['ppo']['recover_epochs'], d=1)} vs {_ci(f2['proposed']['recover_epochs'], d=1)}",
-                     "Back to 95% of the lower of U_pre and the new plateau; 0 means no drop below that."))
+                     f"{_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
+                     "Epochs until R is back to 95% of the lower of R before and the new plateau (0: it never fell "
+                     "below)."))
     else:
         rows += [("less loss across a change", "85%", na, ""), ("drop PPO vs proposed", "40% vs 6%", na, ""),
                  ("recovery PPO vs proposed", "30 vs 15", na, "")]
     if f5:
         r = f5["proposed_over"]
+        mm = f5["mean"]
+        ks = list(mm["ppo"])
+        loss_d = 1 - sum(mm["ppo_delayed"][k][0] for k in ks) / max(sum(mm["ppo"][k][0] for k in ks), 1e-9)
+        loss_e = 1 - sum(mm["ppo_erroneous"][k][0] for k in ks) / max(sum(mm["ppo"][k][0] for k in ks), 1e-9)
+        why = (f"A 2.5x gain needs baselines that lose most of their utility to perception. Ours lose "
+               f"{_pct(loss_d)} (delayed) and {_pct(loss_e)} (erroneous) against the same policy with perfect "
+               "sensing (means over cluster counts), so the gain over them is bounded by that. Requests are "
+               "announced about 15 min ahead (users.announce_lead_s), which a likely reason a late view still "
+               "holds most of them.")
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
-                     f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x",
-                     "Point estimates (ratio of means per cluster count); see the discussion of the perception "
-                     "baselines in docs/experiments.md."))
+                     f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why.replace(
+                         "which a likely", "a likely")))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
-                     f"{100 * (r['ppo_delayed']['mean'] - 1):.0f}% / {100 * (r['ppo_erroneous']['mean'] - 1):.0f}%",
-                     "As above; the twin also decides on a 2 s old mirror but with a GAIL policy that is "
-                     "itself below PPO."))
+                     f"{100 * (r['ppo_delayed']['mean'] - 1):+.0f}% / {100 * (r['ppo_erroneous']['mean'] - 1):+.0f}%",
+                     "Ratio of means per cluster count, averaged; same bound as above."))
         rows.append(("proposed >= 90% of PPO for every cluster count", ">= 90%",
-                     f"min {100 * r['ppo']['min']:.0f}% (mean {100 * r['ppo']['mean']:.0f}%)", ""))
+                     f"min {_pct(r['ppo']['min'])} (mean {_pct(r['ppo']['mean'])})", "Live flights, same worlds."))
     else:
         rows += [("vs erroneous / delayed (max)", "2.5x", na, ""), ("vs delayed / erroneous (mean)", "137% / 62%", na, "")]
     if f3:
         m = f3["methods"]
         rows.append(("P(G > 0.8), proposed", "84%", _ci(m["proposed"]["p_gt_0.8"], True),
-                     "Our utility scale is lower: with the 100 Wh battery, wind and request timing, the exact "
-                     "planner itself averages ~0.4, so G > 0.8 is rare for every method. P(G / G_bf > 0.8) for "
-                     f"the proposed method: {_ci(m['proposed']['p_ratio_gt_0.8'], True)}."))
+                     f"Our utility scale is lower: the exact planner with perfect knowledge averages "
+                     f"{m['brute_force']['mean'][0]:.2f} and has P(G > 0.8) = {_pct(m['brute_force']['p_gt_0.8'][0])} "
+                     "(100 Wh battery, wind, request timing: not every requesting user can be reached). On the "
+                     f"utility relative to brute force, P(G / G_bf > 0.8) = {_ci(m['proposed']['p_ratio_gt_0.8'], True)} "
+                     "for the proposed method."))
         pd, pe, pp = (m[k]["p_ratio_gt_0.8"][0] for k in ("ppo_delayed", "ppo_erroneous", "proposed"))
-        rows.append(("P(G/G_bf > 0.8) of proposed relative to PPO delayed / erroneous", "+80% / +79% (on P(G>0.8))",
-                     f"{100 * (pp / max(pd, 1e-9) - 1):+.0f}% / {100 * (pp / max(pe, 1e-9) - 1):+.0f}%",
-                     "On the normalised utility, since P(G > 0.8) is near 0 here."))
-        rows.append(("mean utility per method (brute force / PPO / proposed)", "n/a (CDF)",
-                     f"{m['brute_force']['mean'][0]:.3f} / {m['ppo']['mean'][0]:.3f} / {m['proposed']['mean'][0]:.3f}",
-                     "Live flights; CIs in Fig. 3's table."))
+        rows.append(("P(G > 0.8) of proposed higher than PPO delayed / erroneous", "+80% / +79%",
+                     f"{100 * (pp / max(pd, 1e-9) - 1):+.0f}% / {100 * (pp / max(pe, 1e-9) - 1):+.0f}% "
+                     "(on P(G / G_bf > 0.8))",
+                     f"P(G / G_bf > 0.8): delayed {_pct(pd)}, erroneous {_pct(pe)}, proposed {_pct(pp)}, "
+                     f"PPO {_pct(m['ppo']['p_ratio_gt_0.8'][0])}."))
+        rows.append(("mean live utility: brute force / PPO / PPO erroneous / PPO delayed / proposed", "n/a",
+                     " / ".join(f"{m[k]['mean'][0]:.3f}" for k in ("brute_force", "ppo", "ppo_erroneous",
+                                                                   "ppo_delayed", "proposed")),
+                     "Live flights over zenoh; 95% intervals in the Fig. 3 section."))
     else:
         rows.append(("P(G > 0.8), proposed", "84%", na, ""))
     if f4:
-        rows.append(("mean utility of the proposed method at convergence", "0.69", _ci(f4["proposed"]["final_utility"], d=3),
-                     "Held-out worlds, same utility scale as above (brute force ~0.41)."))
+        rows.append(("mean utility of the proposed method at convergence", "0.69",
+                     _ci(f4["proposed"]["final_utility"], d=3),
+                     "Held-out worlds; the same scale difference as for P(G > 0.8)" + (
+                         f" (brute force {f3['methods']['brute_force']['mean'][0]:.2f} on the live worlds)." if f3
+                         else ".")))
         rows.append(("proposed below PPO at convergence", "2%", _ci(f4["proposed_below_ppo"], True),
-                     "GAIL imitates the planner through the same observation encoding that limits PPO "
-                     "(docs/learning.md)."))
-        rows.append(("iterations to converge, proposed (vs PPO)", "175 (17% slower)",
+                     "GAIL imitates the planner through the same observation encoding that caps PPO at about "
+                     "0.85 x planner (docs/learning.md)."))
+        rows.append(("epochs to converge, proposed (slower than PPO by)", "175 (17%)",
                      f"{_ci(f4['proposed']['epochs_to_converge'], d=0)} ({_ci(f4['proposed_slower'], True)})",
-                     "Bounded by the epochs trained in this run."))
+                     f"PPO: {_ci(f4['ppo']['epochs_to_converge'], d=0)}. Epochs to 95% of the run's own plateau, "
+                     "bounded by the epochs trained in this run."))
     else:
         rows.append(("mean utility proposed", "0.69", na, ""))
     if f6:
         mm = f6["mean"]
         ks = list(mm["proposed"])
+        bf0, bf1 = mm["brute_force"][ks[0]][0], mm["brute_force"][ks[-1]][0]
         rows.append(("proposed utility, 0% -> 100% clusters changed", "0.64 -> 0.25 (-61%)",
                      f"{mm['proposed'][ks[0]][0]:.3f} -> {mm['proposed'][ks[-1]][0]:.3f} "
-                     f"({-100 * f6['degradation']['proposed']:.0f}%)",
-                     "Our change moves request peaks later; a later peak can be served later in the hour, so it "
-                     "costs less than the paper's change."))
-        rows.append(("degradation proposed vs PPO", "3% lower",
-                     f"{100 * f6['degradation']['proposed']:.0f}% vs {100 * f6['degradation']['ppo']:.0f}%", ""))
-        rows.append(("PPO delayed below proposed", "28%", f"{100 * f6['delayed_below_proposed']:.0f}% (mean over portions)",
-                     ""))
+                     f"(-{_pct(f6['degradation']['proposed'])})",
+                     f"The exact planner (perfect knowledge) falls from {bf0:.3f} to {bf1:.3f} "
+                     f"(-{_pct(1 - bf1 / max(bf0, 1e-9))}) on the same worlds: most of the fall is the changed "
+                     "environment itself."))
+        rows.append(("degradation of proposed vs PPO", "3% lower",
+                     f"{_pct(f6['degradation']['proposed'])} vs {_pct(f6['degradation']['ppo'])}", ""))
+        rows.append(("PPO delayed below proposed", "28%",
+                     f"{_pct(f6['delayed_below_proposed'])} (mean over portions)", ""))
     else:
         rows.append(("0.64 -> 0.25", "0.64 -> 0.25", na, ""))
     if f7:
         g = f7["growth"]
-        rows.append((f"convergence slowdown from {f7['from']} to {f7['to']} clusters, proposed (PPO)", "2.36x (46% more than PPO)",
-                     f"{g['proposed']:.2f}x ({g['ppo']:.2f}x)",
-                     "Epochs to 95% of the run's own plateau with short runs; noisy (one seed per point unless "
-                     "the size says otherwise)."))
+        rows.append((f"convergence slowdown from {f7['from']} to {f7['to']} clusters, proposed (PPO)",
+                     "2.36x (46% more than PPO)", f"{g['proposed']:.2f}x ({g['ppo']:.2f}x)",
+                     "Epochs to 95% of each short run's own plateau; one training seed per point unless the Fig. 7 "
+                     "section says otherwise: a rough measure."))
     else:
         rows.append(("2.36x", "2.36x", na, ""))
     return rows

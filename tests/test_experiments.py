@@ -92,4 +92,5 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert air[("1", "proposed")] == pytest.approx(air[("1", "ppo_delayed")])
     # the trained models are the run's own: the twin learned from demonstrations over the link
     twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
-    assert twin_meta["epochs"] >= 1 and 0 < twin_meta["demos_received"] <= twin_meta["demos_sent"]
+    assert twin_meta["epochs"] >= 1 and 0.9 * twin_meta["historical"] <= twin_meta["demos_received"] <= \
+        twin_meta["demos_sent"]
