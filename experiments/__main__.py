@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
     ap.add_argument("--out", default=None, metavar="DIR", help="run directory (default results/<size>)")
-    ap.add_argument("--reuse", default=None, metavar="DIR", help="copy trained PPO models from DIR/models if present")
+    ap.add_argument("--reuse", default=None, metavar="DIR", help="another run directory: copy its trained models (DIR/models/*) of the same name instead of "
+                         "training (use one of the same size)")
     return ap
 
 
@@ -55,7 +56,7 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else ROOT / "results" / size
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out {out}: not a directory")
-        reuse = Path(args.reuse) if args.reuse else None
+        reuse = Path(args.reuse).resolve() if args.reuse else None
         if reuse is not None and not reuse.is_dir():
             raise UsageError(f"--reuse {reuse}: no such directory")
     except UsageError as e:

@@ -96,8 +96,7 @@ class Context:
         meta = d / "meta.json"
         if meta.is_file():
             return json.loads(meta.read_text())
-        if self.reuse is not None and (self.reuse / d.name / "meta.json").is_file():
-            shutil.copytree(self.reuse / d.name, d)
+        if self._reused(d):
             return json.loads(meta.read_text())
         r = train("ppo", scenario, d, seed, spec or self.size.ppo, progress=f"[{tag}] ")
         meta.write_text(json.dumps(r))
@@ -115,7 +114,7 @@ class Context:
 
         d = self.models / f"twin_{tag}_s{seed}"
         meta = d / "meta.json"
-        if meta.is_file():
+        if meta.is_file() or self._reused(d):
             return json.loads(meta.read_text())
         sz = self.size
         n_ep = sz.twin_epochs if epochs is None else epochs
@@ -151,6 +150,20 @@ class Context:
                "demos_received": r.twin_demos, "demos_sent": sent, "historical": n_hist, "wall_s": time.monotonic() - t0}
         meta.write_text(json.dumps(res))
         return res
+
+    def _reused(self, d: Path) -> bool:
+        """Copy a model of the same name from another run directory (``--reuse RUN``)."""
+        src = None if self.reuse is None else self.reuse / "models" / d.name
+        if src is None or not (src / "meta.json").is_file():
+            return False
+        shutil.copytree(src, d)
+        meta = json.loads((d / "meta.json").read_text())
+        for k in ("policy", "ckpt_dir"):  # paths inside the copied directory
+            if k in meta:
+                meta[k] = str(d / Path(meta[k]).resolve().relative_to(src.resolve()))
+        (d / "meta.json").write_text(json.dumps(meta))
+        log(f"reused {src}")
+        return True
 
     def twin_eval_options(self, twin: dict, seed: int) -> TwinOptions:
         """A twin that restores a trained checkpoint and does not train further."""
