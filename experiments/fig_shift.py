@@ -29,9 +29,26 @@ from .common import PAPER, SHIFT, Context, plt, write_csv
 from .harness import TwinOptions, fmt_ci, log, mean_ci
 
 NAME = "fig2_shift"
+NAME_INTENT = "fig2b_intent_shift"
 
 
-def curve(algo: str, seed: int, ctx: Context) -> list[tuple[int, float]]:
+def intent_after(sc):
+    """The intent after the change of Fig. 2b: every cluster takes its next cluster's weight
+    (``numpy.roll(w, -1)``)."""
+    return sc.with_intent(list(np.roll(np.asarray(sc.intent.weights, float), -1)))
+
+
+def scenarios(kind: str):
+    """(before, after) physical-role scenarios and the twin-role scenario after the change."""
+    from physical.scenario import load
+
+    if kind == "requests":
+        return load(PAPER), load(SHIFT), load(SHIFT, role="twin")
+    before = load(PAPER)
+    return before, intent_after(before), load(PAPER, role="twin")  # the world itself does not change
+
+
+def curve(algo: str, seed: int, ctx: Context, kind: str = "requests") -> list[tuple[int, float]]:
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
     from learning.gail import GAILConfig, GailTrainer
@@ -40,7 +57,7 @@ def curve(algo: str, seed: int, ctx: Context) -> list[tuple[int, float]]:
     from physical.scenario import load
 
     sz = ctx.size
-    before, after = load(PAPER), load(SHIFT)
+    before, after, twin_after = scenarios(kind)
     cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
                               train_worlds=sz.ppo.train_worlds)
     if algo == "ppo":
@@ -55,26 +72,25 @@ def curve(algo: str, seed: int, ctx: Context) -> list[tuple[int, float]]:
             if algo == "ppo":
                 tr.env.set_pool(WorldPool(after, train_seeds(after, cfg.train_worlds), None, after.intent.weights))
             else:
-                tw = load(SHIFT, role="twin")
-                tr.env.set_pool(WorldPool(tw, train_seeds(tw, cfg.train_worlds), None, None))
+                tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, cfg.train_worlds), None, None))
                 tr.add_demonstrations(expert_demos(after, n=sz.shift_demos))
             tr.env.reset()
         pool = pools["before" if e < sz.shift_pre else "after"]
         out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
         if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
-            log(f"[{NAME}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
+            log(f"[{NAME}:{kind}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
         if e < sz.shift_pre + sz.shift_post:
             tr.train_epoch()
     return out
 
 
-def planner_levels(ctx: Context) -> dict:
+def planner_levels(ctx: Context, kind: str = "requests") -> dict:
     """The exact planner's mean utility on the held-out worlds before and after the change."""
     from learning.evaluate import eval_pool, evaluate_baseline
-    from physical.scenario import load
 
-    return {k: float(evaluate_baseline("planner", eval_pool(load(f), ctx.size.eval_seeds)).mean())
-            for k, f in (("before", PAPER), ("after", SHIFT))}
+    before, after, _ = scenarios(kind)
+    return {k: float(evaluate_baseline("planner", eval_pool(sc, ctx.size.eval_seeds)).mean())
+            for k, sc in (("before", before), ("after", after))}
 
 
 def shift_metrics(c: list[tuple[int, float]], pre: int, levels: dict) -> dict:
@@ -92,12 +108,17 @@ def shift_metrics(c: list[tuple[int, float]], pre: int, levels: dict) -> dict:
 
 
 def run(ctx: Context) -> dict:
+    return {"requests": run_kind(ctx, "requests"), "intent": run_kind(ctx, "intent")}
+
+
+def run_kind(ctx: Context, kind: str) -> dict:
     sz = ctx.size
-    cs = {a: {s: curve(a, s, ctx) for s in sz.seeds} for a in ("ppo", "proposed")}
-    d = ctx.fig_dir(NAME)
+    name = NAME if kind == "requests" else NAME_INTENT
+    cs = {a: {s: curve(a, s, ctx, kind) for s in sz.seeds} for a in ("ppo", "proposed")}
+    d = ctx.fig_dir(name)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])
-    levels = planner_levels(ctx)
+    levels = planner_levels(ctx, kind)
     per = {a: {s: shift_metrics(cs[a][s], sz.shift_pre, levels) for s in sz.seeds} for a in cs}
     nums = {a: {k: mean_ci([per[a][s][k] for s in sz.seeds]) for k in per[a][sz.seeds[0]]} for a in per}
     # 1 - A_proposed / A_PPO on the seed means (undefined when PPO loses nothing)
@@ -117,21 +138,25 @@ def run(ctx: Context) -> dict:
     ax.axvline(sz.shift_pre, color="grey", ls="--", lw=1)
     ax.set_xlabel("training epoch (environment change at the dashed line)")
     ax.set_ylabel(f"held-out utility ({sz.eval_seeds} worlds)")
-    ax.set_title("Training across an environment shift (requests)")
+    ax.set_title("Training across an environment shift (requests)" if kind == "requests" else
+                 "Training across an intent change (weights rolled by one cluster)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(d / "fig2_shift.png", dpi=120)
+    fig.savefig(d / f"{name}.png", dpi=120)
     p.close(fig)
     rows = [("drop", "drop of R = U / U_planner (fraction of R_pre)"), ("recover_epochs", "epochs to recover (R)"),
             ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
             ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
             ("drop_raw", "drop of U itself (includes the environment's own loss)")]
-    lines = [f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)})", "",
-             f"![shift]({NAME}/fig2_shift.png)", "", "| quantity | PPO | proposed |", "|---|---|---|"]
+    title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)})" if kind == "requests"
+             else f"## Fig. 2b (beyond the paper's change): intent change after epoch {sz.shift_pre} (seeds "
+                  f"{list(sz.seeds)}; weights rolled by one cluster; PPO's reward takes the new weights, the twin "
+                  f"receives {sz.shift_demos} demonstrations flown under them and keeps its old ones)")
+    lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | PPO | proposed |", "|---|---|---|"]
     lines += [f"| {lab} | {fmt_ci(nums['ppo'][k])} | {fmt_ci(nums['proposed'][k])} |" for k, lab in rows]
     lines += ["", f"Exact planner: {levels['before']:.3f} before, {levels['after']:.3f} after the change. "
               f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
               f"{nums['less_loss']:.2f}" + (" (PPO lost nothing: undefined)" if np.isnan(nums['less_loss']) else "")
               + ".", ""]
-    ctx.record(NAME, nums, "\n".join(lines))
+    ctx.record(name, nums, "\n".join(lines))
     return nums

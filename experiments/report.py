@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-ORDER = ["fig1_trajectory", "fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
+ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
          "fig7_scalability", "fig8_links"]
 
 
@@ -61,6 +61,16 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
     else:
         rows += [("less loss across a change", "85%", na, ""), ("drop PPO vs proposed", "40% vs 6%", na, ""),
                  ("recovery PPO vs proposed", "30 vs 15", na, "")]
+    f2b = n.get("fig2b_intent_shift")
+    if f2b:
+        ll = f2b["less_loss"]
+        q, g = f2b["ppo"], f2b["proposed"]
+        rows.append(("the same three across an intent change (Fig. 2b, not the paper's change): less loss; drop "
+                     "PPO vs proposed; epochs to recover", "85%; 40% vs 6%; 30 vs 15",
+                     ("undefined" if ll != ll else f"{100 * ll:.0f}%") + f"; {_ci(q['drop'], True)} vs "
+                     f"{_ci(g['drop'], True)}; {_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
+                     f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
+                     "A change that makes the learned policy wrong, which the request shift did not."))
     if f5:
         r = f5["proposed_over"]
         mm = f5["mean"]

@@ -16,7 +16,7 @@ import pytest
 from experiments.harness import epochs_to_converge, seed_ci, sensing_tables, write_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
-FIGS = ["fig1_trajectory", "fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
+FIGS = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
         "fig7_scalability", "fig8_links"]
 
 
