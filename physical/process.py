@@ -273,8 +273,20 @@ class PhysicalProcess:
         self._advance(self.clock.now() + 5.0)  # let the last messages go out
         return self.summaries
 
+    def _settle_sensing(self, wait_s: float = 10.0) -> None:
+        """Wait until every `sensing` report this process has put on the wire has reached its
+        own onboard perception (the loop goes through zenoh: without this, whether a zero-delay
+        report is seen before a decision at the same instant would be a race)."""
+        import time
+
+        want = int(self.sense.stats()["transmitted_distinct"])
+        deadline = time.monotonic() + wait_s
+        while self.sense.received_from("physical") < want and time.monotonic() < deadline:
+            time.sleep(0.0002)
+
     def _decide(self, f: Flight, now_local: float) -> None:
         lv = self.sc.live
+        self._settle_sensing()
         if now_local > f.decide_at + 1e-9:
             f.hold_until(now_local)
         act = self._take_actuation(f.flight, f.step_no)

@@ -181,3 +181,18 @@ def test_realtime_clock_twin_actuates_and_clocks_agree(tmp_path):
     fl = flights(tmp_path / "phys")
     assert fl[0]["twin"] > 0, fl[0]["decisions"]
     assert fl[0]["auth"]["stale"] == 0 and fl[0]["auth"]["accepted"] >= fl[0]["twin"]
+
+
+def test_onboard_on_zero_delay_sensing_is_deterministic(tmp_path):
+    """The DBS's own sensing loop goes through zenoh too: a decision waits for the reports it
+    already put on the wire, so two runs decide alike even with a zero-delay link."""
+    sc = write_scenario(tmp_path, fleet="det", extra="\n[links.sensing]\ndelay = 0.0\n")
+    e = env()
+    outs = []
+    for name in ("a", "b"):
+        port = free_port()
+        ph = physical(sc, tmp_path / name, port, e, 6, "--wait-twin", "0", "--historical", "0")
+        assert ph.wait() == 0, "\n".join(ph.lines[-20:])
+        outs.append(trajectory(tmp_path / name))
+    assert outs[0] == outs[1]
+    assert all(src == "onboard" for _, _, ds in outs[0] for _, src, _ in ds)
