@@ -53,13 +53,9 @@ def main(argv=None) -> int:
     if not Path(args.onboard).is_file():
         print(f"delay_matters: error: {args.onboard}: no such policy file", file=sys.stderr)
         return 2
-    from physical.scenario import ScenarioError, load
+    from physical.scenario import load_or_exit
 
-    try:
-        sc = load(args.scenario)
-    except ScenarioError as e:
-        print(f"delay_matters: error: {e}", file=sys.stderr)
-        return 2
+    sc = load_or_exit("delay_matters", args.scenario)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

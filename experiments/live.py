@@ -70,13 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from physical.scenario import ScenarioError, load
+    from physical.scenario import load_or_exit
 
-    try:
-        sc = load(args.scenario)
-    except ScenarioError as e:
-        print(f"live: error: {e}", file=sys.stderr)
-        return 2
+    sc = load_or_exit("live", args.scenario)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

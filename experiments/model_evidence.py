@@ -27,7 +27,7 @@ from physical.core import Batch, utility_of
 from physical.demo import replan_delayed
 from physical.planner import solve
 from physical.policies import greedy, make_random, rollout
-from physical.scenario import ScenarioError, load
+from physical.scenario import load_or_exit
 from physical.world import View, make_world
 
 
@@ -42,11 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--worlds", type=int, default=200)
     ap.add_argument("--out", default="results/model_evidence")
     args = ap.parse_args(argv)
-    try:
-        sc = load(args.scenario)
-    except ScenarioError as e:
-        print(f"model_evidence: error: {e}", file=sys.stderr)
-        return 2
+    sc = load_or_exit("model_evidence", args.scenario)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     w = np.asarray(sc.intent.weights)

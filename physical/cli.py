@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 
-from .scenario import ScenarioError, load
+from .scenario import load_or_exit
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,11 +56,7 @@ def _check(sc, seed) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        sc = load(args.scenario, role="physical")
-    except ScenarioError as e:
-        print(f"physical: error: {e}", file=sys.stderr)
-        return 2
+    sc = load_or_exit("physical", args.scenario)
     if args.check:
         return _check(sc, args.seed)
     from bridge.clock import ManualClock, RealtimeClock

@@ -17,7 +17,7 @@ import numpy as np
 from .core import Batch, State, step, utility_of
 from .planner import solve
 from .policies import greedy, make_random, rollout
-from .scenario import ScenarioError, load
+from .scenario import load_or_exit
 from .world import View, make_world
 
 
@@ -39,11 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE")
     ap.add_argument("--worlds", type=int, default=50, help="world realisations (default 50)")
     args = ap.parse_args(argv)
-    try:
-        sc = load(args.scenario)
-    except ScenarioError as e:
-        print(f"demo: error: {e}", file=sys.stderr)
-        return 2
+    sc = load_or_exit("demo", args.scenario)
     print(sc.summary())
     w = np.asarray(sc.intent.weights)
     t0 = time.time()

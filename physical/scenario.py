@@ -428,3 +428,15 @@ def cluster_variant(sc: Scenario, n_clusters: int) -> Scenario:
         raise ScenarioError(sc.path, "clusters.count", f"a variant needs 1..{sc.clusters.count} clusters")
     weights = None if sc.intent is None else sc.intent.weights[:n_clusters]
     return sc.with_overrides(weights=weights, clusters={"count": n_clusters})
+
+
+def load_or_exit(prog: str, path: str | Path, role: str = "physical") -> Scenario:
+    """For command-line tools: load, or print ``prog: error: FILE: KEY: ...`` on stderr and
+    exit with code 2."""
+    import sys
+
+    try:
+        return load(path, role=role)
+    except ScenarioError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
