@@ -75,7 +75,6 @@ class _SourceTrack:
         """Return (duplicate, reordered)."""
         if seq in self.seen:
             return True, False
-        self.count += 1
         self.seen.add(seq)
         self.order.append(seq)
         if len(self.order) > _SEEN_WINDOW:
@@ -337,6 +336,9 @@ class FaultyLink:
             except Exception:  # the application's problem, counted, never escapes
                 with self._lock:
                     self._c["callback_errors"] += 1
+            if not duplicate:  # counted once the application has handled it (see received_from)
+                with self._lock:
+                    track.count += 1
 
         sub = self.transport.subscribe(keyexpr, on_payload)
         self._subs.append(sub)
@@ -344,8 +346,9 @@ class FaultyLink:
 
     def received_from(self, src: str) -> int:
         """Distinct payloads (duplicates of a seen ``seq`` excluded: a replay does not count)
-        received that decoded with header ``src``, plus the undecodable ones (which cannot be
-        attributed): what a lockstep barrier compares with ``src``'s transmitted count."""
+        from header ``src`` whose callback has returned, plus the undecodable ones (which cannot
+        be attributed): what a lockstep barrier compares with ``src``'s transmitted count, so a
+        step starts only after the application has handled everything sent before it."""
         with self._lock:
             track = self._sources.get(src)
             return (track.count if track is not None else 0) + self._c["decode_errors"]

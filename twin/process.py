@@ -183,7 +183,7 @@ class TwinProcess:
         if self.store.append(rec):
             self.trainer.add_demonstrations([demo])
             self.counters["demos"] += 1
-            self._last_demo_t = self.clock.now()
+            self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
 
     # ------------------------------------------------------------------ acting
     @property
