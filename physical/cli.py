@@ -59,15 +59,15 @@ def main(argv=None) -> int:
     sc = load_or_exit("physical", args.scenario)
     if args.check:
         return _check(sc, args.seed)
-    from bridge.clock import ManualClock, RealtimeClock
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
 
     from .process import PhysicalProcess, StartError, open_endpoint
 
     try:
-        sc, transport, listen = open_endpoint("physical", args.scenario, "physical", args.listen, args.connect,
-                                              "router", args.zenoh_config)
+        sc, transport, listen, clock = open_endpoint("physical", args.scenario, "physical", args.listen,
+                                                     args.connect, "router", args.zenoh_config, args.clock,
+                                                     args.time_scale)
     except StartError as e:
         print(e, file=sys.stderr)
         return 2
@@ -81,7 +81,6 @@ def main(argv=None) -> int:
             print("physical: twin disappeared", flush=True)
             twin_alive.clear()
 
-    clock = ManualClock() if args.clock == "lockstep" else RealtimeClock(args.time_scale or sc.live.time_scale)
     proc = None
     try:
         watch_liveliness(transport, liveliness(sc.scenario.fleet, "twin"), on_live)

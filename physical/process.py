@@ -55,10 +55,13 @@ class StartError(Exception):
 
 
 def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connect: list, mode: str,
-                  config_file: str | None, default: str = "tcp/127.0.0.1:7447"):
-    """Load the scenario in ``role``, check the actuation key, open the zenoh session.
+                  config_file: str | None, clock: str = "lockstep", time_scale: float | None = None,
+                  default: str = "tcp/127.0.0.1:7447"):
+    """Load the scenario in ``role``, check the actuation key, open the zenoh session, make the
+    clock (``lockstep``: a ManualClock; ``realtime``: a RealtimeClock at ``time_scale`` or the
+    scenario's ``live.time_scale``).
 
-    Returns (scenario, transport, endpoints); raises :class:`StartError` with a one-line
+    Returns (scenario, transport, endpoints, clock); raises :class:`StartError` with a one-line
     message naming the file and key.  The router listens on ``default`` unless told
     otherwise; a peer or client connects to it."""
     from bridge.errors import BridgeError, ConfigError
@@ -84,7 +87,10 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
         transport = ZenohTransport(zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file), name=prog)
     except BridgeError as e:
         raise StartError(f"{prog}: error: {e}") from None
-    return sc, transport, shown
+    from bridge.clock import ManualClock, RealtimeClock
+
+    clk = ManualClock() if clock == "lockstep" else RealtimeClock(time_scale or sc.live.time_scale)
+    return sc, transport, shown, clk
 
 
 def auth_key(sc: Scenario) -> bytes:

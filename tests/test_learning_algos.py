@@ -5,7 +5,6 @@ import dataclasses
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,19 +17,18 @@ from learning.gail import GAILConfig, GailTrainer, discriminator_loss, reward_fr
 from learning.nets import ActorCritic, Discriminator
 from learning.ppo import PPOConfig, PPOTrainer, compute_gae, ppo_loss
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "scenarios" / "paper.toml"
+from tests.model_fixtures import PAPER, paper  # noqa: E402
 TINY = PPOConfig(epochs=12, steps_per_epoch=2000, n_envs=50, train_worlds=256, update_epochs=4)
 
 
 @pytest.fixture(scope="module")
 def sc():
-    return scn.load(PAPER)
+    return paper()
 
 
 @pytest.fixture(scope="module")
 def twin():
-    return scn.load(PAPER, role="twin")
+    return paper(role="twin")
 
 
 @pytest.fixture(scope="module")

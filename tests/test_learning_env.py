@@ -1,30 +1,28 @@
 """The vectorized core and its PettingZoo / Gymnasium views."""
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from physical import scenario as scn
 from physical.core import utility_of
 from physical.policies import greedy, rollout
 from learning.env import DBSGymEnv, DBSParallelEnv
 from learning.vec_env import Perception, VecEnv, WorldPool, demo_seeds, eval_seeds, train_seeds
 
-PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+from tests.model_fixtures import paper
 
 
 @pytest.fixture(scope="module")
 def sc():
-    return scn.load(PAPER)
+    return paper()
 
 
 @pytest.fixture(scope="module")
 def twin():
-    return scn.load(PAPER, role="twin")
+    return paper(role="twin")
 
 
 def test_parallel_api(sc):

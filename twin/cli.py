@@ -48,7 +48,6 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import dataclasses
 
-    from bridge.clock import ManualClock, RealtimeClock
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
     from learning.gail import GAILConfig
@@ -57,8 +56,8 @@ def main(argv=None) -> int:
     from .process import TwinProcess
 
     try:
-        sc, transport, connect = open_endpoint("twin", args.scenario, "twin", args.listen, args.connect, "peer",
-                                               args.zenoh_config)
+        sc, transport, connect, clock = open_endpoint("twin", args.scenario, "twin", args.listen, args.connect,
+                                                      "peer", args.zenoh_config, args.clock, args.time_scale)
     except StartError as e:
         print(e, file=sys.stderr)
         return 2
@@ -77,7 +76,6 @@ def main(argv=None) -> int:
             seen["physical"] = alive
             print(f"twin: physical {'appeared' if alive else 'disappeared'}", flush=True)
 
-    clock = ManualClock() if args.clock == "lockstep" else RealtimeClock(args.time_scale or sc.live.time_scale)
     proc = None
     try:
         watch_liveliness(transport, liveliness(sc.scenario.fleet, "physical"), on_live)
