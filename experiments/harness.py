@@ -15,7 +15,7 @@ The methods (all on the same world seeds: flight i flies ``seed + live.world_see
 ``ppo``            onboard PPO policy, ``sensing`` link perfect (no delay, no noise)
 ``ppo_erroneous``  onboard PPO policy, ``sensing`` link without delay but with value noise on the
                    wind and request-time fields (sigmas from the scenario's ``[perception]``)
-``ppo_delayed``    onboard PPO policy, ``sensing`` link with the scenario's ``sensing_delay_s``
+``ppo_delayed``    onboard PPO policy, ``sensing`` link with the scenario's ``links.sensing.delay``
 ``proposed``       the twin in the loop: it learns GAIL from the DBS's demonstrations received over
                    ``air``, and the DBS follows its actuations (onboard PPO on the delayed
                    ``sensing`` link only as the timeout fallback)
@@ -110,7 +110,7 @@ def sensing_tables(sc, method: str, delay: float | None = None, noise: float | N
         spec = {"delay": 0.0, "noise": {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k,
                                         "request_times": p.request_time_noise_s * k}}
     elif method in ("ppo_delayed", "proposed"):
-        spec = {"delay": float(p.sensing_delay_s if delay is None else delay)}
+        spec = {"delay": float(sc.sensing_delay_s if delay is None else delay)}
     else:
         raise UsageError(f"no live run for method {method!r}")
     if delay is not None:

@@ -82,8 +82,8 @@ class Perception:
 
     @classmethod
     def delayed(cls, scenario, noise_seed: int = 0) -> "Perception":
-        """The scenario's delayed perception (``perception.sensing_delay_s``, no noise)."""
-        return cls("snapshot", scenario.perception.sensing_delay_s, 0.0, 0.0, noise_seed)
+        """The scenario's delayed perception (``links.sensing.delay``, no noise)."""
+        return cls("snapshot", scenario.sensing_delay_s, 0.0, 0.0, noise_seed)
 
     @classmethod
     def erroneous(cls, scenario, noise_seed: int = 0) -> "Perception":

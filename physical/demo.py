@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     plans = [solve(truth, w, b=i) for i in range(len(worlds))]
     g, _ = rollout(truth, greedy)
     r, _ = rollout(truth, make_random(np.random.default_rng(0)))
-    d = sc.perception.sensing_delay_s
+    d = sc.sensing_delay_s
     delayed = [replan_delayed(x, w, d) for x in worlds]
     print(f"\n{'world':>5} {'plan':<16} {'planner':>8} {'greedy':>7} {'random':>7} {'delayed':>8} {'energy Wh':>9} {'min':>5}")
     for i, p in enumerate(plans[:10]):

@@ -119,8 +119,6 @@ SCHEMA: dict[str, dict[str, Field]] = {
                         "so stale snapshots exist", "s", 0.0, 1e6),
     },
     "perception": {
-        "sensing_delay_s": _f(300.0, "Default age of the onboard perception (the `sensing` link delay) "
-                              "used by offline evaluations", "s", 0.0, 1e6),
         "wind_noise_mps": _f(3.0, "Default std of value noise on perceived wind (erroneous perception)", "m/s", 0.0, 100.0),
         "request_time_noise_s": _f(600.0, "Default std of value noise on perceived request times", "s", 0.0, 1e6),
     },
@@ -202,6 +200,14 @@ class Scenario:
         if name in sections:
             return sections[name]
         raise AttributeError(name)
+
+    @property
+    def sensing_delay_s(self) -> float:
+        """Age of the DBS's onboard perception: the base delay of the `sensing` link (to the
+        DBS), the one home of this number for live runs and offline evaluations alike."""
+        from bridge.faults import spec_for
+
+        return float(spec_for(self.links, "sensing", "up").delay)
 
     def with_overrides(self, weights=None, **section_values) -> "Scenario":
         """A copy with some keys replaced, e.g. ``with_overrides(clusters={"count": 8})``.
@@ -288,7 +294,13 @@ def _coerce(file, key, value, f: Field):
     return value
 
 
+#: keys that moved: old dotted key -> where the value lives now
+MOVED = {"perception.sensing_delay_s": "links.sensing.delay (the one home of the onboard perception's age)"}
+
+
 def _unknown(file, key, name, known):
+    if key in MOVED:
+        return ScenarioError(file, key, f"this key moved to {MOVED[key]}")
     close = difflib.get_close_matches(name, list(known), n=1)
     hint = f"; did you mean {close[0]!r}?" if close else f"; known keys: {', '.join(sorted(known))}"
     return ScenarioError(file, key, f"unknown key{hint}")

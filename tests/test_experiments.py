@@ -36,7 +36,7 @@ def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
     assert sc.live.world_seed_offset == 3_100_000 and len(sc.events) == 1
     assert list(sc.intent.weights) == list(base.intent.weights)
     assert load(p, role="twin").intent is None
-    assert sensing_tables(base, "ppo_delayed")["links.sensing"]["delay"] == base.perception.sensing_delay_s
+    assert sensing_tables(base, "ppo_delayed")["links.sensing"]["delay"] == base.sensing_delay_s
     assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0}
 
 

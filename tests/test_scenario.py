@@ -55,6 +55,16 @@ def test_unknown_key_suggests():
         scenario.parse(p_text, "x.toml")
 
 
+def test_sensing_delay_has_one_home():
+    # the onboard perception's age is the `sensing` link's delay, for live runs and offline views
+    assert paper().sensing_delay_s == 900.0
+    sc = scenario.parse(GOOD.replace("[links.sensing]\ndelay = 900.0", "[links.sensing]\ndelay = 60.0"), "x.toml")
+    assert sc.sensing_delay_s == 60.0
+    old = GOOD.replace("[perception]\n", "[perception]\nsensing_delay_s = 900.0\n")
+    with pytest.raises(scenario.ScenarioError, match="moved to links.sensing.delay"):
+        scenario.parse(old, "x.toml")
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "physical.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=60)
