@@ -3,9 +3,12 @@
 1. Steps per second of the vectorized env core (:class:`learning.vec_env.VecEnv`) with
    N parallel episodes and autoreset (every slot is a live step), a uniformly random
    allowed action per step drawn in numpy (drawing is timed separately, not counted).
-2. Wall time for GAIL (paper hyperparameters, 500 planner demonstrations) to reach the
-   goal of 0.93 x the exact planner's mean utility on 200 held-out worlds, evaluated every
-   ``--eval-every`` epochs, capped at ``--gail-minutes``; prints the best reached otherwise.
+   Measured side by side: the whole env step (flight, mask and the observation encoding
+   with its two-hop lookahead) and the flight alone (targets, mask and step, no encoding).
+2. Wall time for GAIL (paper hyperparameters, ``--demos`` planner demonstrations, reward
+   ``--reward``) to reach the goal of 0.93 x the exact planner's mean utility on 200
+   held-out worlds, evaluated every ``--eval-every`` epochs, capped at ``--gail-minutes``;
+   prints the best reached otherwise.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_learning.py [--skip-gail] [--gail-minutes 10]
 """
@@ -42,7 +45,35 @@ def bench_env(sc, n_envs: int, iters: int, pool_worlds: int = 256) -> float:
     return n_envs * iters / spent
 
 
-def bench_gail(sc_phys, twin, minutes: float, eval_every: int, seed: int = 0):
+def bench_flight(sc, n_envs: int, iters: int, pool_worlds: int = 256) -> float:
+    """The same random flights as :func:`bench_env` without the observation encoding."""
+    from physical.core import State, action_mask, evaluate_targets, step
+
+    pool = WorldPool(sc, train_seeds(sc, pool_worlds), weights=sc.intent.weights)
+    rng = np.random.default_rng(0)
+    C = pool.n_clusters
+    state = State.start(rng.integers(0, len(pool), n_envs), C)
+    spent = 0.0
+    for i in range(iters + 2):
+        t0 = time.perf_counter()
+        tg = evaluate_targets(pool.truth, state)
+        mask = action_mask(tg)
+        t1 = time.perf_counter()
+        a = np.where(mask, rng.random(mask.shape), -1.0).argmax(axis=1)
+        t2 = time.perf_counter()
+        state, _, _ = step(pool.truth, state, a, tg)
+        if state.done.any():  # autoreset, as VecEnv does
+            idx = np.flatnonzero(state.done)
+            fresh = State.start(rng.integers(0, len(pool), len(idx)), C)
+            for f in ("b", "node", "t", "e", "visited", "served", "done", "steps"):
+                getattr(state, f)[idx] = getattr(fresh, f)
+        if i >= 2:
+            spent += (t1 - t0) + (time.perf_counter() - t2)
+    return n_envs * iters / spent
+
+
+def bench_gail(sc_phys, twin, minutes: float, eval_every: int, seed: int = 0, demos: int = 2000,
+               reward: str = "positive"):
     import torch
 
     from learning.evaluate import eval_pool, evaluate_act, evaluate_baseline
@@ -54,8 +85,8 @@ def bench_gail(sc_phys, twin, minutes: float, eval_every: int, seed: int = 0):
     planner = float(evaluate_baseline("planner", pool).mean())
     goal = 0.93 * planner
     t0 = time.perf_counter()
-    trainer = GailTrainer(twin, GAILConfig(), seed=seed)
-    trainer.add_demonstrations(expert_demos(sc_phys, n=500))
+    trainer = GailTrainer(twin, GAILConfig(reward=reward), seed=seed)
+    trainer.add_demonstrations(expert_demos(sc_phys, n=demos))
     best, best_epoch = -1.0, 0
     while time.perf_counter() - t0 < minutes * 60:
         trainer.train_epoch()
@@ -75,16 +106,22 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-gail", action="store_true")
     ap.add_argument("--gail-minutes", type=float, default=10.0)
     ap.add_argument("--eval-every", type=int, default=10)
+    ap.add_argument("--demos", type=int, default=2000, help="GAIL: planner demonstrations (default 2000)")
+    ap.add_argument("--reward", choices=("logit", "positive"), default="positive", help="GAIL reward (default positive)")
     args = ap.parse_args(argv)
     sc = scn.load(PAPER)
     print("vectorized env core (paper scenario, 256-world pool, random allowed actions):")
     for n in (1024, 16384, 65536):
-        sps = bench_env(sc, n, iters=20 if n < 65536 else 8)
-        print(f"  N = {n:6d}: {sps:10.0f} env steps/s")
+        iters = 20 if n < 65536 else 8
+        sps = bench_env(sc, n, iters)
+        fly = bench_flight(sc, n, iters)
+        print(f"  N = {n:6d}: {sps:10.0f} env steps/s with the encoding, {fly:10.0f} flight only "
+              f"(encoding costs {fly / sps:.1f}x)")
     if not args.skip_gail:
-        print(f"GAIL to 0.93 x planner on 200 held-out worlds (cap {args.gail_minutes:g} min):")
+        print(f"GAIL ({args.demos} demonstrations, {args.reward} reward) to 0.93 x planner on 200 held-out "
+              f"worlds (cap {args.gail_minutes:g} min):")
         planner, goal, wall, epoch, u = bench_gail(sc, scn.load(PAPER, role="twin"), args.gail_minutes,
-                                                   args.eval_every)
+                                                   args.eval_every, demos=args.demos, reward=args.reward)
         if wall is None:
             print(f"  goal {goal:.4f} (planner {planner:.4f}) NOT reached in {args.gail_minutes:g} min; "
                   f"best {u:.4f} at epoch {epoch}")

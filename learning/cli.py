@@ -196,14 +196,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int, default=None, help="default: the paper's 300")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--resume", action="store_true")
-    t.add_argument("--demos", type=int, default=500, help="GAIL: expert flights from the demonstration range")
+    t.add_argument("--demos", type=int, default=2000,
+                   help="GAIL: expert flights from the demonstration range (default 2000)")
     t.add_argument("--shuffle-demos", action="store_true", help="GAIL control: permute the expert actions")
     t.add_argument("--eval-seeds", type=int, default=200, help="held-out worlds scored each evaluation")
     t.add_argument("--eval-every", type=int, default=10)
     t.add_argument("--train-worlds", type=int, default=None, help="default: 4096 training worlds")
     t.add_argument("--steps-per-epoch", type=int, default=None, help="default: the paper's 4000")
-    t.add_argument("--reward", choices=["logit", "positive"], default="logit",
-                   help="GAIL reward: logit = log D - log(1 - D) (default), positive = -log(1 - D)")
+    t.add_argument("--reward", choices=["logit", "positive"], default="positive",
+                   help="GAIL reward: positive = -log(1 - D) (default), logit = log D - log(1 - D)")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("evaluate", help="mean utility of a policy on held-out worlds")
     e.add_argument("--scenario", required=True)

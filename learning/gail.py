@@ -4,14 +4,21 @@ The generator is PPO (:mod:`learning.ppo`); the discriminator ``D(s, a)``
 (:class:`learning.nets.Discriminator`, one logit per action) is trained to tell expert
 (s, a) pairs (label 1) from the generator's (label 0) with binary cross-entropy.
 
-Reward and termination.  The generator's reward for a step is the discriminator's logit
-``logits_expert_is_high(s, a) = log D(s, a) - log(1 - D(s, a))`` (``D`` = probability
-"expert"), given to every decision *including the final home action*.  Its sign is not
-fixed: a step that looks like the expert's earns a positive reward, one that does not a
-negative one.  The usual ``-log(1 - D)`` (always > 0) would pay the policy for flying
-longer, ``log D`` (always < 0) for going home early; with the logit neither episode length
-is favoured a priori, and because demonstrations end with a recorded home action, when to
-stop is itself judged by the discriminator.  Nothing is bootstrapped past home.
+Reward and termination.  The generator's reward for a step comes from the
+discriminator's logit ``l = logits_expert_is_high(s, a) = log D(s, a) - log(1 - D(s, a))``
+(``D`` = probability "expert") and is given to every decision *including the final home
+action*; nothing is bootstrapped past home.  Two forms, named by their sign
+(``GAILConfig.reward``):
+
+* ``positive`` (the default): ``-log(1 - D) = softplus(l) > 0``.  It never pays for ending
+  early; its bias is toward flying longer, which is bounded here: the action mask and the
+  DBS's energy guard end every flight within E and T, and the experts themselves fly as
+  long as their energy allows.  Measured: it holds where the logit collapses (below).
+* ``logit``: ``l`` itself, of either sign, so no episode length is favoured a priori and
+  when to stop is judged by the discriminator through the demonstrated home action.  But
+  once the discriminator wins (few demonstrations, short epochs) most steps earn a
+  negative reward and a flight that goes home at launch collects one instead of four: with
+  64 demonstrations it fell from 0.31 to 0.02 (docs/learning.md).
 
 No path to the intent: :class:`GailTrainer` takes a scenario loaded in the *twin* role
 (``scenario.intent is None``; a physical-role scenario is refused), builds its worlds
@@ -63,9 +70,10 @@ class GAILConfig:
     """Generator (s, a) replay buffer the discriminator samples from (most recent steps)."""
     reward_clip: float = 10.0
     """The logit reward is clipped to [-reward_clip, reward_clip] (not in the paper)."""
-    reward: str = "logit"
-    """Generator reward from ``D``: ``logit`` = log D - log(1 - D) (either sign), ``positive`` =
-    -log(1 - D) (> 0: never pays for ending early; the energy guard bounds episode length)."""
+    reward: str = "positive"
+    """Generator reward from ``D``: ``positive`` = -log(1 - D) (> 0: never pays for ending early;
+    the energy guard bounds episode length), ``logit`` = log D - log(1 - D) (either sign; collapses
+    to going home at launch when the discriminator wins, see the module docstring)."""
     bc_epochs: int = 0
     """Optional behaviour-cloning warm start of the policy on the demos, in passes (not in
     the paper; 0 = off, the reported runs use 0)."""

@@ -26,7 +26,7 @@ episode, so one call steps episodes of many worlds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 
 import numpy as np
@@ -179,6 +179,10 @@ class Targets:
     expired: np.ndarray  # (N, C) known requests there already expired at arrival
     hover: np.ndarray  # (N, C) eq. (2) hover time
     feasible: np.ndarray  # (N, C) unvisited and home within E and T afterwards
+
+    def take(self, idx) -> "Targets":
+        """The rows ``idx`` (episodes) of every field."""
+        return Targets(*(getattr(self, f.name)[idx] for f in fields(self)))
 
 
 def evaluate_targets(batch: Batch, state: State, clusters=None) -> Targets:

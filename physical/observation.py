@@ -16,7 +16,16 @@ per k      visited, feasible, dx / L, dy / L (cluster minus current position),
            requests k would serve now / M, known requests at k still to come / M,
            known requests at k already expired at arrival / M, transfer-limited
            hover time / 60 s, wind (east, north) at k now / 10 m/s
+two-hop    for every first cluster k and second cluster j (C x C each): j feasible
+           after flying k, requests j would serve then / M, (energy after serving k
+           then j + energy home from j) / E; all 0 where k or j is infeasible
 =========  =====================================================================
+
+The two-hop block is a lookahead computed with the same core on the same view: the
+flight to ``k`` is stepped hypothetically and the targets are evaluated again from there.
+It is what lets a learned policy trade a cluster now against the one it makes reachable
+(behaviour cloning on 4000 planner flights: 0.347 without it, 0.391 with it, against the
+planner's 0.414; docs/learning.md).
 
 ``M`` is the largest number of users in a cluster, ``L`` the area side.  Request sizes
 enter through the transfer times (hover) and the served counts; request times through
@@ -28,15 +37,34 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core import Batch, State, Targets, evaluate_targets, home_leg
+from .core import Batch, State, Targets, evaluate_targets, home_leg, step
 
 PER_CLUSTER = 12
 GLOBAL = 5
+PER_PAIR = 3
 
 
 def obs_dim(n_clusters: int) -> int:
     """Length of the observation vector for a scenario with ``n_clusters`` clusters."""
-    return GLOBAL + (n_clusters + 1) + PER_CLUSTER * n_clusters
+    return GLOBAL + (n_clusters + 1) + PER_CLUSTER * n_clusters + PER_PAIR * n_clusters * n_clusters
+
+
+def two_hop(view: Batch, state: State, targets: Targets) -> np.ndarray:
+    """The two-hop block -> (N, PER_PAIR * C * C): for each feasible first cluster k, the
+    flight to k is stepped on ``view`` and every second cluster j evaluated from there."""
+    p = view.params
+    N, C = len(state.b), view.n_clusters
+    M = max(view.req_t.shape[2], 1)
+    out = np.zeros((N, C, PER_PAIR, C))
+    i, k = np.divmod(np.flatnonzero(targets.feasible.reshape(-1)), C)
+    if len(i):
+        after_k, _, _ = step(view, state.take(i), k + 1, targets.take(i))
+        t2 = evaluate_targets(view, after_k)
+        ok = t2.feasible
+        out[i, k, 0] = ok
+        out[i, k, 1] = np.where(ok, t2.served / M, 0.0)
+        out[i, k, 2] = np.where(ok, (t2.energy + t2.energy_home) / p.energy_j, 0.0)
+    return out.reshape(N, -1)
 
 
 def observe(view: Batch, state: State, targets: Targets | None = None) -> np.ndarray:
@@ -70,5 +98,5 @@ def observe(view: Batch, state: State, targets: Targets | None = None) -> np.nda
         wind[..., 0],
         wind[..., 1],
     ], axis=2)  # (N, C, PER_CLUSTER)
-    out = np.concatenate([glob, loc, per.reshape(N, -1)], axis=1)
+    out = np.concatenate([glob, loc, per.reshape(N, -1), two_hop(view, state, targets)], axis=1)
     return out.astype(np.float32)

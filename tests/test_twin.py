@@ -16,6 +16,7 @@ from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, Wi
 from bridge.transport import MemoryBus, MemoryTransport
 from learning.gail import GAILConfig
 from physical.dbs import expert_flight
+from physical.observation import obs_dim
 from physical.scenario import load
 from physical.world import make_world
 from tests.live_fixtures import write_scenario
@@ -143,4 +144,4 @@ def test_mirror_predicts_state_at_decision_time(tmp_path):
     w_later = v.wind.at([2500.0, 2500.0], 1100.0 + 3 * sc.wind.ou_tau_s)[0]
     assert w_now == pytest.approx(2.0, abs=0.3) and w_later == pytest.approx(5.0, abs=0.3)
     obs, mask, pt = m.decision_input(tel)
-    assert obs.shape == (1, 71) and mask.shape == (1, 6) and not mask[0, 4] and pt == 1100.0
+    assert obs.shape == (1, obs_dim(5)) and mask.shape == (1, 6) and not mask[0, 4] and pt == 1100.0
