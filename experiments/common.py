@@ -141,6 +141,7 @@ class Context:
         opts = TwinOptions(steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds, warmup_epochs=n_ep,
                            max_epochs=n_ep, min_demos=max(1, int(0.9 * n_hist)), seed=seed)
         t0 = time.monotonic()
+        shutil.rmtree(d / "live", ignore_errors=True)  # an interrupted run's twin state: start afresh
         r = run_live(scenario, d / "live", flights=1, onboard=None, twin=opts, historical=n_hist,
                      on_twin=instrument, checkpoint=True)
         if r.twin_epochs < 1:

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import secrets
+import shutil
 import socket
 import sys
 import threading
@@ -267,12 +268,60 @@ def run_method(method: str, base_scenario: str | Path, out_dir: Path, flights: i
                twin: TwinOptions | None = None, historical: int = 0, delay: float | None = None,
                noise: float | None = None, extra_tables: dict | None = None, events: list | None = None) -> dict:
     """One method on ``flights`` live flights of ``base_scenario``; returns a dict with
-    ``utilities``, ``world_seeds``, ``wall_s`` and the run's counters."""
-    from physical.scenario import load
+    ``utilities``, ``world_seeds``, ``wall_s`` and the run's counters.
 
+    Resumable: the result is written to ``out_dir/result.json`` with the request that made it
+    (method, flights, base scenario text, policy, twin checkpoint, link settings, events).  A
+    later call with the same request returns it without flying again, so an interrupted
+    ``experiments`` run picks up where it stopped; any other request (or no result) clears
+    ``out_dir`` and flies afresh."""
     if method not in METHODS:
         raise UsageError(f"unknown method {method!r} (one of {', '.join(METHODS)})")
     out_dir = Path(out_dir)
+    request = json.loads(json.dumps({
+        "method": method, "flights": int(flights), "scenario": Path(base_scenario).read_text(),
+        "ppo_policy": None if ppo_policy is None else str(ppo_policy),
+        "twin": None if twin is None else repr(twin), "historical": int(historical), "delay": delay,
+        "noise": noise, "extra_tables": extra_tables, "events": events,
+        "inputs": [_stamp(ppo_policy), _stamp(None if twin is None or twin.restore_from is None
+                                              else Path(twin.restore_from) / "checkpoint.pt")]}, default=str))
+    cache = out_dir / "result.json"
+    if cache.is_file():
+        try:
+            saved = json.loads(cache.read_text())
+        except ValueError:
+            saved = {}
+        if saved.get("request") == request:
+            res = saved["result"]
+            res["utilities"] = np.asarray(res["utilities"], dtype=float)
+            return res
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    res = _run_method(method, base_scenario, out_dir, flights, ppo_policy, twin, historical, delay, noise,
+                      extra_tables, events)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"request": request, "result": res}, default=_jsonable))
+    os.replace(tmp, cache)
+    return res
+
+
+def _stamp(path) -> list | None:
+    """(size, mtime) of an input file, so a retrained model at the same path is a new request."""
+    if path is None or not Path(path).is_file():
+        return None
+    st = Path(path).stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _jsonable(o):
+    return o.tolist() if hasattr(o, "tolist") else str(o)
+
+
+def _run_method(method, base_scenario, out_dir: Path, flights, ppo_policy, twin, historical, delay, noise,
+                extra_tables, events) -> dict:
+    from physical.scenario import load
+
     if method == "brute_force":
         tables = dict(extra_tables or {})
         path = write_scenario(out_dir / "scenario.toml", base_scenario, tables, events) if (tables or events) \

@@ -40,6 +40,31 @@ def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
     assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0}
 
 
+def test_live_results_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypatch):
+    from experiments import harness
+
+    calls = []
+    real = harness._run_method
+
+    def counted(*a):
+        calls.append(a[0])
+        return real(*a)
+
+    monkeypatch.setattr(harness, "_run_method", counted)
+    d = tmp_path / "bf"
+    r1 = harness.run_method("brute_force", ROOT / "scenarios" / "paper.toml", d, 2)
+    (d / "marker").write_text("x")
+    r2 = harness.run_method("brute_force", ROOT / "scenarios" / "paper.toml", d, 2)  # same request: read back, not flown
+    assert calls == ["brute_force"] and (d / "marker").exists()
+    np.testing.assert_array_equal(r1["utilities"], r2["utilities"])
+    assert r2["world_seeds"] == list(r1["world_seeds"])
+    r3 = harness.run_method("brute_force", ROOT / "scenarios" / "paper.toml", d, 3)  # another request: the directory is flown afresh
+    assert calls == ["brute_force", "brute_force"] and not (d / "marker").exists() and len(r3["utilities"]) == 3
+    (d / "result.json").write_text('{"request": ')  # torn by a crash: flown again
+    harness.run_method("brute_force", ROOT / "scenarios" / "paper.toml", d, 3)
+    assert len(calls) == 3 and json.loads((d / "result.json").read_text())["request"]["flights"] == 3
+
+
 def test_epochs_to_converge_and_intervals():
     assert epochs_to_converge([(0, 0.1), (5, 0.2), (10, 0.5), (15, 0.49), (20, 0.5)]) == 10
     # a dip below 95% of the plateau after reaching it pushes convergence later
