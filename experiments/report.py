@@ -119,8 +119,9 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                          f" (brute force {f3['methods']['brute_force']['mean'][0]:.2f} on the live worlds)." if f3
                          else ".")))
         rows.append(("proposed below PPO at convergence", "2%", _ci(f4["proposed_below_ppo"], True),
-                     "GAIL imitates the planner through the same observation encoding that caps PPO at about "
-                     "0.85 x planner (docs/learning.md)."))
+                     "GAIL has only the DBS's flights that crossed the `air` link (the size's historical "
+                     "demonstrations), PPO the task reward on every training world; both see the same "
+                     "observation encoding (docs/learning.md)."))
         rows.append(("epochs to converge, proposed (slower than PPO by)", "175 (17%)",
                      f"{_ci(f4['proposed']['epochs_to_converge'], d=0)} ({_ci(f4['proposed_slower'], True)})",
                      f"PPO: {_ci(f4['ppo']['epochs_to_converge'], d=0)}. Epochs to 95% of the run's own plateau, "
