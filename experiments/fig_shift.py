@@ -62,8 +62,10 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests") -> list[tu
                               train_worlds=sz.ppo.train_worlds)
     if algo == "ppo":
         tr = PPOTrainer(before, cfg, seed=seed)
-    else:
-        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward), seed=seed)
+    else:  # proposed, or proposed_window: trains on the shift_demos most recent demonstrations only
+        window = sz.shift_demos if algo == "proposed_window" else 0
+        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window),
+                         seed=seed)
         tr.add_demonstrations(expert_demos(before, n=sz.shift_demos))
     pools = {"before": eval_pool(before, sz.eval_seeds), "after": eval_pool(after, sz.eval_seeds)}
     out = []
@@ -114,7 +116,8 @@ def run(ctx: Context) -> dict:
 def run_kind(ctx: Context, kind: str) -> dict:
     sz = ctx.size
     name = NAME if kind == "requests" else NAME_INTENT
-    cs = {a: {s: curve(a, s, ctx, kind) for s in sz.seeds} for a in ("ppo", "proposed")}
+    algos = ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ())
+    cs = {a: {s: curve(a, s, ctx, kind) for s in sz.seeds} for a in algos}
     d = ctx.fig_dir(name)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])
@@ -124,11 +127,17 @@ def run_kind(ctx: Context, kind: str) -> dict:
     # 1 - A_proposed / A_PPO on the seed means (undefined when PPO loses nothing)
     a_p, a_q = nums["proposed"]["area_loss"][0], nums["ppo"]["area_loss"][0]
     nums["less_loss"] = 1 - a_p / a_q if a_q > 1e-9 else float("nan")
+    if "proposed_window" in nums:
+        a_w = nums["proposed_window"]["area_loss"][0]
+        nums["less_loss_window"] = 1 - a_w / a_q if a_q > 1e-9 else float("nan")
     nums["planner"] = levels
     nums["per_seed"] = per
     p = plt()
     fig, ax = p.subplots(figsize=(6, 4))
-    for a, lab in (("ppo", "PPO"), ("proposed", "proposed (GAIL twin)")):
+    labels = {"ppo": "PPO", "proposed": "proposed (GAIL twin)",
+              "proposed_window": f"proposed, last {sz.shift_demos} demos only"}
+    for a in algos:
+        lab = labels[a]
         ep = np.array([e for e, _ in cs[a][sz.seeds[0]]])
         u = np.array([[x for _, x in cs[a][s]] for s in sz.seeds])
         ax.plot(ep, u.mean(0), label=lab)
@@ -151,12 +160,15 @@ def run_kind(ctx: Context, kind: str) -> dict:
     title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)})" if kind == "requests"
              else f"## Fig. 2b (beyond the paper's change): intent change after epoch {sz.shift_pre} (seeds "
                   f"{list(sz.seeds)}; weights rolled by one cluster; PPO's reward takes the new weights, the twin "
-                  f"receives {sz.shift_demos} demonstrations flown under them and keeps its old ones)")
-    lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | PPO | proposed |", "|---|---|---|"]
-    lines += [f"| {lab} | {fmt_ci(nums['ppo'][k])} | {fmt_ci(nums['proposed'][k])} |" for k, lab in rows]
+                  f"receives {sz.shift_demos} demonstrations flown under them and keeps its old ones; the window variant trains on "
+                  f"the {sz.shift_demos} most recent only)")
+    lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | " + " | ".join(labels[a] for a in algos) + " |",
+             "|---" * (len(algos) + 1) + "|"]
+    lines += [f"| {lab} | " + " | ".join(fmt_ci(nums[a][k]) for a in algos) + " |" for k, lab in rows]
     lines += ["", f"Exact planner: {levels['before']:.3f} before, {levels['after']:.3f} after the change. "
               f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
               f"{nums['less_loss']:.2f}" + (" (PPO lost nothing: undefined)" if np.isnan(nums['less_loss']) else "")
-              + ".", ""]
+              + "." + (f" With the window ({labels['proposed_window']}, `GAILConfig.demo_window`): "
+                       f"{nums['less_loss_window']:.2f}." if "less_loss_window" in nums else ""), ""]
     ctx.record(name, nums, "\n".join(lines))
     return nums

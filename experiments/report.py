@@ -69,8 +69,10 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      "PPO vs proposed; epochs to recover", "85%; 40% vs 6%; 30 vs 15",
                      ("undefined" if ll != ll else f"{100 * ll:.0f}%") + f"; {_ci(q['drop'], True)} vs "
                      f"{_ci(g['drop'], True)}; {_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
-                     f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
-                     "A change that makes the learned policy wrong, which the request shift did not."))
+                     f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}"
+                     + (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
+                        f" (less loss than PPO: {100 * f2b['less_loss_window']:.0f}%)" if "proposed_window" in f2b else "")
+                     + ". A change that makes the learned policy wrong, which the request shift did not."))
     if f5:
         r = f5["proposed_over"]
         mm = f5["mean"]

@@ -74,6 +74,9 @@ class GAILConfig:
     """Generator reward from ``D``: ``positive`` = -log(1 - D) (> 0: never pays for ending early;
     the energy guard bounds episode length), ``logit`` = log D - log(1 - D) (either sign; collapses
     to going home at launch when the discriminator wins, see the module docstring)."""
+    demo_window: int = 0
+    """Train on the most recent ``demo_window`` demonstrations only (0 = all of them; not in the
+    paper).  A twin whose DBS changed its intent otherwise keeps imitating the old flights."""
     bc_epochs: int = 0
     """Optional behaviour-cloning warm start of the policy on the demos, in passes (not in
     the paper; 0 = off, the reported runs use 0)."""
@@ -166,11 +169,18 @@ class GailTrainer:
             self._expert = None
             return len(self.demos)
 
+    def training_demos(self) -> list[Demo]:
+        """The demonstrations the next epoch trains on (the ``demo_window`` most recent)."""
+        with self._lock:
+            w = self.cfg.demo_window
+            return list(self.demos[-w:] if w else self.demos)
+
     def _expert_arrays(self):
         with self._lock:
             if self._expert is None and self.demos:
-                o, a, _ = stack_demos(self.demos)
-                self._expert = (torch.from_numpy(o), torch.from_numpy(a))
+                w = self.cfg.demo_window
+                o, a, m = stack_demos(self.demos[-w:] if w else self.demos)
+                self._expert = (torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(m))
             return self._expert
 
     # -- training -------------------------------------------------------------------------
@@ -182,8 +192,7 @@ class GailTrainer:
         self.replay_i = (self.replay_i + n) % cap
         self.replay_n = min(self.replay_n + n, cap)
 
-    def _bc(self, eo, ea, passes):
-        masks = torch.from_numpy(stack_demos(self.demos)[2])
+    def _bc(self, eo, ea, masks, passes):
         n = len(ea)
         for _ in range(passes):
             perm = torch.randperm(n, generator=self.torch_gen)
@@ -199,10 +208,10 @@ class GailTrainer:
         expert = self._expert_arrays()
         if expert is None:
             raise RuntimeError("no demonstrations yet: call add_demonstrations() first")
-        eo, ea = expert
+        eo, ea, em = expert
         c, pc = self.cfg, self.cfg.ppo
         if c.bc_epochs and not self._bc_done:
-            self._bc(eo, ea, c.bc_epochs)
+            self._bc(eo, ea, em, c.bc_epochs)
             self._bc_done = True
         self.model.train()
         ro = collect_rollout(self.env, self.model, self.n_steps, self.torch_gen)

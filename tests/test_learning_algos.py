@@ -136,6 +136,20 @@ def test_gail_has_no_path_to_the_intent(sc, twin, demos, tmp_path):
     torch.testing.assert_close(params[0], params[1], rtol=0, atol=0)
 
 
+def test_demo_window_trains_on_the_most_recent_demonstrations(twin, demos):
+    cfg = GAILConfig(ppo=dataclasses.replace(TINY, train_worlds=16, steps_per_epoch=200), disc_updates=1,
+                     demo_window=5)
+    tr = GailTrainer(twin, cfg, seed=0)
+    tr.add_demonstrations(demos[:8])
+    tr.add_demonstrations(demos[8:12])
+    assert len(tr.demos) == 12 and tr.training_demos() == demos[7:12]
+    eo, ea, em = tr._expert_arrays()
+    assert len(ea) == sum(len(d) for d in demos[7:12])
+    np.testing.assert_array_equal(eo.numpy(), np.concatenate([d.obs for d in demos[7:12]]))
+    tr.train_epoch()
+    assert GailTrainer(twin, dataclasses.replace(cfg, demo_window=0), seed=0).training_demos() == []
+
+
 def test_ppo_tiny_run_improves(sc, pool):
     tr = PPOTrainer(sc, TINY, seed=0)
     before = evaluate_act(tr.policy_act, pool).mean()

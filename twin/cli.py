@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="GAIL reward: positive = -log(1 - D) (default: with few demonstrations the logit "
                          "reward, negative once the discriminator wins, teaches the policy to end at launch)")
     ap.add_argument("--train-worlds", type=int, default=None, help="synthetic training worlds (default 4096)")
+    ap.add_argument("--demo-window", type=int, default=0, metavar="N",
+                    help="train on the N most recent demonstrations only (default 0: all; all stay stored)")
     ap.add_argument("--checkpoint-every", type=int, default=5, help="epochs between checkpoints (default 5)")
     ap.add_argument("--exit-idle", type=float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
@@ -61,7 +63,10 @@ def main(argv=None) -> int:
     except StartError as e:
         print(e, file=sys.stderr)
         return 2
-    cfg = GAILConfig(reward=args.reward)
+    if args.demo_window < 0:
+        print(f"twin: --demo-window must be >= 0, not {args.demo_window}", file=sys.stderr)
+        return 2
+    cfg = GAILConfig(reward=args.reward, demo_window=args.demo_window)
     ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
                 if v is not None}
     if ppo_over:
