@@ -80,18 +80,26 @@ def main(argv=None) -> int:
         mod = importlib.import_module(f".{FIGS[w]}", __package__)
         log(f"{w} ({FIGS[w]}) ...")
         t0 = time.monotonic()
-        mod.run(ctx)
-        walls[w] = round(time.monotonic() - t0, 1)
-        log(f"{w} done in {walls[w]:.0f} s")
+        cut = walls.setdefault("interrupted", {})  # time spent by runs of a figure that died before the end
+        try:
+            mod.run(ctx)
+        except BaseException:
+            cut[w] = round(cut.get(w, 0.0) + time.monotonic() - t0, 1)
+            wall_file.write_text(json.dumps(walls, indent=2))
+            raise
+        spent, before = time.monotonic() - t0, cut.pop(w, 0.0)
+        walls[w] = round(spent + before, 1)
+        log(f"{w} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
         wall_file.write_text(json.dumps(walls, indent=2))
     from . import report
 
     total = round(time.monotonic() - t_all, 1)
+    done = {k: v for k, v in walls.items() if k != "interrupted"}
     ran = f"wall time of this invocation {total:.0f} s" if what else "report rebuilt from the figures' outputs"
     header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
               f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; {ran}; "
-              f"per figure, as last run on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in walls.items())
-              + f" (sum {sum(walls.values()):.0f} s). Sizes: experiments/common.py.")
+              f"per figure, as last run on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in done.items())
+              + f" (sum {sum(done.values()):.0f} s). Sizes: experiments/common.py.")
     path = report.write(out, header)
     log(f"report: {path}")
     return 0
