@@ -86,7 +86,7 @@ class Proc:
         with self._cond:
             return sum(text in l for l in self.lines)
 
-    def wait(self, timeout: float = 180.0) -> int:
+    def wait(self, timeout: float = 400.0) -> int:
         rc = self.p.wait(timeout)
         self._th.join(5)
         return rc

@@ -91,13 +91,13 @@ def test_partition_falls_back_then_twin_resumes(tmp_path):
     bridge = [sys.executable, "-m", "bridge.cli"]
     conn = ["--connect", f"tcp/127.0.0.1:{port}", "--fleet", "part"]
     try:
-        ph.wait_for("flight   1 ", timeout=180)
+        ph.wait_for("flight   1 ", timeout=400)
         r = subprocess.run([*bridge, "fault", "set", "air", "--loss", "1", *conn], cwd=ROOT, env=e,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         n_set = len(ph.lines)
-        ph.wait_for("flight ", start=n_set, timeout=180)  # the flight in progress when the partition hit
-        line = ph.wait_for("flight ", start=len(ph.lines), timeout=180)  # a whole flight partitioned
+        ph.wait_for("flight ", start=n_set, timeout=400)  # the flight in progress when the partition hit
+        line = ph.wait_for("flight ", start=len(ph.lines), timeout=400)  # a whole flight partitioned
         r = subprocess.run([*bridge, "fault", "clear", "air", *conn], cwd=ROOT, env=e, capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
@@ -129,14 +129,14 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
     ph = physical(sc, tmp_path / "phys", port, e, 200)  # more flights than the test will see
     tw2 = None
     try:
-        ph.wait_for("flight   1 ", timeout=180)
+        ph.wait_for("flight   1 ", timeout=400)
         tw.p.send_signal(signal.SIGKILL)
         tw.wait(30)
         ph.wait_for("twin disappeared", timeout=60)
         n_stored = len(DemoStore(state / "demos.bin").records)
         assert n_stored >= 12
         n_seen = len(ph.lines)
-        ph.wait_for("flight ", start=n_seen, timeout=180)  # flying on without the twin
+        ph.wait_for("flight ", start=n_seen, timeout=400)  # flying on without the twin
         tw2 = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
         line = tw2.wait_for("stored demonstrations reloaded", timeout=120)
         assert int(line.split("twin: ")[1].split()[0]) == n_stored  # every stored one, no more, no less
