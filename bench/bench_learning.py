@@ -4,7 +4,8 @@
    N parallel episodes and autoreset (every slot is a live step), a uniformly random
    allowed action per step drawn in numpy (drawing is timed separately, not counted).
    Measured side by side: the whole env step (flight, mask and the observation encoding
-   with its two-hop lookahead) and the flight alone (targets, mask and step, no encoding).
+   with its two-hop and third-hop lookahead) and the flight alone (targets, mask and step,
+   no encoding).
 2. Wall time for GAIL (paper hyperparameters, ``--demos`` planner demonstrations, reward
    ``--reward``) to reach the goal of 0.93 x the exact planner's mean utility on 200
    held-out worlds, evaluated every ``--eval-every`` epochs, capped at ``--gail-minutes``;
@@ -64,9 +65,7 @@ def bench_flight(sc, n_envs: int, iters: int, pool_worlds: int = 256) -> float:
         state, _, _ = step(pool.truth, state, a, tg)
         if state.done.any():  # autoreset, as VecEnv does
             idx = np.flatnonzero(state.done)
-            fresh = State.start(rng.integers(0, len(pool), len(idx)), C)
-            for f in ("b", "node", "t", "e", "visited", "served", "done", "steps"):
-                getattr(state, f)[idx] = getattr(fresh, f)
+            state.put(idx, State.start(rng.integers(0, len(pool), len(idx)), C))
         if i >= 2:
             spent += (t1 - t0) + (time.perf_counter() - t2)
     return n_envs * iters / spent

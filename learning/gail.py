@@ -169,17 +169,19 @@ class GailTrainer:
             self._expert = None
             return len(self.demos)
 
+    def _window(self) -> list[Demo]:  # the caller holds the lock
+        w = self.cfg.demo_window
+        return self.demos[-w:] if w else self.demos
+
     def training_demos(self) -> list[Demo]:
         """The demonstrations the next epoch trains on (the ``demo_window`` most recent)."""
         with self._lock:
-            w = self.cfg.demo_window
-            return list(self.demos[-w:] if w else self.demos)
+            return list(self._window())
 
     def _expert_arrays(self):
         with self._lock:
             if self._expert is None and self.demos:
-                w = self.cfg.demo_window
-                o, a, m = stack_demos(self.demos[-w:] if w else self.demos)
+                o, a, m = stack_demos(self._window())
                 self._expert = (torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(m))
             return self._expert
 

@@ -203,9 +203,7 @@ class VecEnv:
         info = {"utility": util, "length": np.where(done, new.steps, 0), "overridden": over, "world": st.b.copy()}
         if self.autoreset and done.any():
             idx = np.flatnonzero(done)
-            fresh = State.start(self._draw(len(idx)), self.n_clusters)
-            for f in ("b", "node", "t", "e", "visited", "served", "done", "steps"):
-                getattr(new, f)[idx] = getattr(fresh, f)
+            new.put(idx, State.start(self._draw(len(idx)), self.n_clusters))
         self.state = new
         self._observe()
         return self.obs, self.mask, reward.astype(np.float64), done, info

@@ -153,6 +153,11 @@ class State:
         return State(self.b[idx], self.node[idx], self.t[idx], self.e[idx], self.visited[idx], self.served[idx],
                      self.done[idx], self.steps[idx])
 
+    def put(self, idx, other: "State") -> None:
+        """Overwrite episodes ``idx`` with ``other``'s (in place; e.g. fresh starts at autoreset)."""
+        for f in fields(self):
+            getattr(self, f.name)[idx] = getattr(other, f.name)
+
 
 def leg(batch: Batch, b, src_xy, dst_xy, t, cross_radius):
     """One straight-and-level leg: (flight time, energy) by eqs. (3) and (4)."""
