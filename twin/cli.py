@@ -57,14 +57,14 @@ def main(argv=None) -> int:
 
     from .process import TwinProcess
 
+    if args.demo_window < 0:
+        print(f"twin: --demo-window must be >= 0, not {args.demo_window}", file=sys.stderr)
+        return 2
     try:
         sc, transport, connect, clock = open_endpoint("twin", args.scenario, "twin", args.listen, args.connect,
                                                       "peer", args.zenoh_config, args.clock, args.time_scale)
     except StartError as e:
         print(e, file=sys.stderr)
-        return 2
-    if args.demo_window < 0:
-        print(f"twin: --demo-window must be >= 0, not {args.demo_window}", file=sys.stderr)
         return 2
     cfg = GAILConfig(reward=args.reward, demo_window=args.demo_window)
     ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
