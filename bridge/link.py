@@ -358,6 +358,12 @@ class FaultyLink:
                 "corrupted", "noised", "duplicated", "publish_errors", "received", "delivered", "decode_errors",
                 "checksum_errors", "duplicates", "reordered", "callback_errors")
 
+    def count(self, name: str) -> int:
+        """One counter of :meth:`stats` (e.g. ``transmitted_distinct``), without the delay and
+        age quantiles :meth:`stats` computes: what a lockstep barrier reads at every step."""
+        with self._lock:
+            return int(self._c.get(name, 0))
+
     def stats(self) -> dict[str, Any]:
         """Counters of this link endpoint (see module docstring)."""
         with self._lock:

@@ -80,7 +80,7 @@ def link_id(link: Any) -> str:
 
 
 def transmitted(links: Mapping[str, Any]) -> dict:
-    return {k: int(l.stats()["transmitted_distinct"]) for k, l in links.items()}
+    return {k: l.count("transmitted_distinct") for k, l in links.items()}
 
 
 def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, deadline: float) -> bool:

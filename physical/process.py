@@ -285,7 +285,7 @@ class PhysicalProcess:
         report is seen before a decision at the same instant would be a race)."""
         import time
 
-        want = int(self.sense.stats()["transmitted_distinct"])
+        want = self.sense.count("transmitted_distinct")
         deadline = time.monotonic() + wait_s
         while self.sense.received_from("physical") < want and time.monotonic() < deadline:
             time.sleep(0.0002)
