@@ -141,15 +141,22 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
         line = tw2.wait_for("stored demonstrations reloaded", timeout=120)
         assert int(line.split("twin: ")[1].split()[0]) == n_stored  # every stored one, no more, no less
         tw2.wait_for("restored checkpoint at epoch", timeout=5)
-        ph.wait_for("twin appeared", start=n_seen, timeout=120)
+        try:
+            ph.wait_for("twin appeared", start=n_seen, timeout=120)
+        except AssertionError as exc:  # say which side was slow or deaf
+            raise AssertionError(f"{exc}\n--- restarted twin:\n" + "\n".join(tw2.lines[-20:])) from None
         n_back = max(i for i, l in enumerate(ph.lines) if "twin appeared" in l)
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline:  # wait for flights flown with the twin again
-            resumed = [l for l in ph.lines[n_back:] if "physical: flight" in l and " twin 0 " not in l]
+        # the twin is back: within the next three flights (however long a loaded machine takes to
+        # fly them) one must follow its actuations; the first may be the one it joined midway
+        resumed, start = [], n_back
+        for _ in range(3):
+            ph.wait_for("physical: flight", start=start, timeout=400)
+            done = [l for l in ph.lines[n_back:] if "physical: flight" in l]
+            start = n_back + max(i for i, l in enumerate(ph.lines[n_back:]) if "physical: flight" in l) + 1
+            resumed = [l for l in done if " twin 0 " not in l]
             if resumed:
                 break
-            time.sleep(0.2)
-        assert resumed, "\n".join(ph.lines[-20:])
+        assert resumed, "\n".join(ph.lines[-20:]) + "\n--- restarted twin:\n" + "\n".join(tw2.lines[-20:])
         ph.p.send_signal(signal.SIGKILL)
         ph.wait(30)
         tw2.wait_for("physical disappeared", timeout=60)
