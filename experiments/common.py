@@ -54,6 +54,9 @@ class Size:
     sweep_seeds: tuple = (0, 1, 2)
     sweep_epochs: int = 60
     sweep_demos: int = 300
+    sweep_eval_every: int = 1
+    """Figs. 5 and 7: the short per-cluster-count runs are evaluated every this many epochs (1:
+    Fig. 7's epochs to converge are then not multiples of a coarse evaluation step)."""
     portions: tuple = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
     delays: tuple = (0.0, 300.0, 600.0, 900.0, 1800.0)
     noises: tuple = (0.0, 0.5, 1.0, 2.0, 3.0)
@@ -70,9 +73,9 @@ SIZES = {
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
-                   eval_seeds=200, cdf_flights=150, flights=10, shift_pre=25, shift_post=20, shift_demos=150,
+                   eval_seeds=200, cdf_flights=500, flights=10, shift_pre=25, shift_post=20, shift_demos=150,
                    clusters=(2, 4, 6, 8, 10), live_seeds=(0, 1, 2), sweep_seeds=(0, 1, 2), sweep_epochs=25,
-                   cluster_flights=8, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
+                   cluster_flights=10, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
                    noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0)),
     "full": Size("full", ppo=TrainSpec(epochs=150, eval_every=5, eval_seeds=200), twin_epochs=150),
 }
@@ -103,7 +106,7 @@ class Context:
         return r
 
     def twin(self, seed: int, scenario: Path = PAPER, tag: str = "paper", epochs: int | None = None,
-             historical: int | None = None) -> dict:
+             historical: int | None = None, eval_every: int | None = None) -> dict:
         """The twin trained *live*: the DBS publishes ``historical`` expert flights over `air`,
         the twin stores them and trains ``twin_epochs`` GAIL epochs inside the lockstep
         barrier, then actuates one flight.  The experiment evaluates the twin's policy on the
@@ -119,6 +122,7 @@ class Context:
         sz = self.size
         n_ep = sz.twin_epochs if epochs is None else epochs
         n_hist = sz.historical if historical is None else historical
+        every = sz.eval_every if eval_every is None else eval_every
         pool = eval_pool(load(scenario, role="physical"), sz.eval_seeds)
         curve = []
 
@@ -130,7 +134,7 @@ class Context:
             def train_epoch():
                 m = orig()
                 e = tw.trainer.epoch
-                if e % sz.eval_every == 0 or e == n_ep:
+                if e % every == 0 or e == n_ep:
                     curve.append((e, float(evaluate_act(tw.trainer.policy_act, pool).mean())))
                     log(f"[{tag}] twin seed {seed}: epoch {e}/{n_ep} ({len(tw.trainer.demos)} demos "
                         f"over the link) held-out utility {curve[-1][1]:.4f}")

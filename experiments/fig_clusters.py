@@ -31,11 +31,12 @@ def sweep(ctx: Context) -> dict:
     out = {}
     for n in sz.clusters:
         path = variant(ctx, n)
-        spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs)
+        spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
         for s in sz.sweep_seeds:
             log(f"[clusters] n = {n}, seed {s}")
             ppo = ctx.ppo(s, path, f"c{n}", spec)
-            tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos)
+            tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos,
+                          eval_every=sz.sweep_eval_every)
             live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
             out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"],
@@ -85,8 +86,10 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               [(a, n, s, conv[a][n][i]) for a in conv for n in sz.clusters for i, s in enumerate(sz.sweep_seeds)])
     lo, hi = sz.clusters[0], sz.clusters[-1]
     growth = {a: float(np.mean(conv[a][hi]) / max(np.mean(conv[a][lo]), 1)) for a in conv}
+    # per training seed (a floor of one epoch under the denominator): the interval of the growth
+    growth_ci = {a: mean_ci([x / max(y, 1.0) for x, y in zip(conv[a][hi], conv[a][lo])]) for a in conv}
     nums7 = {"epochs": {a: {str(n): mean_ci(v) for n, v in conv[a].items()} for a in conv}, "growth": growth,
-             "from": lo, "to": hi}
+             "growth_per_seed": growth_ci, "from": lo, "to": hi}
     fig, ax = p.subplots(figsize=(6, 4))
     for a, lab in (("ppo", "PPO"), ("proposed", "proposed (twin GAIL)")):
         ax.plot(sz.clusters, [np.mean(conv[a][n]) for n in sz.clusters], "-o", label=lab)
@@ -98,10 +101,15 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     fig.savefig(d7 / "fig7_scalability.png", dpi=120)
     p.close(fig)
     lines = [f"## Fig. 7: epochs to converge vs number of clusters (seeds {list(sz.sweep_seeds)}, "
-             f"{sz.sweep_epochs} epochs per point, evaluated every {sz.eval_every})", "",
+             f"{sz.sweep_epochs} epochs per point, evaluated every {sz.sweep_eval_every})", "",
              f"![scalability]({NAME7}/fig7_scalability.png)", "", "| clusters | PPO | proposed |", "|---|---|---|"]
-    lines += [f"| {n} | {np.mean(conv['ppo'][n]):.1f} | {np.mean(conv['proposed'][n]):.1f} |" for n in sz.clusters]
-    lines += ["", f"Growth from {lo} to {hi} clusters: PPO x{growth['ppo']:.2f}, proposed x{growth['proposed']:.2f}. "
-              f"With only {sz.sweep_epochs} epochs the plateau is the end of a short run, so these are rough.", ""]
+    lines += [f"| {n} | {fmt_ci(nums7['epochs']['ppo'][str(n)], 1)} | {fmt_ci(nums7['epochs']['proposed'][str(n)], 1)} |"
+              for n in sz.clusters]
+    lines += ["", f"Growth from {lo} to {hi} clusters (ratio of the seed means; per-seed ratios with 95% interval): "
+              f"PPO x{growth['ppo']:.2f} ({fmt_ci(growth_ci['ppo'])}), proposed x{growth['proposed']:.2f} "
+              f"({fmt_ci(growth_ci['proposed'])}). Epochs to converge: where a run's held-out utility reaches 95% "
+              f"of its own plateau (the mean of its last three evaluations) for good, interpolated between "
+              f"evaluations (`harness.epochs_to_converge`). With {sz.sweep_epochs} epochs per run the plateau is "
+              f"the end of a short run.", ""]
     ctx.record(NAME7, nums7, "\n".join(lines))
     return {"fig5": nums5, "fig7": nums7}

@@ -402,16 +402,20 @@ def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec
     return {"policy": str(out / "policy.pt"), "ckpt_dir": str(out), "curve": curve, "wall_s": time.monotonic() - t0}
 
 
-def epochs_to_converge(curve: list[tuple[int, float]], frac: float = 0.95) -> int:
-    """First evaluated epoch whose utility reaches ``frac`` of the curve's final plateau (the
-    mean of its last three evaluations) and stays there (at least ``frac`` at every later point)."""
-    ep = np.array([c[0] for c in curve])
-    u = np.array([c[1] for c in curve])
+def epochs_to_converge(curve: list[tuple[int, float]], frac: float = 0.95) -> float:
+    """Epoch at which the utility reaches ``frac`` of the curve's final plateau (the mean of its
+    last three evaluations) for good: from the first evaluation at which it stays at least that
+    high, interpolated linearly back to where the line from the evaluation before crosses the
+    target (so the answer is not a multiple of the evaluation step)."""
+    ep = np.array([c[0] for c in curve], float)
+    u = np.array([c[1] for c in curve], float)
     target = frac * float(np.mean(u[-3:]))
     for i in range(len(u)):
         if np.all(u[i:] >= target):
-            return int(ep[i])
-    return int(ep[-1])
+            if i == 0:
+                return float(ep[0])
+            return float(ep[i - 1] + (target - u[i - 1]) / (u[i] - u[i - 1]) * (ep[i] - ep[i - 1]))
+    return float(ep[-1])
 
 
 # ---------------------------------------------------------------------------- statistics

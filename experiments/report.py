@@ -125,8 +125,8 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      "demonstrations), PPO the task reward on every training world; both see the same "
                      "observation encoding (docs/learning.md)."))
         rows.append(("epochs to converge, proposed (slower than PPO by)", "175 (17%)",
-                     f"{_ci(f4['proposed']['epochs_to_converge'], d=0)} ({_ci(f4['proposed_slower'], True)})",
-                     f"PPO: {_ci(f4['ppo']['epochs_to_converge'], d=0)}. Epochs to 95% of the run's own plateau, "
+                     f"{_ci(f4['proposed']['epochs_to_converge'], d=1)} ({_ci(f4['proposed_slower'], True)})",
+                     f"PPO: {_ci(f4['ppo']['epochs_to_converge'], d=1)}. Epochs to 95% of the run's own plateau, "
                      "bounded by the epochs trained in this run."))
     else:
         rows.append(("mean utility proposed", "0.69", na, ""))
@@ -149,9 +149,12 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
     if f7:
         g = f7["growth"]
         rows.append((f"convergence slowdown from {f7['from']} to {f7['to']} clusters, proposed (PPO)",
-                     "2.36x (46% more than PPO)", f"{g['proposed']:.2f}x ({g['ppo']:.2f}x)",
-                     "Epochs to 95% of each short run's own plateau; one training seed per point unless the Fig. 7 "
-                     "section says otherwise: a rough measure."))
+                     "2.36x (46% more than PPO)", f"{g['proposed']:.2f}x ({g['ppo']:.2f}x)" + (
+                         f"; per seed {_ci(f7['growth_per_seed']['proposed'])} ({_ci(f7['growth_per_seed']['ppo'])})"
+                         if "growth_per_seed" in f7 else ""),
+                     "Ratio of the seed means of the epochs to 95% of each short run's own plateau, interpolated "
+                     "between evaluations (Fig. 7 section); the plateau is the end of a run of the size's sweep "
+                     "epochs, not a converged policy."))
     else:
         rows.append(("2.36x", "2.36x", na, ""))
     return rows

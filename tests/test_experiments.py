@@ -66,9 +66,14 @@ def test_live_results_are_kept_and_reused_only_for_the_same_request(tmp_path, mo
 
 
 def test_epochs_to_converge_and_intervals():
-    assert epochs_to_converge([(0, 0.1), (5, 0.2), (10, 0.5), (15, 0.49), (20, 0.5)]) == 10
-    # a dip below 95% of the plateau after reaching it pushes convergence later
-    assert epochs_to_converge([(0, 0.1), (5, 0.5), (10, 0.3), (15, 0.5), (20, 0.5), (25, 0.5)]) == 15
+    # plateau (0.5 + 0.49 + 0.5) / 3, target 95% of it: crossed on the line from (5, 0.2) to (10, 0.5)
+    target = 0.95 * (0.5 + 0.49 + 0.5) / 3
+    assert math.isclose(epochs_to_converge([(0, 0.1), (5, 0.2), (10, 0.5), (15, 0.49), (20, 0.5)]),
+                        5 + (target - 0.2) / 0.3 * 5)
+    # a dip below 95% of the plateau after reaching it pushes convergence later: (10, 0.3) -> (15, 0.5)
+    assert math.isclose(epochs_to_converge([(0, 0.1), (5, 0.5), (10, 0.3), (15, 0.5), (20, 0.5), (25, 0.5)]),
+                        10 + (0.475 - 0.3) / 0.2 * 5)
+    assert epochs_to_converge([(0, 0.5), (1, 0.5), (2, 0.5)]) == 0.0  # there from the start
     m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3]), np.array([0.5, 0.5])])
     assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
 
