@@ -1,11 +1,13 @@
-"""Live lockstep flights: per-flight wall time in a short and a long run, with the barrier
-reading one counter per link (``FaultyLink.count``) and, side by side, with it reading the
-whole ``FaultyLink.stats()`` (which copies the delay and age sample windows and takes their
-quantiles: the windows fill up as a run goes on, so every step of a long run got slower).
+"""Live lockstep flights: wall time per flight in a short and a long run, with every
+per-step counter read (the lockstep barrier's, and the DBS's wait for its own `sensing`
+reports) done by ``FaultyLink.count`` and, side by side, by the whole ``FaultyLink.stats()``
+as before (which copies the delay and age sample windows and takes their quantiles: the
+windows fill up as a run goes on, so every step of a long run got slower).
 
-Both ways fly the same worlds (greedy onboard controller, no twin, `paper.toml`) through two
-zenoh sessions on loopback, interleaved short/long so machine drift hits both.  Prints the wall
-time per flight and the ratios.  Run: ``python bench/bench_lockstep.py [--flights N]``.
+Both ways fly the same worlds (greedy onboard controller, no twin, `paper.toml`) through
+zenoh on loopback, after one warm-up run (imports, first zenoh session), in alternating order
+over ``--repeat`` rounds so machine drift hits both; the best of the rounds is kept.  Prints
+the wall time per flight and the ratios.  Run: ``python bench/bench_lockstep.py [--flights N]``.
 """
 
 from __future__ import annotations
@@ -20,30 +22,29 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bridge import lockstep  # noqa: E402
+from bridge.link import FaultyLink  # noqa: E402
 
-
-def _stats_read(links):
-    return {k: int(l.stats()["transmitted_distinct"]) for k, l in links.items()}
+PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
 
 @contextlib.contextmanager
-def barrier_read(kind: str):
-    orig = lockstep.transmitted
+def counter_read(kind: str):
+    """``count()``: as the code is; ``stats()``: every counter read goes through ``stats()``."""
+    orig = FaultyLink.count
     if kind == "stats()":
-        lockstep.transmitted = _stats_read
+        FaultyLink.count = lambda self, name: int(self.stats()[name])
     try:
         yield
     finally:
-        lockstep.transmitted = orig
+        FaultyLink.count = orig
 
 
 def per_flight(n: int, kind: str, tmp: Path) -> float:
     from experiments.harness import run_live
 
-    with barrier_read(kind):
+    with counter_read(kind):
         t0 = time.monotonic()
-        r = run_live(Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml", tmp / f"{kind}{n}", n)
+        r = run_live(PAPER, tmp / f"{kind}{n}", n)
         wall = time.monotonic() - t0
     assert len(r.summaries) == n
     return wall / n
@@ -52,22 +53,28 @@ def per_flight(n: int, kind: str, tmp: Path) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flights", type=int, default=80, help="flights of the long run (the short one flies 5)")
+    ap.add_argument("--repeat", type=int, default=2, help="rounds, in alternating order")
     args = ap.parse_args(argv)
-    if args.flights < 6:
-        print("bench_lockstep: error: --flights must be at least 6", file=sys.stderr)
+    if args.flights < 6 or args.repeat < 1:
+        print("bench_lockstep: error: --flights must be at least 6 and --repeat at least 1", file=sys.stderr)
         return 2
     os.environ.setdefault("DRONETWIN_KEY", "hex:" + "5a" * 32)
-    res = {}
+    kinds = ("count()", "stats()")
+    res: dict = {}
     with tempfile.TemporaryDirectory() as d:
-        for n in (5, args.flights):
-            for kind in ("count()", "stats()"):
-                res[(kind, n)] = per_flight(n, kind, Path(d))
-                print(f"{kind:8s} {n:4d} flights: {res[(kind, n)]:.3f} s per flight", flush=True)
+        per_flight(2, "count()", Path(d))  # warm-up: imports, the first zenoh session
+        for r in range(args.repeat):
+            for n in (5, args.flights):
+                for kind in (kinds if r % 2 == 0 else kinds[::-1]):
+                    t = per_flight(n, kind, Path(d))
+                    res[(kind, n)] = min(t, res.get((kind, n), float("inf")))
+                    print(f"round {r + 1}: {kind:8s} {n:4d} flights: {t:.3f} s per flight", flush=True)
     long_ = args.flights
-    for kind in ("count()", "stats()"):
-        print(f"{kind}: long / short run per flight x{res[(kind, long_)] / res[(kind, 5)]:.2f}")
-    print(f"stats() / count() per flight: short x{res[('stats()', 5)] / res[('count()', 5)]:.2f}, "
-          f"long x{res[('stats()', long_)] / res[('count()', long_)]:.2f}")
+    for kind in kinds:
+        print(f"{kind}: {res[(kind, 5)]:.3f} s per flight in 5 flights, {res[(kind, long_)]:.3f} in {long_} "
+              f"(long / short x{res[(kind, long_)] / res[(kind, 5)]:.2f})")
+    print(f"stats() / count() per flight: short run x{res[('stats()', 5)] / res[('count()', 5)]:.2f}, "
+          f"long run x{res[('stats()', long_)] / res[('count()', long_)]:.2f}")
     return 0
 
 

@@ -361,6 +361,8 @@ class FaultyLink:
     def count(self, name: str) -> int:
         """One counter of :meth:`stats` (e.g. ``transmitted_distinct``), without the delay and
         age quantiles :meth:`stats` computes: what a lockstep barrier reads at every step."""
+        if name not in self.COUNTERS:
+            raise KeyError(f"no link counter {name!r} (one of {', '.join(self.COUNTERS)})")
         with self._lock:
             return int(self._c.get(name, 0))
 

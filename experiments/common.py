@@ -95,14 +95,18 @@ class Context:
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path = PAPER, tag: str = "paper", spec: TrainSpec | None = None) -> dict:
         """A PPO policy (trained once per run and cached): ``{"policy", "curve", ...}``."""
+        import dataclasses
+
+        spec = spec or self.size.ppo
         d = self.models / f"ppo_{tag}_s{seed}"
-        meta = d / "meta.json"
-        if meta.is_file():
-            return json.loads(meta.read_text())
-        if self._reused(d):
-            return json.loads(meta.read_text())
-        r = train("ppo", scenario, d, seed, spec or self.size.ppo, progress=f"[{tag}] ")
-        meta.write_text(json.dumps(r))
+        request = _request(scenario, seed=seed, **dataclasses.asdict(spec))
+        kept = self._kept(d, request)
+        if kept is not None:
+            return kept
+        shutil.rmtree(d, ignore_errors=True)  # another request's model (or a torn one): train afresh
+        r = train("ppo", scenario, d, seed, spec, progress=f"[{tag}] ")
+        r["request"] = request
+        (d / "meta.json").write_text(json.dumps(r))
         return r
 
     def twin(self, seed: int, scenario: Path = PAPER, tag: str = "paper", epochs: int | None = None,
@@ -117,12 +121,15 @@ class Context:
 
         d = self.models / f"twin_{tag}_s{seed}"
         meta = d / "meta.json"
-        if meta.is_file() or self._reused(d):
-            return json.loads(meta.read_text())
         sz = self.size
         n_ep = sz.twin_epochs if epochs is None else epochs
         n_hist = sz.historical if historical is None else historical
         every = sz.eval_every if eval_every is None else eval_every
+        request = _request(scenario, seed=seed, epochs=n_ep, historical=n_hist, eval_every=every,
+                           eval_seeds=sz.eval_seeds, steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds)
+        kept = self._kept(d, request)
+        if kept is not None:
+            return kept
         pool = eval_pool(load(scenario, role="physical"), sz.eval_seeds)
         curve = []
 
@@ -152,15 +159,26 @@ class Context:
             raise RuntimeError(f"the twin trained no epoch (demonstrations received: {r.twin_demos})")
         sent = n_hist + (len(r.summaries) if load(scenario).live.hindsight_demos else 0)  # + each flight's own
         res = {"ckpt_dir": str(d / "live" / "twin" / "ckpt"), "curve": curve, "epochs": r.twin_epochs,
-               "demos_received": r.twin_demos, "demos_sent": sent, "historical": n_hist, "wall_s": time.monotonic() - t0}
+               "demos_received": r.twin_demos, "demos_sent": sent, "historical": n_hist, "wall_s": time.monotonic() - t0,
+               "request": request}
         meta.write_text(json.dumps(res))
         return res
 
-    def _reused(self, d: Path) -> bool:
-        """Copy a model of the same name from another run directory (``--reuse RUN``)."""
+    def _kept(self, d: Path, request: dict) -> dict | None:
+        """The model in ``d`` if it was made for the same request (training settings, seed,
+        scenario text), else one of the same name and request from ``--reuse RUN``, else None."""
+        if _meta_request(d) == request:
+            return json.loads((d / "meta.json").read_text())
+        if self._reused(d, request):
+            return json.loads((d / "meta.json").read_text())
+        return None
+
+    def _reused(self, d: Path, request: dict) -> bool:
+        """Copy a model of the same name and request from another run directory (``--reuse RUN``)."""
         src = None if self.reuse is None else self.reuse / "models" / d.name
-        if src is None or not (src / "meta.json").is_file():
+        if src is None or _meta_request(src) != request:
             return False
+        shutil.rmtree(d, ignore_errors=True)
         shutil.copytree(src, d)
         meta = json.loads((d / "meta.json").read_text())
         for k in ("policy", "ckpt_dir"):  # paths inside the copied directory
@@ -186,6 +204,18 @@ class Context:
         (d / "numbers.json").write_text(json.dumps(numbers, indent=2, default=float))
         (d / "section.md").write_text(section)
         self.numbers[name] = numbers
+
+
+def _request(scenario: Path, **settings) -> dict:
+    """What a cached model was made from (compared after a JSON round trip)."""
+    return json.loads(json.dumps({"scenario": Path(scenario).read_text(), **settings}))
+
+
+def _meta_request(d: Path) -> dict | None:
+    try:
+        return json.loads((d / "meta.json").read_text()).get("request")
+    except (OSError, ValueError):
+        return None
 
 
 def write_csv(path: Path, header: list[str], rows) -> None:

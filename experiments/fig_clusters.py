@@ -109,7 +109,8 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               f"PPO x{growth['ppo']:.2f} ({fmt_ci(growth_ci['ppo'])}), proposed x{growth['proposed']:.2f} "
               f"({fmt_ci(growth_ci['proposed'])}). Epochs to converge: where a run's held-out utility reaches 95% "
               f"of its own plateau (the mean of its last three evaluations) for good, interpolated between "
-              f"evaluations (`harness.epochs_to_converge`). With {sz.sweep_epochs} epochs per run the plateau is "
-              f"the end of a short run.", ""]
+              f"evaluations (`harness.epochs_to_converge`); a later dip below that level moves it past the dip, "
+              f"and the growth divides by at least one epoch. With {sz.sweep_epochs} epochs per run the plateau "
+              f"is the end of a short run.", ""]
     ctx.record(NAME7, nums7, "\n".join(lines))
     return {"fig5": nums5, "fig7": nums7}

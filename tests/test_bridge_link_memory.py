@@ -116,6 +116,8 @@ def test_duplication_counted_both_sides():
     # the lockstep barrier's one-counter read agrees with the full stats, duplicates not counted
     assert send.count("transmitted_distinct") == s["transmitted_distinct"] == 2000 < s["transmitted"]
     assert all(send.count(k) == s[k] for k in FaultyLink.COUNTERS) and recv.count("duplicates") == r["duplicates"]
+    with pytest.raises(KeyError):
+        send.count("transmitted_distnct")  # a misspelt counter is an error, not a silent 0
 
 
 def test_rate_limit_spaces_messages_and_queue_limit_overflows():

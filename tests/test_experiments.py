@@ -65,6 +65,36 @@ def test_live_results_are_kept_and_reused_only_for_the_same_request(tmp_path, mo
     assert len(calls) == 3 and json.loads((d / "result.json").read_text())["request"]["flights"] == 3
 
 
+def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypatch):
+    """A cached PPO model is used again only if it was trained with the same settings (here:
+    another evaluation step retrains), and ``--reuse`` copies only a model of the same request."""
+    import dataclasses
+
+    from experiments import common
+    from experiments.harness import TrainSpec
+
+    calls = []
+
+    def fake_train(algo, scenario, out, seed, spec, progress=""):
+        calls.append(spec.eval_every)
+        out.mkdir(parents=True, exist_ok=True)
+        return {"policy": str(out / "policy.pt"), "curve": [(0, 0.1), (spec.epochs, 0.2)]}
+
+    monkeypatch.setattr(common, "train", fake_train)
+    spec = TrainSpec(epochs=4, eval_every=2)
+    a = common.Context(common.SIZES["quick"], tmp_path / "a")
+    a.ppo(0, spec=spec)
+    a.ppo(0, spec=spec)
+    assert calls == [2]
+    a.ppo(0, spec=dataclasses.replace(spec, eval_every=1))  # another request: trained afresh
+    assert calls == [2, 1]
+    b = common.Context(common.SIZES["quick"], tmp_path / "b", reuse=tmp_path / "a")
+    r = b.ppo(0, spec=dataclasses.replace(spec, eval_every=1))  # same request in the other run: copied
+    assert calls == [2, 1] and r["policy"] == str(tmp_path / "b" / "models" / "ppo_paper_s0" / "policy.pt")
+    b.ppo(0, spec=spec)  # not the request of the model there: trained
+    assert calls == [2, 1, 2]
+
+
 def test_epochs_to_converge_and_intervals():
     # plateau (0.5 + 0.49 + 0.5) / 3, target 95% of it: crossed on the line from (5, 0.2) to (10, 0.5)
     target = 0.95 * (0.5 + 0.49 + 0.5) / 3

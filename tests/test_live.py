@@ -150,10 +150,14 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
         # fly them) one must follow its actuations; the first may be the one it joined midway
         resumed, start = [], n_back
         for _ in range(3):
-            ph.wait_for("physical: flight", start=start, timeout=400)
-            done = [l for l in ph.lines[n_back:] if "physical: flight" in l]
-            start = n_back + max(i for i, l in enumerate(ph.lines[n_back:]) if "physical: flight" in l) + 1
-            resumed = [l for l in done if " twin 0 " not in l]
+            try:
+                ph.wait_for("physical: flight", start=start, timeout=400)
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}\n--- restarted twin:\n" + "\n".join(tw2.lines[-20:])) from None
+            lines = list(ph.lines[n_back:])  # one snapshot
+            done = [i for i, l in enumerate(lines) if "physical: flight" in l]
+            start = n_back + done[-1] + 1
+            resumed = [lines[i] for i in done if " twin 0 " not in lines[i]]
             if resumed:
                 break
         assert resumed, "\n".join(ph.lines[-20:]) + "\n--- restarted twin:\n" + "\n".join(tw2.lines[-20:])
