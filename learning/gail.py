@@ -77,6 +77,16 @@ class GAILConfig:
     demo_window: int = 0
     """Train on the most recent ``demo_window`` demonstrations only (0 = all of them; not in the
     paper).  A twin whose DBS changed its intent otherwise keeps imitating the old flights."""
+    detect_change: bool = False
+    """Find the DBS's intent changes in its demonstrations instead of being told (not in the
+    paper): a batch of at least ``change_batch`` newly arrived demonstrations that visits the
+    clusters significantly differently from the current regime's earlier ones (permutation
+    test, p < ``change_alpha``) starts a new regime, and training uses that regime's
+    demonstrations only (see :meth:`GailTrainer.detect_change`)."""
+    change_batch: int = 10
+    """New demonstrations needed before they are tested against the regime's earlier ones."""
+    change_alpha: float = 0.001
+    """Significance level of the change test (it runs once per batch of new demonstrations)."""
     bc_epochs: int = 0
     """Optional behaviour-cloning warm start of the policy on the demos, in passes (not in
     the paper; 0 = off, the reported runs use 0)."""
@@ -156,6 +166,11 @@ class GailTrainer:
         self._actor = copy.deepcopy(self.model.actor).eval()
         self.epoch = 0
         self._bc_done = False
+        self.regime_start = 0
+        """Index (into ``demos``) of the first demonstration of the current intent regime."""
+        self._tested = 0  # demonstrations up to here have been through the change test
+        self.changes: list[dict] = []
+        """Detected changes: epoch, regime start, p-value, held-out and new agreement."""
 
     # -- demonstrations -------------------------------------------------------------------
     def add_demonstrations(self, demos) -> int:
@@ -169,12 +184,69 @@ class GailTrainer:
             self._expert = None
             return len(self.demos)
 
+    CHANGE_REFERENCE = 500
+    """The change test compares new demonstrations with at most this many of the regime's latest."""
+
     def _window(self) -> list[Demo]:  # the caller holds the lock
+        d = self.demos[self.regime_start:] if self.cfg.detect_change else self.demos
         w = self.cfg.demo_window
-        return self.demos[-w:] if w else self.demos
+        return d[-w:] if w else d
+
+    def detect_change(self) -> dict | None:
+        """Test the demonstrations that arrived since the last test against the current
+        regime's earlier ones; on a significant difference, start a new regime at the first
+        of them.
+
+        What is compared is what the intent decides and the twin can see: which clusters a
+        flight visits (one 0/1 column per action).  The statistic is the sum over columns of
+        the squared difference of the two visit frequencies over its pooled binomial variance;
+        its null distribution comes from 4000 permutations of the flights (seeded by the
+        trainer's seed and the count).  It needs no trained policy.  A change of the world
+        that changes where the expert flies (a moved request peak) is found too: the old
+        flights are then dropped as well.  Runs at the start of every epoch when
+        ``detect_change`` is on; returns the change found, if any."""
+        c = self.cfg
+        with self._lock:
+            n = len(self.demos)
+            start = max(self._tested, self.regime_start)
+            new = self.demos[start:]
+            ref = self.demos[max(self.regime_start, start - self.CHANGE_REFERENCE):start]
+        if len(new) < c.change_batch:
+            return None
+        self._tested = n
+        if len(ref) < c.change_batch:  # too little to compare with: they join the regime
+            return None
+        n_act = self.env.n_actions
+        x = np.array([np.bincount(d.actions, minlength=n_act) > 0 for d in ref + new], float)
+        k = len(ref)
+
+        def stat(a, b):  # a, b: (..., flights, actions)
+            pool = (a.sum(-2) + b.sum(-2)) / (a.shape[-2] + b.shape[-2])
+            var = pool * (1 - pool) * (1 / a.shape[-2] + 1 / b.shape[-2])
+            d2 = (a.mean(-2) - b.mean(-2)) ** 2
+            return np.where(var > 1e-12, d2 / np.maximum(var, 1e-12), 0.0).sum(-1)
+
+        obs = float(stat(x[:k], x[k:]))
+        rng = np.random.default_rng([self.seed, n])
+        hits = 0
+        for _ in range(8):  # 8 x 500 permutations, in chunks to bound memory
+            idx = rng.permuted(np.tile(np.arange(len(x)), (500, 1)), axis=1)
+            xp = x[idx]
+            hits += int(np.sum(stat(xp[:, :k], xp[:, k:]) >= obs - 1e-9))
+        p = (1 + hits) / (1 + 4000)
+        if p >= c.change_alpha:
+            return None
+        change = {"epoch": self.epoch, "regime_start": start, "p": p, "statistic": obs, "reference": k,
+                  "new": len(new)}
+        with self._lock:
+            self.regime_start = start
+            self._expert = None
+        self.changes.append(change)
+        return change
 
     def training_demos(self) -> list[Demo]:
-        """The demonstrations the next epoch trains on (the ``demo_window`` most recent)."""
+        """The demonstrations the next epoch trains on (with ``detect_change``, the current
+        regime's; of those, the ``demo_window`` most recent)."""
         with self._lock:
             return list(self._window())
 
@@ -207,6 +279,7 @@ class GailTrainer:
 
     def train_epoch(self) -> dict:
         """One epoch: generator rollout, ``disc_updates`` discriminator steps, PPO on the logit reward."""
+        change = self.detect_change() if self.cfg.detect_change else None
         expert = self._expert_arrays()
         if expert is None:
             raise RuntimeError("no demonstrations yet: call add_demonstrations() first")
@@ -246,6 +319,8 @@ class GailTrainer:
         with self._lock:
             self._actor = copy.deepcopy(self.model.actor).eval()
         agree = self.expert_agreement()
+        if change is not None:
+            stats["change_p"] = change["p"]
         return {"epoch": self.epoch, "disc_reward": float(rew.mean()),
                 "episode_length": float(ro.lengths.mean()) if len(ro.lengths) else float("nan"),
                 "expert_agreement": agree, **stats, **parts}
@@ -282,6 +357,7 @@ class GailTrainer:
                  "rng": self.rng.bit_generator.state, "env_rng": self.env.rng.bit_generator.state,
                  "replay": (self.replay_obs[: self.replay_n].copy(), self.replay_act[: self.replay_n].copy(),
                             self.replay_i), "bc_done": self._bc_done, "demos": demos,
+                 "regime": {"start": self.regime_start, "tested": self._tested, "changes": self.changes},
                  "config": dataclasses.asdict(self.cfg), "seed": self.seed}
         torch.save(state, directory / "checkpoint.pt")
         (directory / "hyperparameters.json").write_text(self.cfg.to_json())
@@ -301,6 +377,9 @@ class GailTrainer:
         self.replay_n = len(ra)
         self.replay_obs[: self.replay_n], self.replay_act[: self.replay_n], self.replay_i = ro, ra, ri
         self._bc_done = d["bc_done"]
+        reg = d.get("regime", {})
+        self.regime_start, self._tested = int(reg.get("start", 0)), int(reg.get("tested", 0))
+        self.changes = list(reg.get("changes", []))
         with self._lock:
             self.demos = [Demo.from_msg(m) for m in d["demos"]]
             self._expert = None

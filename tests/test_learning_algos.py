@@ -5,6 +5,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -148,6 +149,38 @@ def test_demo_window_trains_on_the_most_recent_demonstrations(twin, demos):
     np.testing.assert_array_equal(eo.numpy(), np.concatenate([d.obs for d in demos[7:12]]))
     tr.train_epoch()
     assert GailTrainer(twin, dataclasses.replace(cfg, demo_window=0), seed=0).training_demos() == []
+
+
+def test_change_detector_finds_an_intent_change_and_not_more_of_the_same(sc, twin, demos):
+    """New demonstrations against the regime's earlier ones: more flights of the same intent
+    join the regime; flights under rolled weights (other clusters favoured) start a new one,
+    and training then uses only them; the regime survives a checkpoint round trip."""
+    from learning.experts import demo_seeds
+
+    cfg = GAILConfig(ppo=dataclasses.replace(TINY, train_worlds=16, steps_per_epoch=200), disc_updates=1,
+                     detect_change=True, change_batch=20)
+    tr = GailTrainer(twin, cfg, seed=0)
+    tr.add_demonstrations(demos[:100])
+    tr.train_epoch()  # nothing before them: the first 100 are the regime
+    tr.add_demonstrations(demos[100:150])  # the same intent
+    tr.train_epoch()
+    assert tr.changes == [] and tr.regime_start == 0 and tr.training_demos() == demos[:150]
+    w = np.roll(np.asarray(sc.intent.weights, float), -1)
+    after = expert_demos(sc.with_intent(list(w)), seeds=demo_seeds(sc, 200)[150:])
+    tr.add_demonstrations(after[:10])
+    tr.train_epoch()  # fewer than change_batch new ones: not tested yet
+    assert tr.regime_start == 0
+    tr.add_demonstrations(after[10:])
+    m = tr.train_epoch()
+    assert tr.regime_start == 150 and len(tr.changes) == 1 and m["change_p"] < cfg.change_alpha
+    assert tr.changes[0]["new"] == 50 and tr.changes[0]["reference"] == 150
+    assert tr.training_demos() == after
+    with tempfile.TemporaryDirectory() as d:
+        tr.save(d)
+        back = GailTrainer(twin, cfg, seed=0)
+        back.load(d)
+    assert back.regime_start == 150 and back.changes == tr.changes
+    assert [d.seed for d in back.training_demos()] == [d.seed for d in after]
 
 
 def test_ppo_tiny_run_improves(sc, pool):

@@ -40,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-worlds", type=int, default=None, help="synthetic training worlds (default 4096)")
     ap.add_argument("--demo-window", type=int, default=0, metavar="N",
                     help="train on the N most recent demonstrations only (default 0: all; all stay stored)")
+    ap.add_argument("--detect-change", action="store_true",
+                    help="find the DBS's intent changes in its demonstrations (a batch of new flights that visits "
+                         "the clusters significantly differently) and train on the flights since the last one only")
     ap.add_argument("--checkpoint-every", type=int, default=5, help="epochs between checkpoints (default 5)")
     ap.add_argument("--exit-idle", type=float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
@@ -66,7 +69,7 @@ def main(argv=None) -> int:
     except StartError as e:
         print(e, file=sys.stderr)
         return 2
-    cfg = GAILConfig(reward=args.reward, demo_window=args.demo_window)
+    cfg = GAILConfig(reward=args.reward, demo_window=args.demo_window, detect_change=args.detect_change)
     ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
                 if v is not None}
     if ppo_over:
