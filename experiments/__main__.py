@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .common import SIZES, Context
-    from .harness import ROOT, UsageError, ensure_key, log
+    from .harness import ROOT, WORK, UsageError, ensure_key, log
 
     try:
         size = "quick" if args.quick else (args.size or "full")
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         seen.append(w)
         mod = importlib.import_module(f".{FIGS[w]}", __package__)
         log(f"{w} ({FIGS[w]}) ...")
-        t0 = time.monotonic()
+        t0, work0 = time.monotonic(), WORK["done"]
         cut = walls.setdefault("interrupted", {})  # time spent by runs of a figure that died before the end
         try:
             mod.run(ctx)
@@ -88,8 +88,11 @@ def main(argv=None) -> int:
             wall_file.write_text(json.dumps(walls, indent=2))
             raise
         spent, before = time.monotonic() - t0, cut.pop(w, 0.0)
-        walls[w] = round(spent + before, 1)
-        log(f"{w} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
+        if WORK["done"] == work0 and w in walls:  # everything read back: keep the time of the run that made it
+            log(f"{w} re-read from the kept results in {spent:.0f} s (it took {walls[w]:.0f} s to make)")
+        else:
+            walls[w] = round(spent + before, 1)
+            log(f"{w} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
         wall_file.write_text(json.dumps(walls, indent=2))
     from . import report
 
@@ -98,7 +101,7 @@ def main(argv=None) -> int:
     ran = f"wall time of this invocation {total:.0f} s" if what else "report rebuilt from the figures' outputs"
     header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
               f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; {ran}; "
-              f"per figure, as last run on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in done.items())
+              f"per figure, the wall time of the run that computed it on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in done.items())
               + f" (sum {sum(done.values()):.0f} s). Sizes: experiments/common.py.")
     path = report.write(out, header)
     log(f"report: {path}")

@@ -26,7 +26,7 @@ import dataclasses
 import numpy as np
 
 from .common import PAPER, SHIFT, Context, plt, write_csv
-from .harness import TwinOptions, fmt_ci, log, mean_ci
+from .harness import TwinOptions, did_work, fmt_ci, log, mean_ci
 
 NAME = "fig2_shift"
 NAME_INTENT = "fig2b_intent_shift"
@@ -48,7 +48,12 @@ def scenarios(kind: str):
     return before, intent_after(before), load(PAPER, role="twin")  # the world itself does not change
 
 
-def curve(algo: str, seed: int, ctx: Context, kind: str = "requests") -> list[tuple[int, float]]:
+def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
+          found: list | None = None) -> list[tuple[int, float]]:
+    """Held-out utility per epoch of ``algo`` (``ppo``, ``proposed``, ``proposed_window``: trains
+    on the ``shift_demos`` most recent demonstrations only, ``proposed_detect``: finds the change
+    in its demonstrations itself, ``GAILConfig.detect_change``); the changes a detecting twin
+    found are appended to ``found``."""
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
     from learning.gail import GAILConfig, GailTrainer
@@ -56,16 +61,17 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests") -> list[tu
     from learning.vec_env import WorldPool, train_seeds
     from physical.scenario import load
 
+    did_work()  # the curves are not kept: every run of the figure trains them
     sz = ctx.size
     before, after, twin_after = scenarios(kind)
     cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
                               train_worlds=sz.ppo.train_worlds)
     if algo == "ppo":
         tr = PPOTrainer(before, cfg, seed=seed)
-    else:  # proposed, or proposed_window: trains on the shift_demos most recent demonstrations only
+    else:
         window = sz.shift_demos if algo == "proposed_window" else 0
-        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window),
-                         seed=seed)
+        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
+                                                              detect_change=algo == "proposed_detect"), seed=seed)
         tr.add_demonstrations(expert_demos(before, n=sz.shift_demos))
     pools = {"before": eval_pool(before, sz.eval_seeds), "after": eval_pool(after, sz.eval_seeds)}
     out = []
@@ -83,6 +89,8 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests") -> list[tu
             log(f"[{NAME}:{kind}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
         if e < sz.shift_pre + sz.shift_post:
             tr.train_epoch()
+    if found is not None and algo == "proposed_detect":
+        found += tr.changes
     return out
 
 
@@ -116,8 +124,9 @@ def run(ctx: Context) -> dict:
 def run_kind(ctx: Context, kind: str) -> dict:
     sz = ctx.size
     name = NAME if kind == "requests" else NAME_INTENT
-    algos = ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ())
-    cs = {a: {s: curve(a, s, ctx, kind) for s in sz.seeds} for a in algos}
+    algos = ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
+    found = {s: [] for s in sz.seeds}
+    cs = {a: {s: curve(a, s, ctx, kind, found[s]) for s in sz.seeds} for a in algos}
     d = ctx.fig_dir(name)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])
@@ -127,15 +136,18 @@ def run_kind(ctx: Context, kind: str) -> dict:
     # 1 - A_proposed / A_PPO on the seed means (undefined when PPO loses nothing)
     a_p, a_q = nums["proposed"]["area_loss"][0], nums["ppo"]["area_loss"][0]
     nums["less_loss"] = 1 - a_p / a_q if a_q > 1e-9 else float("nan")
-    if "proposed_window" in nums:
-        a_w = nums["proposed_window"]["area_loss"][0]
-        nums["less_loss_window"] = 1 - a_w / a_q if a_q > 1e-9 else float("nan")
+    for a in ("proposed_window", "proposed_detect"):
+        if a in nums:
+            a_w = nums[a]["area_loss"][0]
+            nums["less_loss" + a[len("proposed"):]] = 1 - a_w / a_q if a_q > 1e-9 else float("nan")
+    nums["changes_found"] = {str(s): found[s] for s in sz.seeds}
     nums["planner"] = levels
     nums["per_seed"] = per
     p = plt()
     fig, ax = p.subplots(figsize=(6, 4))
     labels = {"ppo": "PPO", "proposed": "proposed (GAIL twin)",
-              "proposed_window": f"proposed, last {sz.shift_demos} demos only"}
+              "proposed_window": f"proposed, last {sz.shift_demos} demos only",
+              "proposed_detect": "proposed, finds the change itself"}
     for a in algos:
         lab = labels[a]
         ep = np.array([e for e, _ in cs[a][sz.seeds[0]]])
@@ -162,6 +174,8 @@ def run_kind(ctx: Context, kind: str) -> dict:
                   f"{list(sz.seeds)}; weights rolled by one cluster; PPO's reward takes the new weights, the twin "
                   f"receives {sz.shift_demos} demonstrations flown under them and keeps its old ones; the window variant trains on "
                   f"the {sz.shift_demos} most recent only)")
+    title = title[:-1] + ("; the detecting variant is told nothing: it tests each batch of new demonstrations "
+                          "against its earlier ones, `GAILConfig.detect_change`)")
     lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | " + " | ".join(labels[a] for a in algos) + " |",
              "|---" * (len(algos) + 1) + "|"]
     lines += [f"| {lab} | " + " | ".join(fmt_ci(nums[a][k]) for a in algos) + " |" for k, lab in rows]
@@ -169,6 +183,10 @@ def run_kind(ctx: Context, kind: str) -> dict:
               f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
               f"{nums['less_loss']:.2f}" + (" (PPO lost nothing: undefined)" if np.isnan(nums['less_loss']) else "")
               + "." + (f" With the window ({labels['proposed_window']}, `GAILConfig.demo_window`): "
-                       f"{nums['less_loss_window']:.2f}." if "less_loss_window" in nums else ""), ""]
+                       f"{nums['less_loss_window']:.2f}." if "less_loss_window" in nums else "")
+              + f" Finding the change itself ({labels['proposed_detect']}): {nums['less_loss_detect']:.2f}; "
+              + "changes found (seed: epoch of the test, demonstrations kept from index, p): "
+              + ("; ".join(f"{s}: " + (", ".join(f"epoch {c['epoch']}, from {c['regime_start']}, p {c['p']:.4f}"
+                                                  for c in found[s]) or "none") for s in sz.seeds)) + ".", ""]
     ctx.record(name, nums, "\n".join(lines))
     return nums

@@ -57,6 +57,16 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+WORK = {"done": 0}
+"""How many pieces of work (a training run, a live run, an offline evaluation of many worlds)
+this process has actually done rather than read back from a run directory: a figure that
+did none was only re-read, so its wall time is not the time it takes (``experiments``)."""
+
+
+def did_work() -> None:
+    WORK["done"] += 1
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -177,6 +187,7 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
     from physical.scenario import load
 
     ensure_key()
+    did_work()
     out = Path(out_dir)
     for sub in ("physical", "twin"):
         shutil.rmtree(out / sub, ignore_errors=True)
@@ -322,6 +333,7 @@ def _run_method(method, base_scenario, out_dir: Path, flights, ppo_policy, twin,
                 extra_tables, events) -> dict:
     from physical.scenario import load
 
+    did_work()
     if method == "brute_force":
         tables = dict(extra_tables or {})
         path = write_scenario(out_dir / "scenario.toml", base_scenario, tables, events) if (tables or events) \
@@ -371,6 +383,7 @@ def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec
     from learning.ppo import PPOConfig, PPOTrainer
     from physical.scenario import load
 
+    did_work()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sc = load(scenario, role="physical")

@@ -72,6 +72,11 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}"
                      + (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
                         f" (less loss than PPO: {100 * f2b['less_loss_window']:.0f}%)" if "proposed_window" in f2b else "")
+                     + (f", proposed finding the change in its demonstrations itself (`detect_change`) "
+                        f"{_ci(f2b['proposed_detect']['area_loss'])} (less loss than PPO: "
+                        f"{100 * f2b['less_loss_detect']:.0f}%; changes found in "
+                        f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds)"
+                        if "proposed_detect" in f2b else "")
                      + ". A change that makes the learned policy wrong, which the request shift did not."))
     if f5:
         r = f5["proposed_over"]

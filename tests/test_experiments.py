@@ -150,6 +150,12 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     links = _rows(out / "fig8_links" / "utility_vs_faults.csv")
     air = {(r["value"], r["method"]): float(r["mean"]) for r in links if r["sweep"] == "air_loss"}
     assert air[("1", "proposed")] == pytest.approx(air[("1", "ppo_delayed")])
+    # a second run of a figure reads everything back and keeps the wall time of the run that made it
+    walls = json.loads((out / "wall_times.json").read_text())
+    p2 = subprocess.run([sys.executable, "-m", "experiments", "fig3", "--quick", "--out", str(out)], cwd=ROOT,
+                        capture_output=True, text=True, timeout=300)
+    assert p2.returncode == 0 and "fig3 re-read from the kept results" in p2.stderr, p2.stderr[-2000:]
+    assert json.loads((out / "wall_times.json").read_text())["fig3"] == walls["fig3"] > 0
     # the trained models are the run's own: the twin learned from demonstrations over the link
     twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
     assert twin_meta["epochs"] >= 1 and 0.9 * twin_meta["historical"] <= twin_meta["demos_received"] <= \
