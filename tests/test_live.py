@@ -78,8 +78,11 @@ def test_same_seed_same_trajectories_and_forged_actuations_change_nothing(tmp_pa
     for f in fl:  # every flight ends home within E and T
         assert f["energy_wh"] <= 100.0 + 1e-6 and f["duration_s"] <= 3600.0 + 1e-6
     auth = flights(forged)[-1]["auth"]
-    assert auth["bad_tag"] >= 3 and auth["replay"] >= 3, auth
-    assert flights(clean)[-1]["auth"]["bad_tag"] == 0
+    # the replays are refused as replays, or as stale when the flight has moved on by more than
+    # the age limit before they arrive (which of the two depends on how fast the run goes)
+    assert auth["bad_tag"] >= 3 and auth["replay"] + auth["stale"] >= 3, auth
+    clean_auth = flights(clean)[-1]["auth"]
+    assert clean_auth["bad_tag"] == clean_auth["replay"] == clean_auth["stale"] == 0, clean_auth
 
 
 def test_partition_falls_back_then_twin_resumes(tmp_path):
