@@ -129,7 +129,9 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
     e = env()
     state = tmp_path / "twin"
     tw = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
-    ph = physical(sc, tmp_path / "phys", port, e, 200)  # more flights than the test will see
+    # far more flights than the test will see: without the twin, lockstep flights go by in a tenth of a
+    # second each, and a loaded machine may take a minute to restart the twin
+    ph = physical(sc, tmp_path / "phys", port, e, 100_000)
     tw2 = None
     try:
         ph.wait_for("flight   1 ", timeout=400)
