@@ -73,7 +73,7 @@ SIZES = {
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
-                   eval_seeds=200, cdf_flights=500, flights=10, shift_pre=25, shift_post=20, shift_demos=150,
+                   eval_seeds=200, cdf_flights=500, flights=30, shift_pre=25, shift_post=20, shift_demos=150,
                    clusters=(2, 4, 6, 8, 10), live_seeds=(0, 1, 2), sweep_seeds=(0, 1, 2), sweep_epochs=25,
                    cluster_flights=10, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
                    noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0)),

@@ -152,7 +152,7 @@ def run_kind(ctx: Context, kind: str) -> dict:
         lab = labels[a]
         ep = np.array([e for e, _ in cs[a][sz.seeds[0]]])
         u = np.array([[x for _, x in cs[a][s]] for s in sz.seeds])
-        ax.plot(ep, u.mean(0), label=lab)
+        ax.plot(ep, u.mean(0), label=lab, ls="--" if a == "proposed_detect" else "-")  # dashed: it may lie on the window's
         ax.fill_between(ep, u.min(0), u.max(0), alpha=0.2)
     ax.step([0, sz.shift_pre, sz.shift_pre + sz.shift_post], [levels["before"], levels["after"], levels["after"]],
             where="post", color="k", ls=":", lw=1, label="exact planner")
