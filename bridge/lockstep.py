@@ -184,6 +184,7 @@ class LockstepFollower:
         self.last_n = 0
         self._last_ack: ClockAck | None = None
         self._base: dict[str, int] | None = None
+        self._joined_mid_run = False
         self.instance = uuid.uuid4().hex[:12]
         self.last_tick_wall = None
         self._ticks: list[ClockTick] = []
@@ -208,16 +209,27 @@ class LockstepFollower:
                 self._cond.wait(timeout)
             if not self._ticks:
                 return False
-            tick = self._ticks.pop(0)
+            if self._base is None and self._ticks[-1].n > 1:
+                # joining a run under way: only the newest tick matters (the master, not yet
+                # waiting for us, may have flown on; older ticks are history)
+                tick = self._ticks[-1]
+                self._ticks.clear()
+            else:
+                tick = self._ticks.pop(0)
         if tick.n <= self.last_n:  # a resent tick: repeat the ack if it was the last one
             if tick.n == self.last_n and self._last_ack is not None:
                 self.transport.publish(keys.clock(self.fleet, "ack"), encode(self._last_ack))
             return True
         if self._base is None:  # joined mid-run: what was sent before we listened never comes
-            self._base = {k: max(0, int(v) - self.in_links[k].received_from(tick.src)) for k, v in tick.sent.items()
-                          if k in self.in_links}
+            self._rebase(tick)
+            self._joined_mid_run = tick.n > 1
         want = {k: int(v) - self._base.get(k, 0) for k, v in tick.sent.items()}
-        _wait_received(self.in_links, want, tick.src, time.monotonic() + self.wait_s)
+        if not _wait_received(self.in_links, want, tick.src, time.monotonic() + self.wait_s) and self._joined_mid_run:
+            # the base was taken while the master was not yet waiting for us, so payloads of
+            # later steps were counted as if sent before the tick: wanting them again would
+            # stall every step.  Take the base again, now that the master waits.
+            self._rebase(tick)
+            log.warning("lockstep: receive counts re-based at step %d (joined a run under way)", tick.n)
         if tick.t > self.clock.now():
             self.clock.set(tick.t)
         self.on_step(tick.t)
@@ -230,6 +242,10 @@ class LockstepFollower:
         self.steps += 1
         self.last_tick_wall = time.monotonic()
         return True
+
+    def _rebase(self, tick: ClockTick) -> None:
+        self._base = {k: max(0, int(v) - self.in_links[k].received_from(tick.src)) for k, v in tick.sent.items()
+                      if k in self.in_links}
 
     def close(self) -> None:
         self._sub.close()
