@@ -12,7 +12,7 @@ import csv
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -95,11 +95,9 @@ class Context:
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path = PAPER, tag: str = "paper", spec: TrainSpec | None = None) -> dict:
         """A PPO policy (trained once per run and cached): ``{"policy", "curve", ...}``."""
-        import dataclasses
-
         spec = spec or self.size.ppo
         d = self.models / f"ppo_{tag}_s{seed}"
-        request = _request(scenario, seed=seed, **dataclasses.asdict(spec))
+        request = _request(scenario, seed=seed, **asdict(spec))
         kept = self._kept(d, request)
         if kept is not None:
             return kept
