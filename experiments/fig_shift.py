@@ -136,10 +136,9 @@ def run_kind(ctx: Context, kind: str) -> dict:
     # 1 - A_proposed / A_PPO on the seed means (undefined when PPO loses nothing)
     a_p, a_q = nums["proposed"]["area_loss"][0], nums["ppo"]["area_loss"][0]
     nums["less_loss"] = 1 - a_p / a_q if a_q > 1e-9 else float("nan")
-    for a in ("proposed_window", "proposed_detect"):
+    for a, key in (("proposed_window", "less_loss_window"), ("proposed_detect", "less_loss_detect")):
         if a in nums:
-            a_w = nums[a]["area_loss"][0]
-            nums["less_loss" + a[len("proposed"):]] = 1 - a_w / a_q if a_q > 1e-9 else float("nan")
+            nums[key] = 1 - nums[a]["area_loss"][0] / a_q if a_q > 1e-9 else float("nan")
     nums["changes_found"] = {str(s): found[s] for s in sz.seeds}
     nums["planner"] = levels
     nums["per_seed"] = per
@@ -169,13 +168,14 @@ def run_kind(ctx: Context, kind: str) -> dict:
             ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
             ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
             ("drop_raw", "drop of U itself (includes the environment's own loss)")]
-    title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)})" if kind == "requests"
+    detect = ("the detecting variant is told nothing: it tests each batch of new demonstrations against its "
+              "earlier ones, `GAILConfig.detect_change`")
+    title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)}; {detect})"
+             if kind == "requests"
              else f"## Fig. 2b (beyond the paper's change): intent change after epoch {sz.shift_pre} (seeds "
                   f"{list(sz.seeds)}; weights rolled by one cluster; PPO's reward takes the new weights, the twin "
                   f"receives {sz.shift_demos} demonstrations flown under them and keeps its old ones; the window variant trains on "
-                  f"the {sz.shift_demos} most recent only)")
-    title = title[:-1] + ("; the detecting variant is told nothing: it tests each batch of new demonstrations "
-                          "against its earlier ones, `GAILConfig.detect_change`)")
+                  f"the {sz.shift_demos} most recent only; {detect})")
     lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | " + " | ".join(labels[a] for a in algos) + " |",
              "|---" * (len(algos) + 1) + "|"]
     lines += [f"| {lab} | " + " | ".join(fmt_ci(nums[a][k]) for a in algos) + " |" for k, lab in rows]
