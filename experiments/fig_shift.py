@@ -8,7 +8,10 @@ the twin's synthetic worlds switch too (it mirrors the changed PNO properties) a
 ``shift_demos`` new demonstrations, the DBS's expert flights in the changed world.  Utility is
 measured every epoch on held-out worlds of the *current* environment.  Both learners are the
 same trainers the live system uses, driven here epoch by epoch (the shift needs the training
-loop, not the link).
+loop, not the link).  The epochs before the change are trained once per learner and seed and
+every curve of that learner goes on from their checkpoint (:func:`before_change`): the
+variants are compared on the same model at the change, and the run does not train the shared
+part seven times.
 
 The change lowers what any policy can reach (the exact planner's mean falls from about 0.41 to
 0.32 on these worlds), so the curves are also taken relative to the planner on the current
@@ -22,10 +25,13 @@ over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported bes
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import shutil
 
 import numpy as np
 
-from .common import PAPER, SHIFT, Context, plt, write_csv
+from .common import PAPER, SHIFT, Context, _request, plt, write_csv
 from .harness import TwinOptions, did_work, fmt_ci, log, mean_ci
 
 NAME = "fig2_shift"
@@ -48,50 +54,117 @@ def scenarios(kind: str):
     return before, intent_after(before), load(PAPER, role="twin")  # the world itself does not change
 
 
+LEARNERS = {"ppo": "ppo", "proposed": "gail", "proposed_window": "gail", "proposed_detect": "gail"}
+"""The learner behind each curve: the GAIL variants differ only in what they do with the
+demonstrations that arrive at the change."""
+
+
+def _trainer(algo: str, seed: int, ctx: Context):
+    """A fresh trainer of ``algo`` on the world before the change (the twin's with the
+    ``shift_demos`` demonstrations of the current intent added by the caller)."""
+    from learning.gail import GAILConfig, GailTrainer
+    from learning.ppo import PPOConfig, PPOTrainer
+    from physical.scenario import load
+
+    sz = ctx.size
+    cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
+                              train_worlds=sz.ppo.train_worlds)
+    if LEARNERS[algo] == "ppo":
+        return PPOTrainer(load(PAPER), cfg, seed=seed)
+    window = sz.shift_demos if algo == "proposed_window" else 0
+    return GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
+                                                            detect_change=algo == "proposed_detect"), seed=seed)
+
+
+def _settings(ctx: Context, seed: int) -> dict:
+    sz = ctx.size
+    return {"seed": seed, "shift_pre": sz.shift_pre, "shift_demos": sz.shift_demos, "eval_seeds": sz.eval_seeds,
+            "steps_per_epoch": sz.ppo.steps_per_epoch, "train_worlds": sz.ppo.train_worlds}
+
+
+def before_change(learner: str, seed: int, ctx: Context) -> dict:
+    """The ``shift_pre`` epochs before the change, which every curve of a learner shares (the
+    world, the demonstrations and the seed are the same; the GAIL variants only differ after
+    it): trained once per run and kept as a checkpoint the curves branch from.  ``{"curve":
+    held-out utility per epoch before the change, "ckpt_dir"}``."""
+    from learning.evaluate import eval_pool, evaluate_act
+    from learning.experts import expert_demos
+    from physical.scenario import load
+
+    sz = ctx.size
+    d = ctx.models / f"shift_before_{learner}_s{seed}"
+    request = _request(PAPER, learner=learner, **_settings(ctx, seed))
+    kept = ctx._kept(d, request)
+    if kept is not None:
+        return {**kept, "curve": [(int(e), float(u)) for e, u in kept["curve"]]}
+    did_work()
+    shutil.rmtree(d, ignore_errors=True)
+    # the twin's epochs before the change are the same with or without the change test (its
+    # first batch of demonstrations has nothing to be compared with): train them with it, so
+    # that the checkpoint knows those demonstrations were tested, and the other variants ignore that
+    tr = _trainer("ppo" if learner == "ppo" else "proposed_detect", seed, ctx)
+    if learner == "gail":
+        tr.add_demonstrations(expert_demos(load(PAPER), n=sz.shift_demos))
+    pool = eval_pool(load(PAPER), sz.eval_seeds)
+    out = []
+    for e in range(sz.shift_pre):
+        out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
+        if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
+            log(f"[{NAME}] {learner} seed {seed}: epoch {e} utility {out[-1][1]:.4f} (before the change)")
+        tr.train_epoch()
+    tr.save(d / "ckpt")
+    res = {"curve": out, "ckpt_dir": str(d / "ckpt"), "request": request}
+    _write_meta(d, res)
+    return res
+
+
+def _write_meta(d, res: dict) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "meta.tmp").write_text(json.dumps(res))
+    os.replace(d / "meta.tmp", d / "meta.json")  # a torn file would read as another request: made again
+
+
 def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
           found: list | None = None) -> list[tuple[int, float]]:
     """Held-out utility per epoch of ``algo`` (``ppo``, ``proposed``, ``proposed_window``: trains
     on the ``shift_demos`` most recent demonstrations only, ``proposed_detect``: finds the change
     in its demonstrations itself, ``GAILConfig.detect_change``); the changes a detecting twin
-    found are appended to ``found``."""
+    found are appended to ``found``.  The epochs before the change are :func:`before_change`'s;
+    the curve goes on from its checkpoint in a fresh trainer of ``algo``.  Kept in the run
+    directory (``models/shift_<kind>_<algo>_s<seed>``) for the same request."""
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
-    from learning.gail import GAILConfig, GailTrainer
-    from learning.ppo import PPOConfig, PPOTrainer
     from learning.vec_env import WorldPool, train_seeds
-    from physical.scenario import load
 
-    did_work()  # the curves are not kept: every run of the figure trains them
     sz = ctx.size
-    before, after, twin_after = scenarios(kind)
-    cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
-                              train_worlds=sz.ppo.train_worlds)
-    if algo == "ppo":
-        tr = PPOTrainer(before, cfg, seed=seed)
-    else:
-        window = sz.shift_demos if algo == "proposed_window" else 0
-        tr = GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
-                                                              detect_change=algo == "proposed_detect"), seed=seed)
-        tr.add_demonstrations(expert_demos(before, n=sz.shift_demos))
-    pools = {"before": eval_pool(before, sz.eval_seeds), "after": eval_pool(after, sz.eval_seeds)}
-    out = []
-    for e in range(sz.shift_pre + sz.shift_post + 1):
-        if e == sz.shift_pre:
-            if algo == "ppo":
-                tr.env.set_pool(WorldPool(after, train_seeds(after, cfg.train_worlds), None, after.intent.weights))
-            else:
-                tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, cfg.train_worlds), None, None))
-                tr.add_demonstrations(expert_demos(after, n=sz.shift_demos))
-            tr.env.reset()
-        pool = pools["before" if e < sz.shift_pre else "after"]
-        out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
-        if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
-            log(f"[{NAME}:{kind}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
-        if e < sz.shift_pre + sz.shift_post:
-            tr.train_epoch()
+    d = ctx.models / f"shift_{kind}_{algo}_s{seed}"
+    request = _request(PAPER, algo=algo, kind=kind, shift_post=sz.shift_post, **_settings(ctx, seed))
+    kept = ctx._kept(d, request)
+    if kept is None:
+        pre = before_change(LEARNERS[algo], seed, ctx)
+        did_work()
+        _, after, twin_after = scenarios(kind)
+        tr = _trainer(algo, seed, ctx)
+        tr.load(pre["ckpt_dir"])  # the model, optimisers, generators and (GAIL) demonstrations at the change
+        if algo == "ppo":
+            tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
+        else:
+            tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
+            tr.add_demonstrations(expert_demos(after, n=sz.shift_demos))
+        tr.env.reset()
+        pool = eval_pool(after, sz.eval_seeds)
+        out = list(pre["curve"])
+        for e in range(sz.shift_pre, sz.shift_pre + sz.shift_post + 1):
+            out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
+            if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
+                log(f"[{NAME}:{kind}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
+            if e < sz.shift_pre + sz.shift_post:
+                tr.train_epoch()
+        kept = {"curve": out, "found": list(getattr(tr, "changes", [])), "request": request}
+        _write_meta(d, kept)
     if found is not None and algo == "proposed_detect":
-        found += tr.changes
-    return out
+        found += kept["found"]
+    return [(int(e), float(u)) for e, u in kept["curve"]]
 
 
 def planner_levels(ctx: Context, kind: str = "requests") -> dict:

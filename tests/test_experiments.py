@@ -95,6 +95,33 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
     assert calls == [2, 1, 2]
 
 
+def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
+    """Fig. 2's curves of one learner go on from one checkpoint at the change; the detecting
+    twin still finds the intent change there (its checkpoint knows which demonstrations were
+    tested); a second run reads the curves back, and another post-change length trains only
+    the part after the change."""
+    import dataclasses
+
+    from experiments import common, fig_shift, harness
+
+    sz = dataclasses.replace(common.SIZES["quick"], seeds=(0,), shift_pre=2, shift_post=2, shift_demos=60, eval_seeds=20)
+    ctx = common.Context(sz, tmp_path / "run")
+    found = []
+    curves = {a: fig_shift.curve(a, 0, ctx, "intent", found) for a in ("ppo", "proposed", "proposed_detect")}
+    assert [e for e, _ in curves["ppo"]] == list(range(5))
+    assert curves["proposed"][:2] == curves["proposed_detect"][:2] == fig_shift.before_change("gail", 0, ctx)["curve"]
+    assert curves["ppo"][:2] == fig_shift.before_change("ppo", 0, ctx)["curve"]
+    assert len(found) == 1 and found[0]["epoch"] == 2 and found[0]["regime_start"] == 60 and found[0]["p"] < 0.001
+    work = harness.WORK["done"]
+    again = common.Context(sz, tmp_path / "run")
+    refound = []
+    assert fig_shift.curve("proposed_detect", 0, again, "intent", refound) == curves["proposed_detect"]
+    assert refound == found and harness.WORK["done"] == work  # read back
+    longer = common.Context(dataclasses.replace(sz, shift_post=3), tmp_path / "run")
+    c = fig_shift.curve("ppo", 0, longer, "intent")
+    assert len(c) == 6 and c[:2] == curves["ppo"][:2] and harness.WORK["done"] == work + 1  # the checkpoint was kept
+
+
 def test_epochs_to_converge_and_intervals():
     # plateau (0.5 + 0.49 + 0.5) / 3, target 95% of it: crossed on the line from (5, 0.2) to (10, 0.5)
     target = 0.95 * (0.5 + 0.49 + 0.5) / 3
