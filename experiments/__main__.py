@@ -10,6 +10,7 @@ Exit codes: 0 done, 2 bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -26,6 +27,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
     ap.add_argument("--out", default=None, metavar="DIR", help="run directory (default results/<size>)")
+    ap.add_argument("--clusters", default=None, metavar="N,N,...",
+                    help="Figs. 5/7 only: sweep these cluster counts of the size's (the others are left to another "
+                         "invocation on the same --out, which may run at the same time; a later fig5 without "
+                         "--clusters reads them all back and draws the figures)")
     ap.add_argument("--reuse", default=None, metavar="DIR", help="another run directory: copy its trained models (DIR/models/*) of the same name instead of "
                          "training (use one of the same size)")
     return ap
@@ -56,6 +61,17 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else ROOT / "results" / size
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out {out}: not a directory")
+        size_obj = SIZES[size]
+        if args.clusters is not None:
+            if what != ["fig5"]:
+                raise UsageError("--clusters: only with fig5 or fig7 alone")
+            try:
+                part = tuple(int(x) for x in args.clusters.split(","))
+            except ValueError:
+                raise UsageError(f"--clusters {args.clusters!r}: not a comma-separated list of cluster counts") from None
+            if not part or not set(part) <= set(size_obj.clusters):
+                raise UsageError(f"--clusters {args.clusters}: not among the {size} size's {list(size_obj.clusters)}")
+            size_obj = dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
         reuse = Path(args.reuse).resolve() if args.reuse else None
         if reuse is not None and not reuse.is_dir():
             raise UsageError(f"--reuse {reuse}: no such directory")
@@ -66,11 +82,9 @@ def main(argv=None) -> int:
     import json
 
     ensure_key()
-    ctx = Context(SIZES[size], out, reuse)
-    walls = {}
+    ctx = Context(size_obj, out, reuse)
     wall_file = out / "wall_times.json"
-    if wall_file.is_file():
-        walls = json.loads(wall_file.read_text())
+    suffix = f" (clusters {','.join(map(str, size_obj.clusters))})" if args.clusters is not None else ""
     t_all = time.monotonic()
     seen = []
     for w in what:
@@ -78,22 +92,37 @@ def main(argv=None) -> int:
             continue
         seen.append(w)
         mod = importlib.import_module(f".{FIGS[w]}", __package__)
-        log(f"{w} ({FIGS[w]}) ...")
+        key = w + suffix
+        log(f"{key} ({FIGS[w]}) ...")
         t0, work0 = time.monotonic(), WORK["done"]
-        cut = walls.setdefault("interrupted", {})  # time spent by runs of a figure that died before the end
         try:
             mod.run(ctx)
         except BaseException:
-            cut[w] = round(cut.get(w, 0.0) + time.monotonic() - t0, 1)
-            wall_file.write_text(json.dumps(walls, indent=2))
+            spent = time.monotonic() - t0
+
+            def cut(walls):  # time spent by runs of a figure that died before the end
+                c = walls.setdefault("interrupted", {})
+                c[key] = round(c.get(key, 0.0) + spent, 1)
+            _update_walls(wall_file, cut)
             raise
-        spent, before = time.monotonic() - t0, cut.pop(w, 0.0)
-        if WORK["done"] == work0 and w in walls:  # everything read back: keep the time of the run that made it
-            log(f"{w} re-read from the kept results in {spent:.0f} s (it took {walls[w]:.0f} s to make)")
-        else:
-            walls[w] = round(spent + before, 1)
-            log(f"{w} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
-        wall_file.write_text(json.dumps(walls, indent=2))
+        spent = time.monotonic() - t0
+        said = []
+
+        def finish(walls):
+            before = walls.setdefault("interrupted", {}).pop(key, 0.0)
+            if WORK["done"] == work0 and key in walls:  # everything read back: keep the time of the run that made it
+                said.append(f"{key} re-read from the kept results in {spent:.0f} s (it took {walls[key]:.0f} s to make)")
+                return
+            parts = [k for k in walls if k.startswith(f"{w} (clusters ")]
+            if WORK["done"] == work0 and parts and not suffix:  # drawn from parts swept by --clusters invocations
+                said.append(f"{key} drawn in {spent:.0f} s from the kept sweeps of " + ", ".join(parts))
+                return
+            walls[key] = round(spent + before, 1)
+            said.append(f"{key} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
+        walls = _update_walls(wall_file, finish)
+        log(said[0])
+    if not what:
+        walls = _update_walls(wall_file, lambda walls: None)
     from . import report
 
     total = round(time.monotonic() - t_all, 1)
@@ -106,6 +135,23 @@ def main(argv=None) -> int:
     path = report.write(out, header)
     log(f"report: {path}")
     return 0
+
+
+def _update_walls(path: Path, change) -> dict:
+    """Read ``wall_times.json``, apply ``change`` to it and write it back atomically: read just
+    before writing, so invocations on the same run directory at the same time (``--clusters``)
+    keep each other's entries (their figures are distinct keys)."""
+    import json
+
+    try:
+        walls = json.loads(path.read_text())
+    except (OSError, ValueError):
+        walls = {}
+    change(walls)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(walls, indent=2))
+    os.replace(tmp, path)
+    return walls
 
 
 if __name__ == "__main__":

@@ -135,11 +135,28 @@ def test_epochs_to_converge_and_intervals():
     assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
 
 
-@pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"]])
+@pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"],
+                                  ["fig3", "--clusters", "2"], ["fig5", "--quick", "--clusters", "3"],
+                                  ["fig5", "--clusters", "2,x"]])
 def test_bad_input_is_one_line_and_exit_2(args):
     p = subprocess.run([sys.executable, "-m", "experiments", *args], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
     assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("experiments: error:")
+
+
+def test_wall_times_of_parallel_invocations_are_merged(tmp_path):
+    """Two invocations on one run directory (``fig5 --clusters``) each re-read the file before
+    writing their own figure's time, so neither loses the other's."""
+    from experiments.__main__ import _update_walls
+
+    f = tmp_path / "wall_times.json"
+    _update_walls(f, lambda w: w.update({"fig5 (clusters 2)": 10.0}))
+    f.write_text(f.read_text().replace("10.0", "10.0, \"fig5 (clusters 10)\": 30.0"))  # the other one, meanwhile
+    walls = _update_walls(f, lambda w: w.setdefault("interrupted", {}).update({"fig3": 4.0}))
+    assert walls == {"fig5 (clusters 2)": 10.0, "fig5 (clusters 10)": 30.0, "interrupted": {"fig3": 4.0}}
+    assert json.loads(f.read_text()) == walls and sorted(p.name for p in tmp_path.iterdir()) == ["wall_times.json"]
+    f.write_text('{"fig1": ')  # torn: started afresh
+    assert _update_walls(f, lambda w: w.update({"fig1": 1.0})) == {"fig1": 1.0}
 
 
 def _rows(path: Path) -> list[dict]:
