@@ -57,18 +57,32 @@ def run(ctx: Context, data: dict | None = None) -> dict:
         r = [mean["proposed"][n][0] / max(mean[b][n][0], 1e-9) for n in sz.clusters]
         ratio[b] = {"per_n": dict(zip(sz.clusters, r)), "mean": float(np.mean(r)), "max": float(np.max(r)),
                     "min": float(np.min(r))}
-    nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in METHODS}, "proposed_over": ratio}
+    # each seed flies its own worlds, so the intervals above include how hard those worlds were;
+    # a ratio on the same worlds (per seed, then t across seeds) leaves that out
+    def paired(m, b, n):
+        return mean_ci([np.mean(data[(n, s)]["u"][m]) / max(np.mean(data[(n, s)]["u"][b]), 1e-9) for s in sz.sweep_seeds])
+
+    rel = {m: {n: paired(m, "brute_force", n) for n in sz.clusters} for m in METHODS if m != "brute_force"}
+    for b in ratio:
+        ratio[b]["paired"] = {str(n): paired("proposed", b, n) for n in sz.clusters}
+    nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in METHODS}, "proposed_over": ratio,
+             "over_brute_force": {m: {str(n): v for n, v in rel[m].items()} for m in rel}}
     p = plt()
-    fig, ax = p.subplots(figsize=(6, 4))
-    for m in METHODS:
-        ax.errorbar(sz.clusters, [mean[m][n][0] for n in sz.clusters],
-                    yerr=[[mean[m][n][0] - mean[m][n][1] for n in sz.clusters],
-                          [mean[m][n][2] - mean[m][n][0] for n in sz.clusters]], marker="o", capsize=3,
-                    label=LABELS[m])
+    fig, (ax, ax2) = p.subplots(1, 2, figsize=(11, 4))
+    for i, m in enumerate(METHODS):
+        for a, src in ((ax, mean), (ax2, rel)):
+            if m in src:
+                a.errorbar(sz.clusters, [src[m][n][0] for n in sz.clusters],
+                           yerr=[[src[m][n][0] - src[m][n][1] for n in sz.clusters],
+                                 [src[m][n][2] - src[m][n][0] for n in sz.clusters]], marker="o", capsize=3,
+                           label=LABELS[m], color=f"C{i}")  # a method's colour in both panels
     ax.set_xlabel("number of clusters")
     ax.set_ylabel(f"mean live utility ({sz.cluster_flights} flights x {len(sz.sweep_seeds)} seeds)")
     ax.set_title("Sensitivity to the number of clusters")
     ax.legend(fontsize=8)
+    ax2.set_xlabel("number of clusters")
+    ax2.set_ylabel("utility / brute force's on the same worlds")
+    ax2.set_title("Relative to brute force (per seed, t across seeds)")
     fig.tight_layout()
     fig.savefig(d5 / "fig5_clusters.png", dpi=120)
     p.close(fig)
@@ -76,8 +90,17 @@ def run(ctx: Context, data: dict | None = None) -> dict:
              f"per point and method)", "", f"![clusters]({NAME5}/fig5_clusters.png)", "",
              "| clusters | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(mean[m][n]) for m in METHODS) + " |" for n in sz.clusters]
-    lines += ["", "Proposed / baseline (mean over n; min..max): " + "; ".join(
-        f"{LABELS[b]} {ratio[b]['mean']:.2f} ({ratio[b]['min']:.2f}..{ratio[b]['max']:.2f})" for b in ratio), ""]
+    lines += ["", "Proposed / baseline (ratio of the means above; mean over n, min..max): " + "; ".join(
+        f"{LABELS[b]} {ratio[b]['mean']:.2f} ({ratio[b]['min']:.2f}..{ratio[b]['max']:.2f})" for b in ratio), "",
+              "On the same worlds: each seed's mean utility over its own brute force's, and the proposed "
+              "method's over each baseline's (95% t across seeds; each seed flies its own worlds, which widens "
+              "the intervals of the table above but not these):", "",
+              "| clusters | " + " | ".join(f"{LABELS[m]} / brute force" for m in rel) + " | "
+              + " | ".join(f"proposed / {LABELS[b]}" for b in ratio) + " |",
+              "|---" * (len(rel) + len(ratio) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(rel[m][n], 2) for m in rel) + " | "
+              + " | ".join(fmt_ci(ratio[b]["paired"][str(n)], 2) for b in ratio) + " |" for n in sz.clusters]
+    lines += [""]
     ctx.record(NAME5, nums5, "\n".join(lines))
     # Fig. 7
     conv = {a: {n: [epochs_to_converge(data[(n, s)][key]) for s in sz.sweep_seeds] for n in sz.clusters}

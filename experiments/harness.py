@@ -433,7 +433,7 @@ def epochs_to_converge(curve: list[tuple[int, float]], frac: float = 0.95) -> fl
 
 # ---------------------------------------------------------------------------- statistics
 def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
-    """Mean and a t-based confidence interval (lo, hi)."""
+    """Mean and a t-based confidence interval (lo, hi); no interval (NaN) from a single value."""
     from scipy import stats
 
     x = np.asarray(x, float)
@@ -442,7 +442,7 @@ def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
         return float("nan"), float("nan"), float("nan")
     m = float(x.mean())
     if len(x) < 2:
-        return m, m, m
+        return m, float("nan"), float("nan")
     h = float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
     return m, m - h, m + h
 
@@ -469,4 +469,6 @@ def bootstrap_ci(x, fn=np.mean, n: int = 2000, seed: int = 0, level: float = 0.9
 
 def fmt_ci(t: tuple[float, float, float], digits: int = 3) -> str:
     m, lo, hi = t
+    if lo != lo:  # NaN: one value (mean_ci)
+        return f"{m:.{digits}f} (one value: no interval)"
     return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .harness import fmt_ci
+
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
          "fig7_scalability", "fig8_links"]
 
@@ -20,10 +22,10 @@ def _load(out: Path) -> dict:
 
 
 def _ci(t, pct=False, d=2):
-    m, lo, hi = t
     if pct:
-        return f"{100 * m:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
-    return f"{m:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]"
+        m, lo, hi = t
+        return f"{100 * m:.0f}%" + (" (one value: no interval)" if lo != lo else f" [{100 * lo:.0f}, {100 * hi:.0f}]")
+    return fmt_ci(t, d)
 
 
 def _pct(x):
@@ -89,11 +91,10 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         why = (f"A 2.5x gain needs baselines that lose most of their utility to perception. Ours lose "
                f"{_pct(loss_d)} (delayed) and {_pct(loss_e)} (erroneous) against the same policy with perfect "
                "sensing (means over cluster counts), so the gain over them is bounded by that. Requests are "
-               "announced about 15 min ahead (users.announce_lead_s), which a likely reason a late view still "
+               "announced about 15 min ahead (users.announce_lead_s), a likely reason a late view still "
                "holds most of them.")
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
-                     f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why.replace(
-                         "which a likely", "a likely")))
+                     f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
                      f"{100 * (r['ppo_delayed']['mean'] - 1):+.0f}% / {100 * (r['ppo_erroneous']['mean'] - 1):+.0f}%",
                      "Ratio of means per cluster count, averaged; same bound as above."))
