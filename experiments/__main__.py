@@ -4,7 +4,8 @@ Runs the paper's evaluation through the live system and writes ``results/<run>/r
 (the claims table first), with one directory per figure holding its CSV, PNG and numbers.
 ``--quick`` is the smoke-test size (tiny models, few flights, a few minutes).
 
-Exit codes: 0 done, 2 bad input (one line on stderr).
+Exit codes: 0 done, 2 bad input (one line on stderr), 143 / 130 stopped by SIGTERM / SIGINT (the
+time spent so far is kept in ``wall_times.json``; the same command goes on where it stopped).
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ def main(argv=None) -> int:
     import json
 
     ensure_key()
+    _stop_on_signals()
     ctx = Context(size_obj, out, reuse)
     wall_file = out / "wall_times.json"
     suffix = f" (clusters {','.join(map(str, size_obj.clusters))})" if args.clusters is not None else ""
@@ -97,13 +99,17 @@ def main(argv=None) -> int:
         t0, work0 = time.monotonic(), WORK["done"]
         try:
             mod.run(ctx)
-        except BaseException:
+        except BaseException as e:
             spent = time.monotonic() - t0
 
             def cut(walls):  # time spent by runs of a figure that died before the end
                 c = walls.setdefault("interrupted", {})
                 c[key] = round(c.get(key, 0.0) + spent, 1)
             _update_walls(wall_file, cut)
+            if isinstance(e, Stopped):
+                log(f"stopped by {e} during {key} after {spent:.0f} s (kept in {wall_file}); the same command goes on "
+                    "from the kept models and flights")
+                return 143 if str(e) == "SIGTERM" else 130
             raise
         spent = time.monotonic() - t0
         said = []
@@ -135,6 +141,23 @@ def main(argv=None) -> int:
     path = report.write(out, header)
     log(f"report: {path}")
     return 0
+
+
+class Stopped(Exception):
+    """SIGTERM (or SIGINT) arrived: unwind, so the interrupted figure's time is kept."""
+
+
+def _stop_on_signals() -> None:
+    """SIGTERM and SIGINT end the run through the normal unwinding (sessions closed, the time
+    spent on the interrupted figure added to ``wall_times.json``), also when the shell started
+    it in the background with SIGINT ignored."""
+    import signal
+
+    def stop(signum, _frame):
+        raise Stopped(signal.Signals(signum).name)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, stop)
 
 
 def _update_walls(path: Path, change) -> dict:

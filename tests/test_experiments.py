@@ -159,6 +159,32 @@ def test_wall_times_of_parallel_invocations_are_merged(tmp_path):
     assert _update_walls(f, lambda w: w.update({"fig1": 1.0})) == {"fig1": 1.0}
 
 
+def test_sigterm_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_path):
+    """A run stopped by SIGTERM (here started with SIGINT ignored, as a shell's background job
+    is) unwinds: exit 143, the time it spent on the figure kept as interrupted, and what it
+    finished kept for the next run."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "experiments", "fig2", "--quick", "--out", str(out)]
+    p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    seen = []
+    for line in p.stderr:  # wait until the first curve is kept
+        seen.append(line)
+        if "ppo seed 1" in line:
+            break
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    rest = p.stderr.read()
+    assert p.wait(timeout=60) == 143, "".join(seen) + rest
+    assert "stopped by SIGTERM during fig2" in rest
+    walls = json.loads((out / "wall_times.json").read_text())
+    assert walls["interrupted"]["fig2"] > 0 and "fig2" not in walls
+    assert (out / "models" / "shift_requests_ppo_s0" / "meta.json").is_file()  # the next run reads it back
+
+
 def _rows(path: Path) -> list[dict]:
     with open(path) as fh:
         return list(csv.DictReader(fh))
