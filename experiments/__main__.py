@@ -40,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from .common import SIZES, Context
-    from .harness import ROOT, WORK, UsageError, ensure_key, log
+    from .common import SIZES
+    from .harness import ROOT, UsageError, ensure_key, log
 
     try:
         size = "quick" if args.quick else (args.size or "full")
@@ -64,7 +64,7 @@ def main(argv=None) -> int:
             raise UsageError(f"--out {out}: not a directory")
         size_obj = SIZES[size]
         if args.clusters is not None:
-            if what != ["fig5"]:
+            if set(what) != {"fig5"}:
                 raise UsageError("--clusters: only with fig5 or fig7 alone")
             try:
                 part = tuple(int(x) for x in args.clusters.split(","))
@@ -79,26 +79,36 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
-    import importlib
-    import json
-
     ensure_key()
-    _stop_on_signals()
+    previous = _stop_on_signals()
+    try:
+        return _run(args, size, size_obj, what, out, reuse)
+    except Stopped as e:
+        log(f"stopped by {e}; the same command goes on from the kept models and flights")
+        return 143 if str(e) == "SIGTERM" else 130
+    finally:
+        _restore_signals(previous)
+
+
+def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
+    import importlib
+
+    from .common import Context
+    from .harness import WORK, log
+
     ctx = Context(size_obj, out, reuse)
     wall_file = out / "wall_times.json"
-    suffix = f" (clusters {','.join(map(str, size_obj.clusters))})" if args.clusters is not None else ""
+    part = args.clusters is not None  # a part of Fig. 5's sweep only: the figures are drawn by a fig5 without it
+    suffix = f" (clusters {','.join(map(str, size_obj.clusters))})" if part else ""
     t_all = time.monotonic()
-    seen = []
-    for w in what:
-        if w in seen:
-            continue
-        seen.append(w)
+    walls = _update_walls(wall_file, lambda walls: None)
+    for w in dict.fromkeys(what):
         mod = importlib.import_module(f".{FIGS[w]}", __package__)
         key = w + suffix
         log(f"{key} ({FIGS[w]}) ...")
         t0, work0 = time.monotonic(), WORK["done"]
         try:
-            mod.run(ctx)
+            mod.sweep(ctx) if part else mod.run(ctx)
         except BaseException as e:
             spent = time.monotonic() - t0
 
@@ -106,10 +116,7 @@ def main(argv=None) -> int:
                 c = walls.setdefault("interrupted", {})
                 c[key] = round(c.get(key, 0.0) + spent, 1)
             _update_walls(wall_file, cut)
-            if isinstance(e, Stopped):
-                log(f"stopped by {e} during {key} after {spent:.0f} s (kept in {wall_file}); the same command goes on "
-                    "from the kept models and flights")
-                return 143 if str(e) == "SIGTERM" else 130
+            log(f"{key}: {type(e).__name__} {e} after {spent:.0f} s (kept in {wall_file} as interrupted)")
             raise
         spent = time.monotonic() - t0
         said = []
@@ -120,15 +127,18 @@ def main(argv=None) -> int:
                 said.append(f"{key} re-read from the kept results in {spent:.0f} s (it took {walls[key]:.0f} s to make)")
                 return
             parts = [k for k in walls if k.startswith(f"{w} (clusters ")]
-            if WORK["done"] == work0 and parts and not suffix:  # drawn from parts swept by --clusters invocations
+            if WORK["done"] == work0 and parts and not part:  # drawn from parts swept by --clusters invocations
                 said.append(f"{key} drawn in {spent:.0f} s from the kept sweeps of " + ", ".join(parts))
+                if before:
+                    walls[key] = before  # what interrupted runs of it had spent
                 return
             walls[key] = round(spent + before, 1)
             said.append(f"{key} done in {spent:.0f} s" + (f" ({before:.0f} s more in interrupted runs before)" if before else ""))
         walls = _update_walls(wall_file, finish)
         log(said[0])
-    if not what:
-        walls = _update_walls(wall_file, lambda walls: None)
+    if part:
+        log("a part of the Fig. 5 sweep: run fig5 without --clusters once every part is done to draw Figs. 5 and 7")
+        return 0
     from . import report
 
     total = round(time.monotonic() - t_all, 1)
@@ -143,37 +153,60 @@ def main(argv=None) -> int:
     return 0
 
 
-class Stopped(Exception):
-    """SIGTERM (or SIGINT) arrived: unwind, so the interrupted figure's time is kept."""
+class Stopped(BaseException):
+    """SIGTERM (or SIGINT) arrived: unwind, so the interrupted figure's time is kept (a
+    BaseException, so that no ``except Exception`` on the way turns it into another error)."""
 
 
-def _stop_on_signals() -> None:
+def _stop_on_signals() -> dict:
     """SIGTERM and SIGINT end the run through the normal unwinding (sessions closed, the time
     spent on the interrupted figure added to ``wall_times.json``), also when the shell started
-    it in the background with SIGINT ignored."""
+    it in the background with SIGINT ignored.  Only the first one: the unwinding is not cut
+    short by a second.  Returns the handlers it replaced."""
     import signal
 
     def stop(signum, _frame):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
         raise Stopped(signal.Signals(signum).name)
 
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    for sig in previous:
         signal.signal(sig, stop)
+    return previous
+
+
+def _restore_signals(previous: dict) -> None:
+    import signal
+
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 def _update_walls(path: Path, change) -> dict:
-    """Read ``wall_times.json``, apply ``change`` to it and write it back atomically: read just
-    before writing, so invocations on the same run directory at the same time (``--clusters``)
-    keep each other's entries (their figures are distinct keys)."""
+    """Read ``wall_times.json``, apply ``change`` to it and write it back atomically, under a
+    lock: invocations on the same run directory at the same time (``--clusters``) keep each
+    other's entries (their figures are distinct keys)."""
+    import fcntl
     import json
 
-    try:
-        walls = json.loads(path.read_text())
-    except (OSError, ValueError):
-        walls = {}
-    change(walls)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(walls, indent=2))
-    os.replace(tmp, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            walls = json.loads(path.read_text())
+        except FileNotFoundError:
+            walls = {}
+        except ValueError:
+            from .harness import log
+
+            log(f"{path}: not JSON; starting it afresh (kept as {path.name}.bad)")
+            os.replace(path, path.with_name(path.name + ".bad"))
+            walls = {}
+        change(walls)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(walls, indent=2))
+        os.replace(tmp, path)
     return walls
 
 

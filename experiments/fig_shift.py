@@ -82,17 +82,22 @@ def _settings(ctx: Context, seed: int) -> dict:
             "steps_per_epoch": sz.ppo.steps_per_epoch, "train_worlds": sz.ppo.train_worlds}
 
 
+def _before_dir(ctx: Context, learner: str, seed: int):
+    return ctx.models / f"shift_before_{learner}_s{seed}"
+
+
 def before_change(learner: str, seed: int, ctx: Context) -> dict:
     """The ``shift_pre`` epochs before the change, which every curve of a learner shares (the
     world, the demonstrations and the seed are the same; the GAIL variants only differ after
-    it): trained once per run and kept as a checkpoint the curves branch from.  ``{"curve":
-    held-out utility per epoch before the change, "ckpt_dir"}``."""
+    it): trained once per run and kept as a checkpoint the curves branch from
+    (``models/shift_before_<learner>_s<seed>/ckpt``).  ``{"curve": held-out utility per epoch
+    before the change}``."""
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
     from physical.scenario import load
 
     sz = ctx.size
-    d = ctx.models / f"shift_before_{learner}_s{seed}"
+    d = _before_dir(ctx, learner, seed)
     request = _request(PAPER, learner=learner, **_settings(ctx, seed))
     kept = ctx._kept(d, request)
     if kept is not None:
@@ -113,7 +118,7 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
             log(f"[{NAME}] {learner} seed {seed}: epoch {e} utility {out[-1][1]:.4f} (before the change)")
         tr.train_epoch()
     tr.save(d / "ckpt")
-    res = {"curve": out, "ckpt_dir": str(d / "ckpt"), "request": request}
+    res = {"curve": out, "request": request}
     _write_meta(d, res)
     return res
 
@@ -138,14 +143,15 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
 
     sz = ctx.size
     d = ctx.models / f"shift_{kind}_{algo}_s{seed}"
-    request = _request(PAPER, algo=algo, kind=kind, shift_post=sz.shift_post, **_settings(ctx, seed))
+    after_text = SHIFT.read_text() if kind == "requests" else "weights rolled by one cluster"  # what the change is
+    request = _request(PAPER, algo=algo, kind=kind, after=after_text, shift_post=sz.shift_post, **_settings(ctx, seed))
     kept = ctx._kept(d, request)
     if kept is None:
         pre = before_change(LEARNERS[algo], seed, ctx)
         did_work()
         _, after, twin_after = scenarios(kind)
         tr = _trainer(algo, seed, ctx)
-        tr.load(pre["ckpt_dir"])  # the model, optimisers, generators and (GAIL) demonstrations at the change
+        tr.load(_before_dir(ctx, LEARNERS[algo], seed) / "ckpt")  # the model, optimisers, generators and (GAIL) demonstrations at the change
         if algo == "ppo":
             tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
         else:

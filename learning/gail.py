@@ -355,7 +355,7 @@ class GailTrainer:
         state = {"model": self.model.state_dict(), "disc": self.disc.state_dict(), "opt": self.opt.state_dict(),
                  "disc_opt": self.disc_opt.state_dict(), "epoch": self.epoch, "torch_gen": self.torch_gen.get_state(),
                  "rng": self.rng.bit_generator.state, "env_rng": self.env.rng.bit_generator.state,
-                 "replay": (self.replay_obs[: self.replay_n].copy(), self.replay_act[: self.replay_n].copy(),
+                 "torch_rng": torch.get_rng_state(), "replay": (self.replay_obs[: self.replay_n].copy(), self.replay_act[: self.replay_n].copy(),
                             self.replay_i), "bc_done": self._bc_done, "demos": demos,
                  "regime": {"start": self.regime_start, "tested": self._tested, "changes": self.changes},
                  "config": dataclasses.asdict(self.cfg), "seed": self.seed}
@@ -364,6 +364,8 @@ class GailTrainer:
         return directory / "checkpoint.pt"
 
     def load(self, directory) -> None:
+        """Go on from a checkpoint: every generator continues where it was saved (the episodes
+        under way then are not saved: the environments restart, before the generators are set)."""
         d = torch.load(Path(directory) / "checkpoint.pt", weights_only=False)
         self.model.load_state_dict(d["model"])
         self.disc.load_state_dict(d["disc"])
@@ -372,7 +374,10 @@ class GailTrainer:
         self.epoch = d["epoch"]
         self.torch_gen.set_state(d["torch_gen"])
         self.rng.bit_generator.state = d["rng"]
+        self.env.reset()
         self.env.rng.bit_generator.state = d["env_rng"]
+        if "torch_rng" in d:  # the discriminator's dropout; checkpoints from before it was saved go on without it
+            torch.set_rng_state(d["torch_rng"])
         ro, ra, ri = d["replay"]
         self.replay_n = len(ra)
         self.replay_obs[: self.replay_n], self.replay_act[: self.replay_n], self.replay_i = ro, ra, ri
@@ -384,4 +389,3 @@ class GailTrainer:
             self.demos = [Demo.from_msg(m) for m in d["demos"]]
             self._expert = None
             self._actor = copy.deepcopy(self.model.actor).eval()
-        self.env.reset()

@@ -244,15 +244,19 @@ class PPOTrainer:
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
                 "torch_gen": self.torch_gen.get_state(), "env_rng": self.env.rng.bit_generator.state,
-                "config": dataclasses.asdict(self.cfg), "seed": self.seed}
+                "torch_rng": torch.get_rng_state(), "config": dataclasses.asdict(self.cfg), "seed": self.seed}
 
     def load_state_dict(self, d: dict) -> None:
+        """Go on from a saved state: every generator continues where it was saved (the episodes
+        under way then are not saved: the environments restart, before the generators are set)."""
         self.model.load_state_dict(d["model"])
         self.opt.load_state_dict(d["opt"])
         self.epoch = d["epoch"]
         self.torch_gen.set_state(d["torch_gen"])
-        self.env.rng.bit_generator.state = d["env_rng"]
         self.env.reset()
+        self.env.rng.bit_generator.state = d["env_rng"]
+        if "torch_rng" in d:  # checkpoints from before it was saved go on without it
+            torch.set_rng_state(d["torch_rng"])
 
     def save(self, directory) -> Path:
         directory = Path(directory)

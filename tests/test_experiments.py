@@ -112,6 +112,29 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
     assert curves["proposed"][:2] == curves["proposed_detect"][:2] == fig_shift.before_change("gail", 0, ctx)["curve"]
     assert curves["ppo"][:2] == fig_shift.before_change("ppo", 0, ctx)["curve"]
     assert len(found) == 1 and found[0]["epoch"] == 2 and found[0]["regime_start"] == 60 and found[0]["p"] < 0.001
+    # the same numbers as one trainer trained straight through the change
+    from learning.evaluate import eval_pool, evaluate_act
+    from learning.experts import expert_demos
+    from learning.vec_env import WorldPool, train_seeds
+
+    before, after, twin_after = fig_shift.scenarios("intent")
+    for algo in curves:
+        tr = fig_shift._trainer(algo, 0, ctx)
+        if algo != "ppo":
+            tr.add_demonstrations(expert_demos(before, n=60))
+        straight = []
+        for e in range(5):
+            if e == 2:
+                if algo == "ppo":
+                    tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
+                else:
+                    tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
+                    tr.add_demonstrations(expert_demos(after, n=60))
+                tr.env.reset()
+            straight.append((e, float(evaluate_act(tr.policy_act, eval_pool(before if e < 2 else after, 20)).mean())))
+            if e < 4:
+                tr.train_epoch()
+        assert straight == curves[algo], algo
     work = harness.WORK["done"]
     again = common.Context(sz, tmp_path / "run")
     refound = []
@@ -154,35 +177,62 @@ def test_wall_times_of_parallel_invocations_are_merged(tmp_path):
     f.write_text(f.read_text().replace("10.0", "10.0, \"fig5 (clusters 10)\": 30.0"))  # the other one, meanwhile
     walls = _update_walls(f, lambda w: w.setdefault("interrupted", {}).update({"fig3": 4.0}))
     assert walls == {"fig5 (clusters 2)": 10.0, "fig5 (clusters 10)": 30.0, "interrupted": {"fig3": 4.0}}
-    assert json.loads(f.read_text()) == walls and sorted(p.name for p in tmp_path.iterdir()) == ["wall_times.json"]
-    f.write_text('{"fig1": ')  # torn: started afresh
+    assert json.loads(f.read_text()) == walls and not list(tmp_path.glob("*.tmp"))
+    f.write_text('{"fig1": ')  # not JSON: started afresh, the old one kept aside
     assert _update_walls(f, lambda w: w.update({"fig1": 1.0})) == {"fig1": 1.0}
+    assert (tmp_path / "wall_times.json.bad").read_text() == '{"fig1": '
 
 
-def test_sigterm_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_path):
-    """A run stopped by SIGTERM (here started with SIGINT ignored, as a shell's background job
-    is) unwinds: exit 143, the time it spent on the figure kept as interrupted, and what it
-    finished kept for the next run."""
+@pytest.mark.parametrize("sig,code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_path, sig, code):
+    """A run stopped by SIGTERM or SIGINT (here started with SIGINT ignored, as a shell's
+    background job is) unwinds: its exit code, the time it spent on the figure kept as
+    interrupted, and what it finished kept for the next run."""
     import signal
-    import time
+    import threading
 
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "experiments", "fig2", "--quick", "--out", str(out)]
     p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    seen = []
-    for line in p.stderr:  # wait until the first curve is kept
-        seen.append(line)
-        if "ppo seed 1" in line:
-            break
-    time.sleep(0.5)
-    p.send_signal(signal.SIGTERM)
-    rest = p.stderr.read()
-    assert p.wait(timeout=60) == 143, "".join(seen) + rest
-    assert "stopped by SIGTERM during fig2" in rest
+    watchdog = threading.Timer(180, p.kill)  # a hung run fails the test instead of blocking it
+    watchdog.start()
+    try:
+        seen = []
+        for line in p.stderr:  # wait until the first curve is kept
+            seen.append(line)
+            if "ppo seed 1" in line:
+                break
+        p.send_signal(getattr(signal, sig))
+        rest = p.stderr.read()
+        assert p.wait(timeout=60) == code, "".join(seen) + rest
+    finally:
+        watchdog.cancel()
+    assert f"fig2: Stopped {sig} after" in rest and f"stopped by {sig}; the same command goes on" in rest
     walls = json.loads((out / "wall_times.json").read_text())
     assert walls["interrupted"]["fig2"] > 0 and "fig2" not in walls
     assert (out / "models" / "shift_requests_ppo_s0" / "meta.json").is_file()  # the next run reads it back
+
+
+def test_fig5_parts_in_parallel_then_drawn(tmp_path):
+    """Two ``fig5 --clusters`` invocations on one run directory at the same time sweep their
+    cluster counts (no figure of their own) and both keep their wall time; a ``fig5`` without
+    it then trains and flies nothing, draws Figs. 5 and 7 and adds no time."""
+    out = tmp_path / "run"
+    base = [sys.executable, "-m", "experiments", "fig5", "--quick", "--out", str(out)]
+    ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True) for c in ("2,6", "10")]
+    errs = [p.communicate(timeout=400)[1] for p in ps]
+    assert [p.returncode for p in ps] == [0, 0], errs
+    assert not (out / "fig5_clusters").exists() and not (out / "report.md").exists()
+    walls = json.loads((out / "wall_times.json").read_text())
+    assert walls["fig5 (clusters 2,6)"] > 0 and walls["fig5 (clusters 10)"] > 0
+    p = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "fig5 drawn in" in p.stderr and "from the kept sweeps of" in p.stderr
+    rows = _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")
+    assert sorted({int(r["clusters"]) for r in rows}) == [2, 6, 10]
+    assert json.loads((out / "wall_times.json").read_text()) == {**walls, "interrupted": {}}
+    assert "fig5 (clusters 10)" in (out / "report.md").read_text()
 
 
 def _rows(path: Path) -> list[dict]:
