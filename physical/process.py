@@ -134,6 +134,7 @@ class PhysicalProcess:
         self.counters = Counter()
         self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing)
         self.air_down.subscribe(keys.actuation(self.fleet, dbs), self.verifier.guard(self._on_actuation))
+        self._twin_present = twin_present
         self.lockstep = None
         if lockstep:
             self.lockstep = LockstepMaster(transport, self.fleet, clock,
@@ -300,7 +301,10 @@ class PhysicalProcess:
             f.decide(int(act.next_node), "twin", now_local - float(act.perception_t))
             return
         timed_out = f.waited >= lv.actuation_timeout_s - 1e-9
-        if timed_out or not f.home_still_feasible_after(lv.max_step_s):
+        # no twin (its liveliness token is not there): nothing to wait for, the onboard
+        # controller decides at once; a twin that is there but silent gets the timeout
+        no_twin = self._twin_present is not None and not self._twin_present()
+        if timed_out or no_twin or not f.home_still_feasible_after(lv.max_step_s):
             view = self.perception.view(f.flight)
             a = self.onboard.decide(view, f.state)
             f.decide(a, "onboard", now_local - self.perception.newest(f.flight))

@@ -266,10 +266,16 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert n3["proposed"]["twin_decisions"] > 0 and n3["proposed"]["onboard_decisions"] == 0
     assert all(n3[m]["twin_decisions"] == 0 for m in ("ppo", "ppo_erroneous", "ppo_delayed"))
     # with the air link fully lossy the proposed DBS gets no actuation: it flies its onboard
-    # PPO on delayed perception, decision for decision the same as PPO delayed
-    links = _rows(out / "fig8_links" / "utility_vs_faults.csv")
-    air = {(r["value"], r["method"]): float(r["mean"]) for r in links if r["sweep"] == "air_loss"}
-    assert air[("1", "proposed")] == pytest.approx(air[("1", "ppo_delayed")])
+    # PPO on delayed perception, after waiting for the twin (it is there, only unreachable) up
+    # to the actuation timeout at every decision; PPO delayed has no twin and decides at once
+    def decisions(method):
+        fl = out / "live" / "links" / "airloss1" / "s0" / method / "physical" / "flights.jsonl"
+        return [d for line in fl.read_text().splitlines() for d in json.loads(line)["decisions"]]
+
+    lost = decisions("proposed")
+    assert lost and all(d["source"] == "onboard" for d in lost)
+    assert max(d["waited"] for d in lost) == pytest.approx(30.0) and all(d["waited"] <= 30.0 + 1e-6 for d in lost)
+    assert all(d["waited"] == 0.0 and d["source"] == "onboard" for d in decisions("ppo_delayed"))
     # a second run of a figure reads everything back and keeps the wall time of the run that made it
     walls = json.loads((out / "wall_times.json").read_text())
     p2 = subprocess.run([sys.executable, "-m", "experiments", "fig3", "--quick", "--out", str(out)], cwd=ROOT,

@@ -212,3 +212,6 @@ def test_onboard_on_zero_delay_sensing_is_deterministic(tmp_path):
         outs.append(trajectory(tmp_path / name))
     assert outs[0] == outs[1]
     assert all(src == "onboard" for _, _, ds in outs[0] for _, src, _ in ds)
+    # no twin: the DBS does not wait for an actuation that nobody will send
+    waits = [d["waited"] for f in flights(tmp_path / "a") for d in f["decisions"]]
+    assert waits and max(waits) == 0.0, waits
