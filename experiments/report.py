@@ -49,7 +49,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                  "The proposed method also receives demonstrations of the changed world; PPO only its reward.")
         rows.append(("less performance loss across an environment change (area)", "85%",
                      "undefined (PPO lost nothing)" if ll != ll else
-                     (f"not measurable ({100 * ll:.0f}% from two areas whose intervals include 0, or have none)"
+                     ("not measurable (both areas' intervals include 0, or there is none)"
                       if not q["area_loss"][1] > 0 and not g["area_loss"][1] > 0 else f"{100 * ll:.0f}% (seed means)"),
                      f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
                      f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
