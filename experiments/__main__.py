@@ -190,6 +190,8 @@ def _update_walls(path: Path, change) -> dict:
     import fcntl
     import json
 
+    from .harness import log, write_json
+
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -198,15 +200,11 @@ def _update_walls(path: Path, change) -> dict:
         except FileNotFoundError:
             walls = {}
         except ValueError:
-            from .harness import log
-
             log(f"{path}: not JSON; starting it afresh (kept as {path.name}.bad)")
             os.replace(path, path.with_name(path.name + ".bad"))
             walls = {}
         change(walls)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(walls, indent=2))
-        os.replace(tmp, path)
+        write_json(path, walls, indent=2)
     return walls
 
 

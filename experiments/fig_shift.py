@@ -25,14 +25,12 @@ over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported bes
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import shutil
 
 import numpy as np
 
 from .common import PAPER, SHIFT, Context, _request, plt, write_csv
-from .harness import TwinOptions, did_work, fmt_ci, log, mean_ci
+from .harness import TwinOptions, did_work, fmt_ci, log, mean_ci, write_json
 
 NAME = "fig2_shift"
 NAME_INTENT = "fig2b_intent_shift"
@@ -119,14 +117,26 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
         tr.train_epoch()
     tr.save(d / "ckpt")
     res = {"curve": out, "request": request}
-    _write_meta(d, res)
+    write_json(d / "meta.json", res)
     return res
 
 
-def _write_meta(d, res: dict) -> None:
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "meta.tmp").write_text(json.dumps(res))
-    os.replace(d / "meta.tmp", d / "meta.json")  # a torn file would read as another request: made again
+def change(tr, algo: str, kind: str, ctx: Context):
+    """The change, for a trainer of ``algo``: PPO's training worlds become the changed
+    environment's; the twin's synthetic worlds become the changed (twin-role) ones and it
+    receives ``shift_demos`` demonstrations flown in the changed environment.  Returns the
+    changed environment (physical role, to evaluate on)."""
+    from learning.experts import expert_demos
+    from learning.vec_env import WorldPool, train_seeds
+
+    _, after, twin_after = scenarios(kind)
+    if LEARNERS[algo] == "ppo":
+        tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
+    else:
+        tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
+        tr.add_demonstrations(expert_demos(after, n=ctx.size.shift_demos))
+    tr.env.reset()
+    return after
 
 
 def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
@@ -138,8 +148,6 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
     the curve goes on from its checkpoint in a fresh trainer of ``algo``.  Kept in the run
     directory (``models/shift_<kind>_<algo>_s<seed>``) for the same request."""
     from learning.evaluate import eval_pool, evaluate_act
-    from learning.experts import expert_demos
-    from learning.vec_env import WorldPool, train_seeds
 
     sz = ctx.size
     d = ctx.models / f"shift_{kind}_{algo}_s{seed}"
@@ -149,16 +157,9 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
     if kept is None:
         pre = before_change(LEARNERS[algo], seed, ctx)
         did_work()
-        _, after, twin_after = scenarios(kind)
         tr = _trainer(algo, seed, ctx)
         tr.load(_before_dir(ctx, LEARNERS[algo], seed) / "ckpt")  # the model, optimisers, generators and (GAIL) demonstrations at the change
-        if algo == "ppo":
-            tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
-        else:
-            tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
-            tr.add_demonstrations(expert_demos(after, n=sz.shift_demos))
-        tr.env.reset()
-        pool = eval_pool(after, sz.eval_seeds)
+        pool = eval_pool(change(tr, algo, kind, ctx), sz.eval_seeds)
         out = list(pre["curve"])
         for e in range(sz.shift_pre, sz.shift_pre + sz.shift_post + 1):
             out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
@@ -167,7 +168,7 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
             if e < sz.shift_pre + sz.shift_post:
                 tr.train_epoch()
         kept = {"curve": out, "found": list(getattr(tr, "changes", [])), "request": request}
-        _write_meta(d, kept)
+        write_json(d / "meta.json", kept)
     if found is not None and algo == "proposed_detect":
         found += kept["found"]
     return [(int(e), float(u)) for e, u in kept["curve"]]

@@ -310,11 +310,18 @@ def run_method(method: str, base_scenario: str | Path, out_dir: Path, flights: i
         shutil.rmtree(out_dir)
     res = _run_method(method, base_scenario, out_dir, flights, ppo_policy, twin, historical, delay, noise,
                       extra_tables, events)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"request": request, "result": res}, default=_jsonable))
-    os.replace(tmp, cache)
+    write_json(cache, {"request": request, "result": res}, default=_jsonable)
     return res
+
+
+def write_json(path: Path, obj, **dumps) -> None:
+    """Write ``obj`` as JSON atomically (a temporary file beside it, then renamed): a reader
+    never sees a torn file, and a crash leaves the old one or none."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, **dumps))
+    os.replace(tmp, path)
 
 
 def _stamp(path) -> list | None:

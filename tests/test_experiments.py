@@ -115,9 +115,8 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
     # the same numbers as one trainer trained straight through the change
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
-    from learning.vec_env import WorldPool, train_seeds
 
-    before, after, twin_after = fig_shift.scenarios("intent")
+    before, after, _ = fig_shift.scenarios("intent")
     for algo in curves:
         tr = fig_shift._trainer(algo, 0, ctx)
         if algo != "ppo":
@@ -125,12 +124,7 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
         straight = []
         for e in range(5):
             if e == 2:
-                if algo == "ppo":
-                    tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
-                else:
-                    tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
-                    tr.add_demonstrations(expert_demos(after, n=60))
-                tr.env.reset()
+                fig_shift.change(tr, algo, "intent", ctx)
             straight.append((e, float(evaluate_act(tr.policy_act, eval_pool(before if e < 2 else after, 20)).mean())))
             if e < 4:
                 tr.train_epoch()
