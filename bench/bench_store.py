@@ -47,7 +47,11 @@ def per_append(records: list[dict], kind: str, tmp: Path) -> float:
             wall = time.perf_counter() - t0
     finally:
         s.close()
-    assert len(store.DemoStore(path)) == len(records)  # everything reads back
+    back = store.DemoStore(path)
+    try:
+        assert len(back) == len(records)  # everything reads back
+    finally:
+        back.close()
     return wall / len(records)
 
 

@@ -202,6 +202,9 @@ def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_pa
         assert p.wait(timeout=60) == code, "".join(seen) + rest
     finally:
         watchdog.cancel()
+        if p.poll() is None:  # a failed assertion or wait: do not leave the run behind
+            p.kill()
+            p.wait()
     assert f"fig2: Stopped {sig} after" in rest and f"stopped by {sig}; the same command goes on" in rest
     walls = json.loads((out / "wall_times.json").read_text())
     assert walls["interrupted"]["fig2"] > 0 and "fig2" not in walls
@@ -215,7 +218,13 @@ def test_fig5_parts_in_parallel_then_drawn(tmp_path):
     out = tmp_path / "run"
     base = [sys.executable, "-m", "experiments", "fig5", "--quick", "--out", str(out)]
     ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True) for c in ("2,6", "10")]
-    errs = [p.communicate(timeout=400)[1] for p in ps]
+    try:
+        errs = [p.communicate(timeout=400)[1] for p in ps]
+    finally:
+        for p in ps:  # a timeout: do not leave the runs behind
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert [p.returncode for p in ps] == [0, 0], errs
     assert not (out / "fig5_clusters").exists() and not (out / "report.md").exists()
     walls = json.loads((out / "wall_times.json").read_text())
