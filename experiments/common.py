@@ -233,6 +233,14 @@ def plt():
     return p
 
 
+def errorbar_ci(ax, xs, cis, **kw):
+    """Plot ``(mean, lo, hi)`` intervals at ``xs`` as points with error bars (no bar where
+    there is no interval: NaN bounds, ``harness.mean_ci`` of one value)."""
+    m, lo, hi = np.array([tuple(c) for c in cis], float).reshape(-1, 3).T
+    yerr = np.nan_to_num([m - lo, hi - m], nan=0.0)
+    return ax.errorbar(list(xs), m, yerr=yerr, marker="o", capsize=3, **kw)
+
+
 def require(cond: bool, msg: str) -> None:
     if not cond:
         raise UsageError(msg)

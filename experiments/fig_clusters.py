@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import CLUSTERS10, Context, evaluate_methods, plt, write_csv
+from .common import CLUSTERS10, Context, errorbar_ci, evaluate_methods, plt, write_csv
 from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci, write_scenario
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
@@ -72,10 +72,8 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     for i, m in enumerate(METHODS):
         for a, src in ((ax, mean), (ax2, rel)):
             if m in src:
-                a.errorbar(sz.clusters, [src[m][n][0] for n in sz.clusters],
-                           yerr=[[src[m][n][0] - src[m][n][1] for n in sz.clusters],
-                                 [src[m][n][2] - src[m][n][0] for n in sz.clusters]], marker="o", capsize=3,
-                           label=LABELS[m], color=f"C{i}")  # a method's colour in both panels
+                errorbar_ci(a, sz.clusters, [src[m][n] for n in sz.clusters],
+                            label=LABELS[m], color=f"C{i}")  # a method's colour in both panels
     ax.set_xlabel("number of clusters")
     ax.set_ylabel(f"mean live utility ({sz.cluster_flights} flights x {len(sz.sweep_seeds)} seeds)")
     ax.set_title("Sensitivity to the number of clusters")
@@ -115,9 +113,9 @@ def run(ctx: Context, data: dict | None = None) -> dict:
              "growth_per_seed": growth_ci, "from": lo, "to": hi}
     fig, ax = p.subplots(figsize=(6, 4))
     for a, lab in (("ppo", "PPO"), ("proposed", "proposed (twin GAIL)")):
-        ax.plot(sz.clusters, [np.mean(conv[a][n]) for n in sz.clusters], "-o", label=lab)
+        errorbar_ci(ax, sz.clusters, [nums7["epochs"][a][str(n)] for n in sz.clusters], label=lab)
     ax.set_xlabel("number of clusters")
-    ax.set_ylabel("epochs to converge (95% of plateau)")
+    ax.set_ylabel(f"epochs to converge (95% of plateau; {len(sz.sweep_seeds)} seeds)")
     ax.set_title(f"Scalability ({sz.sweep_epochs} epochs trained per point)")
     ax.legend(fontsize=8)
     fig.tight_layout()

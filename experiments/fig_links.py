@@ -5,7 +5,7 @@ scenario's, training seed by seed."""
 
 from __future__ import annotations
 
-from .common import Context, evaluate_methods, plt, write_csv
+from .common import Context, errorbar_ci, evaluate_methods, plt, write_csv
 from .harness import LABELS, METHODS, fmt_ci, seed_ci
 
 NAME = "fig8_links"
@@ -63,9 +63,8 @@ def run(ctx: Context) -> dict:
             mc = {v: seed_ci([res[(v, s)][m]["utilities"] for s in sz.live_seeds]) for v in vals}
             nums[kind][m] = {str(v): x for v, x in mc.items()}
             rows += [(kind, v, m, mc[v][0], mc[v][1], mc[v][2]) for v in vals]
-            ax.errorbar(vals, [mc[v][0] for v in vals], yerr=[[mc[v][0] - mc[v][1] for v in vals],
-                                                              [mc[v][2] - mc[v][0] for v in vals]],
-                        marker="o", capsize=3, label=LABELS[m] if kind != "delay" or m != "ppo" else "PPO (onboard)")
+            errorbar_ci(ax, vals, [mc[v] for v in vals],
+                        label=LABELS[m] if kind != "delay" or m != "ppo" else "PPO (onboard)")
         ax.set_xlabel({"delay": "sensing delay (s)", "noise": "noise (x scenario sigmas)",
                        "air_loss": "air loss rate"}[kind])
         ax.set_ylabel("mean live utility")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import PAPER, Context, evaluate_methods, plt, write_csv
+from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv
 from .harness import LABELS, METHODS, fmt_ci, seed_ci
 
 NAME = "fig6_reliability"
@@ -42,10 +42,7 @@ def run(ctx: Context) -> dict:
     pl = plt()
     fig, ax = pl.subplots(figsize=(6, 4))
     for m in METHODS:
-        ax.errorbar([100 * p for p in sz.portions], [mean[m][p][0] for p in sz.portions],
-                    yerr=[[mean[m][p][0] - mean[m][p][1] for p in sz.portions],
-                          [mean[m][p][2] - mean[m][p][0] for p in sz.portions]], marker="o", capsize=3,
-                    label=LABELS[m])
+        errorbar_ci(ax, [100 * p for p in sz.portions], [mean[m][p] for p in sz.portions], label=LABELS[m])
     ax.set_xlabel("clusters with changed request times (%)")
     ax.set_ylabel("mean live utility")
     ax.set_title("Reliability under changed PNO properties")

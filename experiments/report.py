@@ -24,12 +24,16 @@ def _load(out: Path) -> dict:
 def _ci(t, pct=False, d=2):
     if pct:
         m, lo, hi = t
-        return f"{100 * m:.0f}%" + (" (one value: no interval)" if lo != lo else f" [{100 * lo:.0f}, {100 * hi:.0f}]")
+        return _pct(m) + (" (one value: no interval)" if lo != lo else f" [{_pct(lo, unit='')}, {_pct(hi, unit='')}]")
     return fmt_ci(t, d)
 
 
-def _pct(x):
-    return f"{100 * x:.0f}%"
+def _pct(x, sign=False, unit="%"):
+    """A fraction as a whole percentage (an int: one that rounds to 0 prints 0%, not -0%)."""
+    if x != x:
+        return "undefined"
+    v = round(100 * x)
+    return (f"{v:+d}" if sign and v else f"{v:d}") + unit
 
 
 def claims(n: dict) -> list[tuple[str, str, str, str]]:
@@ -50,7 +54,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("less performance loss across an environment change (area)", "85%",
                      "undefined (PPO lost nothing)" if ll != ll else
                      ("not measurable (both areas' intervals include 0, or there is none)"
-                      if not q["area_loss"][1] > 0 and not g["area_loss"][1] > 0 else f"{100 * ll:.0f}% (seed means)"),
+                      if not q["area_loss"][1] > 0 and not g["area_loss"][1] > 0 else f"{_pct(ll)} (seed means)"),
                      f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
                      f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
                      + carry))
@@ -71,14 +75,14 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         q, g = f2b["ppo"], f2b["proposed"]
         rows.append(("the same three across an intent change (Fig. 2b, not the paper's change): less loss; drop "
                      "PPO vs proposed; epochs to recover", "85%; 40% vs 6%; 30 vs 15",
-                     ("undefined" if ll != ll else f"{100 * ll:.0f}%") + f"; {_ci(q['drop'], True)} vs "
+                     ("undefined" if ll != ll else _pct(ll)) + f"; {_ci(q['drop'], True)} vs "
                      f"{_ci(g['drop'], True)}; {_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
                      f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}"
                      + (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
-                        f" (less loss than PPO: {100 * f2b['less_loss_window']:.0f}%)" if "proposed_window" in f2b else "")
+                        f" (less loss than PPO: {_pct(f2b['less_loss_window'])})" if "proposed_window" in f2b else "")
                      + (f", proposed finding the change in its demonstrations itself (`detect_change`) "
                         f"{_ci(f2b['proposed_detect']['area_loss'])} (less loss than PPO: "
-                        f"{100 * f2b['less_loss_detect']:.0f}%; changes found in "
+                        f"{_pct(f2b['less_loss_detect'])}; changes found in "
                         f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds)"
                         if "proposed_detect" in f2b else "")
                      + ". A change that makes the learned policy wrong, which the request shift did not."))
@@ -96,10 +100,13 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
                      f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
-                     f"{100 * (r['ppo_delayed']['mean'] - 1):+.0f}% / {100 * (r['ppo_erroneous']['mean'] - 1):+.0f}%",
+                     f"{_pct(r['ppo_delayed']['mean'] - 1, True)} / {_pct(r['ppo_erroneous']['mean'] - 1, True)}",
                      "Ratio of means per cluster count, averaged; same bound as above."))
         rows.append(("proposed >= 90% of PPO for every cluster count", ">= 90%",
-                     f"min {_pct(r['ppo']['min'])} (mean {_pct(r['ppo']['mean'])})", "Live flights, same worlds."))
+                     f"min {r['ppo']['min']:.3f}x at {min(r['ppo']['per_n'], key=r['ppo']['per_n'].get)} clusters "
+                     f"(mean {r['ppo']['mean']:.2f}x)",
+                     "Ratio of the mean live utilities per cluster count, over the same worlds; the paired "
+                     "intervals are in the Fig. 5 section."))
     else:
         rows += [("vs erroneous / delayed (max)", "2.5x", na, ""), ("vs delayed / erroneous (mean)", "137% / 62%", na, "")]
     if f3:
@@ -112,7 +119,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      "for the proposed method."))
         pd, pe, pp = (m[k]["p_ratio_gt_0.8"][0] for k in ("ppo_delayed", "ppo_erroneous", "proposed"))
         rows.append(("P(G > 0.8) of proposed higher than PPO delayed / erroneous", "+80% / +79%",
-                     f"{100 * (pp / max(pd, 1e-9) - 1):+.0f}% / {100 * (pp / max(pe, 1e-9) - 1):+.0f}% "
+                     f"{_pct(pp / max(pd, 1e-9) - 1, True)} / {_pct(pp / max(pe, 1e-9) - 1, True)} "
                      "(on P(G / G_bf > 0.8))",
                      f"P(G / G_bf > 0.8): delayed {_pct(pd)}, erroneous {_pct(pe)}, proposed {_pct(pp)}, "
                      f"PPO {_pct(m['ppo']['p_ratio_gt_0.8'][0])}."))
@@ -148,10 +155,22 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      f"The exact planner (perfect knowledge) falls from {bf0:.3f} to {bf1:.3f} "
                      f"(-{_pct(1 - bf1 / max(bf0, 1e-9))}) on the same worlds: most of the fall is the changed "
                      "environment itself."))
+        dg = f6["degradation"]
+        learners = [k for k in dg if k != "brute_force"]
         rows.append(("degradation of proposed vs PPO", "3% lower",
-                     f"{_pct(f6['degradation']['proposed'])} vs {_pct(f6['degradation']['ppo'])}", ""))
+                     f"{_pct(dg['proposed'])} vs {_pct(dg['ppo'])}",
+                     f"Every method degrades by {_pct(min(dg[k] for k in learners), unit='')}-{_pct(max(dg[k] for k in learners))}"
+                     f", the exact planner by {_pct(dg['brute_force'])}: our change (request peaks moved later) "
+                     "mostly removes servable requests for every method rather than misleading the learned ones, "
+                     "so there is little left to tell them apart (our reading)."))
+        gap3 = ""
+        if f3:
+            m3 = f3["methods"]
+            gap3 = (f"; in Fig. 3 it is {_pct(1 - m3['ppo_delayed']['mean'][0] / max(m3['proposed']['mean'][0], 1e-9))} "
+                    "below")
         rows.append(("PPO delayed below proposed", "28%",
-                     f"{_pct(f6['delayed_below_proposed'])} (mean over portions)", ""))
+                     f"{_pct(f6['delayed_below_proposed'])} (mean over portions)",
+                     "Bounded, as in Figs. 3 and 5, by what the delayed view costs our onboard PPO" + gap3 + "."))
     else:
         rows.append(("0.64 -> 0.25", "0.64 -> 0.25", na, ""))
     if f7:

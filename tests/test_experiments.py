@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from experiments.harness import epochs_to_converge, seed_ci, sensing_tables, write_scenario
+from experiments.report import _ci, _pct
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGS = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
@@ -150,6 +151,15 @@ def test_epochs_to_converge_and_intervals():
     assert epochs_to_converge([(0, 0.5), (1, 0.5), (2, 0.5)]) == 0.0  # there from the start
     m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3]), np.array([0.5, 0.5])])
     assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
+
+
+def test_report_percentages():
+    """The claims table's percentages: whole numbers, a sign only where asked and never on 0."""
+    assert [_pct(x) for x in (-0.004, 0.004, 0.126, -0.2)] == ["0%", "0%", "13%", "-20%"]
+    assert [_pct(x, sign=True) for x in (-0.004, 0.37, -0.2)] == ["0%", "+37%", "-20%"]
+    assert _pct(float("nan")) == "undefined"
+    assert _ci((-0.001, -0.02, 0.011), pct=True) == "0% [-2, 1]"
+    assert _ci((0.2, float("nan"), float("nan")), pct=True) == "20% (one value: no interval)"
 
 
 @pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"],
