@@ -105,6 +105,9 @@ def run(ctx: Context, data: dict | None = None) -> dict:
             for a, key in (("ppo", "ppo_curve"), ("proposed", "twin_curve"))}
     write_csv(d7 / "epochs_to_converge.csv", ["method", "clusters", "seed", "epochs"],
               [(a, n, s, conv[a][n][i]) for a in conv for n in sz.clusters for i, s in enumerate(sz.sweep_seeds)])
+    write_csv(d7 / "learning_curves.csv", ["method", "clusters", "seed", "epoch", "eval_utility"],
+              [(a, n, s, e, u) for a, key in (("ppo", "ppo_curve"), ("proposed", "twin_curve")) for n in sz.clusters
+               for s in sz.sweep_seeds for e, u in data[(n, s)][key]])
     lo, hi = sz.clusters[0], sz.clusters[-1]
     growth = {a: float(np.mean(conv[a][hi]) / max(np.mean(conv[a][lo]), 1)) for a in conv}
     # per training seed (a floor of one epoch under the denominator): the interval of the growth
@@ -131,7 +134,9 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               f"({fmt_ci(growth_ci['proposed'])}). Epochs to converge: where a run's held-out utility reaches 95% "
               f"of its own plateau (the mean of its last three evaluations) for good, interpolated between "
               f"evaluations (`harness.epochs_to_converge`); a later dip below that level moves it past the dip, "
-              f"and the growth divides by at least one epoch. With {sz.sweep_epochs} epochs per run the plateau "
-              f"is the end of a short run.", ""]
+              f"and in the per-seed ratios the denominator is floored at one epoch. With {sz.sweep_epochs} epochs "
+              f"per run the plateau is the end of a short run. Intervals are t over {len(sz.sweep_seeds)} seeds, "
+              f"so they can reach past the epochs trained. Every held-out curve: "
+              f"`{NAME7}/learning_curves.csv`.", ""]
     ctx.record(NAME7, nums7, "\n".join(lines))
     return {"fig5": nums5, "fig7": nums7}

@@ -52,7 +52,10 @@ def run(ctx: Context) -> dict:
              "point and method)", "", f"![links]({NAME}/fig8_links.png)", "",
              "In the delay sweep the onboard PPO flies with that `sensing` delay (so 'PPO' and 'PPO delayed' are "
              "one curve); in the noise sweep with that noise and no delay; the proposed method keeps the twin and "
-             "its `sensing` link (fallback only) gets the same fault.", ""]
+             "its `sensing` link (fallback only) gets the same fault. In the `air` loss sweep only the proposed "
+             "method uses `air` (the twin's actuations), so the onboard baselines do not change with it. Values: "
+             "delay in s, noise in multiples of the scenario's sigmas (`perception.wind_noise_mps`, "
+             "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
     for ax, (kind, vals) in zip(axes, sweeps.items()):
         res = _sweep(ctx, kind, vals)
         nums[kind] = {}

@@ -19,7 +19,10 @@ environment's held-out worlds, R = U / U_planner, and the shift metrics are comp
 seed, R_pre = mean of the last 5 pre-change epochs; drop = (R_pre - min of the first 10
 post-change epochs) / R_pre; steps to recover = post-change epochs until R is back to 95% of
 the lower of R_pre and the post-change plateau (mean of the last 5 epochs); area of loss = sum
-over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported beside it.
+over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported beside it, and
+the part of the area a lasting shortfall makes, max(0, R_pre - plateau) x post-change epochs:
+a learner whose new plateau stays below R_pre accrues area at every epoch, however fast it
+recovered to 95% of that plateau.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import shutil
 import numpy as np
 
 from .common import PAPER, SHIFT, Context, _request, plt, write_csv
-from .harness import TwinOptions, did_work, fmt_ci, log, mean_ci, write_json
+from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, write_json
 
 NAME = "fig2_shift"
 NAME_INTENT = "fig2b_intent_shift"
@@ -194,7 +197,14 @@ def shift_metrics(c: list[tuple[int, float]], pre: int, levels: dict) -> dict:
     u_pre = float(u[max(0, pre - 5):pre].mean())
     return {"r_pre": r_pre, "drop": float((r_pre - post[:10].min()) / r_pre), "recover_epochs": int(rec),
             "area_loss": float(np.clip(r_pre - post, 0, None).sum()), "plateau_post": plateau, "u_pre": u_pre,
-            "drop_raw": float((u_pre - u[pre:pre + 10].min()) / u_pre)}
+            "drop_raw": float((u_pre - u[pre:pre + 10].min()) / u_pre),
+            "area_lasting": float(max(r_pre - plateau, 0.0) * len(post))}
+
+
+def loss_measurable(nums: dict, a: str = "proposed", b: str = "ppo") -> bool:
+    """Whether "less loss" (1 - area_a / area_b) means anything: at least one of the two areas
+    of loss has an interval above 0 (else both learners lost nothing measurable)."""
+    return nums[a]["area_loss"][1] > 0 or nums[b]["area_loss"][1] > 0
 
 
 def run(ctx: Context) -> dict:
@@ -221,6 +231,7 @@ def run_kind(ctx: Context, kind: str) -> dict:
             nums[key] = 1 - nums[a]["area_loss"][0] / a_q if a_q > 1e-9 else float("nan")
     nums["changes_found"] = {str(s): found[s] for s in sz.seeds}
     nums["planner"] = levels
+    nums["post_epochs"] = sz.shift_post
     nums["per_seed"] = per
     p = plt()
     fig, ax = p.subplots(figsize=(6, 4))
@@ -247,7 +258,8 @@ def run_kind(ctx: Context, kind: str) -> dict:
     rows = [("drop", "drop of R = U / U_planner (fraction of R_pre)"), ("recover_epochs", "epochs to recover (R)"),
             ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
             ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
-            ("drop_raw", "drop of U itself (includes the environment's own loss)")]
+            ("drop_raw", "drop of U itself (includes the environment's own loss)"),
+            ("area_lasting", "of the area: lasting gap, (R_pre - plateau) x epochs")]
     detect = ("the detecting variant is told nothing: it tests each batch of new demonstrations against its "
               "earlier ones, `GAILConfig.detect_change`")
     title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)}; {detect})"
@@ -259,12 +271,18 @@ def run_kind(ctx: Context, kind: str) -> dict:
     lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | " + " | ".join(labels[a] for a in algos) + " |",
              "|---" * (len(algos) + 1) + "|"]
     lines += [f"| {lab} | " + " | ".join(fmt_ci(nums[a][k]) for a in algos) + " |" for k, lab in rows]
+    def less(key, a):  # 1 - area_a / area_PPO, where it means something
+        if not loss_measurable(nums, a):
+            return "not measurable (neither area's interval is above 0)"
+        return fmt_pct(nums[key]) + (" (PPO lost nothing)" if np.isnan(nums[key]) else "")
+
     lines += ["", f"Exact planner: {levels['before']:.3f} before, {levels['after']:.3f} after the change. "
               f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
-              f"{nums['less_loss']:.2f}" + (" (PPO lost nothing: undefined)" if np.isnan(nums['less_loss']) else "")
+              + less("less_loss", "proposed")
               + "." + (f" With the window ({labels['proposed_window']}, `GAILConfig.demo_window`): "
-                       f"{nums['less_loss_window']:.2f}." if "less_loss_window" in nums else "")
-              + f" Finding the change itself ({labels['proposed_detect']}): {nums['less_loss_detect']:.2f}; "
+                       f"{less('less_loss_window', 'proposed_window')}." if "less_loss_window" in nums else "")
+              + f" Finding the change itself ({labels['proposed_detect']}): "
+              f"{less('less_loss_detect', 'proposed_detect')}; "
               + "changes found (seed: epoch of the test, demonstrations kept from index, p): "
               + ("; ".join(f"{s}: " + (", ".join(f"epoch {c['epoch']}, from {c['regime_start']}, p {c['p']:.4f}"
                                                   for c in found[s]) or "none") for s in sz.seeds)) + ".", ""]

@@ -474,6 +474,14 @@ def bootstrap_ci(x, fn=np.mean, n: int = 2000, seed: int = 0, level: float = 0.9
     return float(fn(x)), float(np.quantile(bs, a)), float(np.quantile(bs, 1 - a))
 
 
+def fmt_pct(x: float, sign: bool = False, unit: str = "%") -> str:
+    """A fraction as a whole percentage (an int: one that rounds to 0 prints 0%, not -0%)."""
+    if x != x:
+        return "undefined"
+    v = round(100 * x)
+    return (f"{v:+d}" if sign and v else f"{v:d}") + unit
+
+
 def fmt_ci(t: tuple[float, float, float], digits: int = 3) -> str:
     m, lo, hi = t
     if lo != lo:  # NaN: one value (mean_ci)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .harness import fmt_ci
+from .fig_shift import loss_measurable
+from .harness import fmt_ci, fmt_pct
 
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
          "fig7_scalability", "fig8_links"]
@@ -24,16 +25,34 @@ def _load(out: Path) -> dict:
 def _ci(t, pct=False, d=2):
     if pct:
         m, lo, hi = t
-        return _pct(m) + (" (one value: no interval)" if lo != lo else f" [{_pct(lo, unit='')}, {_pct(hi, unit='')}]")
+        return fmt_pct(m) + (" (one value: no interval)" if lo != lo else f" [{fmt_pct(lo, unit='')}, {fmt_pct(hi, unit='')}]")
     return fmt_ci(t, d)
 
 
-def _pct(x, sign=False, unit="%"):
-    """A fraction as a whole percentage (an int: one that rounds to 0 prints 0%, not -0%)."""
-    if x != x:
-        return "undefined"
-    v = round(100 * x)
-    return (f"{v:+d}" if sign and v else f"{v:d}") + unit
+def _lasting(f: dict) -> str:
+    """Fig. 2b's why: how much of each area is a new plateau below R before the change."""
+    ms = [k for k in ("ppo", "proposed", "proposed_window") if k in f]
+    name = {"ppo": "PPO", "proposed": "proposed", "proposed_window": "the window"}
+    return (" R before the change -> plateau after: " + ", ".join(
+        f"{name[k]} {f[k]['r_pre'][0]:.2f} -> {f[k]['plateau_post'][0]:.2f}" for k in ms)
+        + f". Of each area, the lasting gap (R before - plateau) x {f['post_epochs']} epochs makes "
+        + ", ".join(f"{name[k]} {f[k]['area_lasting'][0]:.2f}" for k in ms)
+        + ": the area measures mostly how far below its own start a learner settles, the recovery "
+          "epochs only how soon it reaches 95% of its new plateau.")
+
+
+def _growth_why(f7: dict) -> str:
+    """Fig. 7's why: a growth ratio is only as good as its smallest-size value."""
+    ep = {a: {int(k): v[0] for k, v in f7["epochs"][a].items()} for a in f7["epochs"]}
+    lo, out = f7["from"], []
+    p = ep["proposed"]
+    n_min = min(p, key=p.get)
+    if p[lo] > p[n_min]:
+        out.append(f"The proposed method's {lo}-cluster value ({p[lo]:.1f} epochs) is above its smallest "
+                   f"({p[n_min]:.1f} at {n_min}): the measure dates a curve that reaches the 95% line early and "
+                   "dips below it later by its last dip, which can inflate the denominator (docs/experiments.md)")
+    out.append(f"PPO's {lo}-cluster value is {ep['ppo'][lo]:.1f} epochs, which a ratio magnifies")
+    return " " + "; ".join(out) + "."
 
 
 def claims(n: dict) -> list[tuple[str, str, str, str]]:
@@ -54,14 +73,14 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("less performance loss across an environment change (area)", "85%",
                      "undefined (PPO lost nothing)" if ll != ll else
                      ("not measurable (both areas' intervals include 0, or there is none)"
-                      if not q["area_loss"][1] > 0 and not g["area_loss"][1] > 0 else f"{_pct(ll)} (seed means)"),
+                      if not loss_measurable(f2) else f"{fmt_pct(ll)} (seed means)"),
                      f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
                      f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
                      + carry))
         rows.append(("utility drop at the change: PPO vs proposed", "40% vs 6%",
                      f"{_ci(q['drop'], True)} vs {_ci(g['drop'], True)}",
                      f"Drop of R; the raw drop of U (which includes the environment's own loss) is "
-                     f"{_pct(q['drop_raw'][0])} vs {_pct(g['drop_raw'][0])}. The paper does not define its measure."))
+                     f"{fmt_pct(q['drop_raw'][0])} vs {fmt_pct(g['drop_raw'][0])}. The paper does not define its measure."))
         rows.append(("epochs to recover: PPO vs proposed", "30 vs 15",
                      f"{_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
                      "Epochs until R is back to 95% of the lower of R before and the new plateau (0: it never fell "
@@ -75,17 +94,18 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         q, g = f2b["ppo"], f2b["proposed"]
         rows.append(("the same three across an intent change (Fig. 2b, not the paper's change): less loss; drop "
                      "PPO vs proposed; epochs to recover", "85%; 40% vs 6%; 30 vs 15",
-                     ("undefined" if ll != ll else _pct(ll)) + f"; {_ci(q['drop'], True)} vs "
+                     fmt_pct(ll) + f"; {_ci(q['drop'], True)} vs "
                      f"{_ci(g['drop'], True)}; {_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
                      f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}"
                      + (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
-                        f" (less loss than PPO: {_pct(f2b['less_loss_window'])})" if "proposed_window" in f2b else "")
+                        f" (less loss than PPO: {fmt_pct(f2b['less_loss_window'])})" if "proposed_window" in f2b else "")
                      + (f", proposed finding the change in its demonstrations itself (`detect_change`) "
                         f"{_ci(f2b['proposed_detect']['area_loss'])} (less loss than PPO: "
-                        f"{_pct(f2b['less_loss_detect'])}; changes found in "
+                        f"{fmt_pct(f2b['less_loss_detect'])}; changes found in "
                         f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds)"
                         if "proposed_detect" in f2b else "")
-                     + ". A change that makes the learned policy wrong, which the request shift did not."))
+                     + ". A change that makes the learned policy wrong, which the request shift did not."
+                     + (_lasting(f2b) if "area_lasting" in q else "")))
     if f5:
         r = f5["proposed_over"]
         mm = f5["mean"]
@@ -93,36 +113,51 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         loss_d = 1 - sum(mm["ppo_delayed"][k][0] for k in ks) / max(sum(mm["ppo"][k][0] for k in ks), 1e-9)
         loss_e = 1 - sum(mm["ppo_erroneous"][k][0] for k in ks) / max(sum(mm["ppo"][k][0] for k in ks), 1e-9)
         why = (f"A 2.5x gain needs baselines that lose most of their utility to perception. Ours lose "
-               f"{_pct(loss_d)} (delayed) and {_pct(loss_e)} (erroneous) against the same policy with perfect "
+               f"{fmt_pct(loss_d)} (delayed) and {fmt_pct(loss_e)} (erroneous) against the same policy with perfect "
                "sensing (means over cluster counts), so the gain over them is bounded by that. Requests are "
                "announced about 15 min ahead (users.announce_lead_s), a likely reason a late view still "
                "holds most of them.")
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
                      f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
-                     f"{_pct(r['ppo_delayed']['mean'] - 1, True)} / {_pct(r['ppo_erroneous']['mean'] - 1, True)}",
-                     "Ratio of means per cluster count, averaged; same bound as above."))
+                     f"{fmt_pct(r['ppo_delayed']['mean'] - 1, True)} / {fmt_pct(r['ppo_erroneous']['mean'] - 1, True)}",
+                     "Ratio of means per cluster count, averaged; the same bound as the row above."))
         rows.append(("proposed >= 90% of PPO for every cluster count", ">= 90%",
                      f"min {r['ppo']['min']:.3f}x at {min(r['ppo']['per_n'], key=r['ppo']['per_n'].get)} clusters "
                      f"(mean {r['ppo']['mean']:.2f}x)",
                      "Ratio of the mean live utilities per cluster count, over the same worlds; the paired "
-                     "intervals are in the Fig. 5 section."))
+                     "intervals are in the Fig. 5 section. " + (
+                         "Below 0.90 at " + ", ".join(f"{k} clusters ({v:.3f})" for k, v in r["ppo"]["per_n"].items()
+                                                      if v < 0.9)
+                         + ": the twin imitates " "a fixed number of demonstrations whatever the size of the "
+                           "problem, PPO optimises the utility itself (our reading)."
+                         if r["ppo"]["min"] < 0.9 else "The claim holds at every count.")))
+        deg = {m: 1 - mm[m][ks[-1]][0] / max(mm[m][ks[0]][0], 1e-9) for m in ("proposed", "ppo_delayed", "ppo_erroneous")}
+        rows.append((f"less degradation from {ks[0]} to {ks[-1]} clusters than PPO delayed / erroneous",
+                     "6% / 22%",
+                     f"{100 * (deg['ppo_delayed'] - deg['proposed']):.0f} / {100 * (deg['ppo_erroneous'] - deg['proposed']):.0f} "
+                     "points",
+                     f"Utility lost from {ks[0]} to {ks[-1]} clusters (seed means): proposed {fmt_pct(deg['proposed'])}, "
+                     f"PPO delayed {fmt_pct(deg['ppo_delayed'])}, PPO erroneous {fmt_pct(deg['ppo_erroneous'])}. The paper "
+                     "does not say whether its figures are points or relative; ours are points."))
     else:
         rows += [("vs erroneous / delayed (max)", "2.5x", na, ""), ("vs delayed / erroneous (mean)", "137% / 62%", na, "")]
     if f3:
         m = f3["methods"]
         rows.append(("P(G > 0.8), proposed", "84%", _ci(m["proposed"]["p_gt_0.8"], True),
                      f"Our utility scale is lower: the exact planner with perfect knowledge averages "
-                     f"{m['brute_force']['mean'][0]:.2f} and has P(G > 0.8) = {_pct(m['brute_force']['p_gt_0.8'][0])} "
+                     f"{m['brute_force']['mean'][0]:.2f} and has P(G > 0.8) = {fmt_pct(m['brute_force']['p_gt_0.8'][0])} "
                      "(100 Wh battery, wind, request timing: not every requesting user can be reached). On the "
                      f"utility relative to brute force, P(G / G_bf > 0.8) = {_ci(m['proposed']['p_ratio_gt_0.8'], True)} "
                      "for the proposed method."))
         pd, pe, pp = (m[k]["p_ratio_gt_0.8"][0] for k in ("ppo_delayed", "ppo_erroneous", "proposed"))
         rows.append(("P(G > 0.8) of proposed higher than PPO delayed / erroneous", "+80% / +79%",
-                     f"{_pct(pp / max(pd, 1e-9) - 1, True)} / {_pct(pp / max(pe, 1e-9) - 1, True)} "
+                     f"{fmt_pct(pp / max(pd, 1e-9) - 1, True)} / {fmt_pct(pp / max(pe, 1e-9) - 1, True)} "
                      "(on P(G / G_bf > 0.8))",
-                     f"P(G / G_bf > 0.8): delayed {_pct(pd)}, erroneous {_pct(pe)}, proposed {_pct(pp)}, "
-                     f"PPO {_pct(m['ppo']['p_ratio_gt_0.8'][0])}."))
+                     f"P(G / G_bf > 0.8): delayed {fmt_pct(pd)}, erroneous {fmt_pct(pe)}, proposed {fmt_pct(pp)}, "
+                     f"PPO {fmt_pct(m['ppo']['p_ratio_gt_0.8'][0])}. On P(G > 0.8) itself every method is near 0 (row "
+                     "above). The gap is smaller than the paper's for the reason of the Fig. 5 rows: our baselines "
+                     "lose less to perception."))
         rows.append(("mean live utility: brute force / PPO / PPO erroneous / PPO delayed / proposed", "n/a",
                      " / ".join(f"{m[k]['mean'][0]:.3f}" for k in ("brute_force", "ppo", "ppo_erroneous",
                                                                    "ppo_delayed", "proposed")),
@@ -142,7 +177,10 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("epochs to converge, proposed (slower than PPO by)", "175 (17%)",
                      f"{_ci(f4['proposed']['epochs_to_converge'], d=1)} ({_ci(f4['proposed_slower'], True)})",
                      f"PPO: {_ci(f4['ppo']['epochs_to_converge'], d=1)}. Epochs to 95% of the run's own plateau, "
-                     "bounded by the epochs trained in this run."))
+                     "bounded by the epochs trained in this run. Our epoch is one update round of the trainer's "
+                     "steps per epoch, not the paper's iteration, so only the ratio compares; GAIL learns its "
+                     "reward (the discriminator) while PPO is given it, a likely reason it needs more of them "
+                     "(our reading)."))
     else:
         rows.append(("mean utility proposed", "0.69", na, ""))
     if f6:
@@ -151,25 +189,25 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         bf0, bf1 = mm["brute_force"][ks[0]][0], mm["brute_force"][ks[-1]][0]
         rows.append(("proposed utility, 0% -> 100% clusters changed", "0.64 -> 0.25 (-61%)",
                      f"{mm['proposed'][ks[0]][0]:.3f} -> {mm['proposed'][ks[-1]][0]:.3f} "
-                     f"(-{_pct(f6['degradation']['proposed'])})",
+                     f"(-{fmt_pct(f6['degradation']['proposed'])})",
                      f"The exact planner (perfect knowledge) falls from {bf0:.3f} to {bf1:.3f} "
-                     f"(-{_pct(1 - bf1 / max(bf0, 1e-9))}) on the same worlds: most of the fall is the changed "
+                     f"(-{fmt_pct(1 - bf1 / max(bf0, 1e-9))}) on the same worlds: most of the fall is the changed "
                      "environment itself."))
         dg = f6["degradation"]
         learners = [k for k in dg if k != "brute_force"]
         rows.append(("degradation of proposed vs PPO", "3% lower",
-                     f"{_pct(dg['proposed'])} vs {_pct(dg['ppo'])}",
-                     f"Every method degrades by {_pct(min(dg[k] for k in learners), unit='')}-{_pct(max(dg[k] for k in learners))}"
-                     f", the exact planner by {_pct(dg['brute_force'])}: our change (request peaks moved later) "
+                     f"{fmt_pct(dg['proposed'])} vs {fmt_pct(dg['ppo'])}",
+                     f"Every method degrades by {fmt_pct(min(dg[k] for k in learners), unit='')}-{fmt_pct(max(dg[k] for k in learners))}"
+                     f", the exact planner by {fmt_pct(dg['brute_force'])}: our change (request peaks moved later) "
                      "mostly removes servable requests for every method rather than misleading the learned ones, "
                      "so there is little left to tell them apart (our reading)."))
         gap3 = ""
         if f3:
             m3 = f3["methods"]
-            gap3 = (f"; in Fig. 3 it is {_pct(1 - m3['ppo_delayed']['mean'][0] / max(m3['proposed']['mean'][0], 1e-9))} "
+            gap3 = (f"; in Fig. 3 it is {fmt_pct(1 - m3['ppo_delayed']['mean'][0] / max(m3['proposed']['mean'][0], 1e-9))} "
                     "below")
         rows.append(("PPO delayed below proposed", "28%",
-                     f"{_pct(f6['delayed_below_proposed'])} (mean over portions)",
+                     f"{fmt_pct(f6['delayed_below_proposed'])} (mean over portions)",
                      "Bounded, as in Figs. 3 and 5, by what the delayed view costs our onboard PPO" + gap3 + "."))
     else:
         rows.append(("0.64 -> 0.25", "0.64 -> 0.25", na, ""))
@@ -181,7 +219,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                          if "growth_per_seed" in f7 else ""),
                      "Ratio of the seed means of the epochs to 95% of each short run's own plateau, interpolated "
                      "between evaluations (Fig. 7 section); the plateau is the end of a run of the size's sweep "
-                     "epochs, not a converged policy."))
+                     "epochs, not a converged policy." + _growth_why(f7)))
     else:
         rows.append(("2.36x", "2.36x", na, ""))
     return rows
@@ -191,7 +229,14 @@ def write(out: Path, header: str) -> Path:
     n = _load(out)
     lines = ["# dronetwin: the paper's evaluation, reproduced through the live system", "", header, "",
              "## The paper's numbers beside ours", "",
-             "Intervals are 95%: t over training seeds for means, bootstrap over flights for probabilities.", "",
+             "Intervals are 95%: t over training seeds for means, bootstrap over flights for probabilities.",
+             "",
+             "Terms: G (or U) is a flight's utility, eq. (7) normalised to [0, 1] (docs/model.md). Brute force is "
+             "the exact planner: the best flight with perfect knowledge of the world and the intent; G_bf its "
+             "utility on the same world, U_planner its mean on the same worlds, R = U / U_planner. The onboard "
+             "PPO baselines perceive the world through the `sensing` link (delayed, or with value noise); the "
+             "proposed method is the DBS (drone base station) following the twin's actuations over the `air` "
+             "link. An epoch is one update round of a trainer.", "",
              "| claim | paper | ours | why they differ |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(n)]
     lines.append("")

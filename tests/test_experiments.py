@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.harness import epochs_to_converge, seed_ci, sensing_tables, write_scenario
-from experiments.report import _ci, _pct
+from experiments.harness import epochs_to_converge, fmt_pct, seed_ci, sensing_tables, write_scenario
+from experiments.report import _ci
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGS = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
@@ -153,11 +153,28 @@ def test_epochs_to_converge_and_intervals():
     assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
 
 
+def test_shift_metrics_split_the_area_into_its_lasting_gap():
+    """Fig. 2's metrics on a known curve: R = 1 for 5 epochs, a fall to 0.5, back to a plateau of
+    0.9 (planner 0.4 before, 0.2 after the change, so U = 0.2 R after it)."""
+    from experiments.fig_shift import loss_measurable, shift_metrics
+
+    r_post = [0.5, 0.7, 0.9, 0.9, 0.9, 0.9, 0.9, 0.9]
+    c = [(e, 0.4) for e in range(5)] + [(5 + i, 0.2 * r) for i, r in enumerate(r_post)]
+    m = shift_metrics(c, 5, {"before": 0.4, "after": 0.2})
+    assert m["r_pre"] == pytest.approx(1.0) and m["plateau_post"] == pytest.approx(0.9)
+    assert m["drop"] == pytest.approx(0.5) and m["recover_epochs"] == 2  # 0.9 >= 0.95 * 0.9
+    assert m["area_loss"] == pytest.approx(sum(1 - r for r in r_post))
+    assert m["area_lasting"] == pytest.approx(0.1 * len(r_post))  # the plateau's gap, every post epoch
+    nothing, some = (0.0, -0.1, 0.1), (1.0, 0.5, 1.5)
+    assert not loss_measurable({"proposed": {"area_loss": nothing}, "ppo": {"area_loss": nothing}})
+    assert loss_measurable({"proposed": {"area_loss": nothing}, "ppo": {"area_loss": some}})
+
+
 def test_report_percentages():
     """The claims table's percentages: whole numbers, a sign only where asked and never on 0."""
-    assert [_pct(x) for x in (-0.004, 0.004, 0.126, -0.2)] == ["0%", "0%", "13%", "-20%"]
-    assert [_pct(x, sign=True) for x in (-0.004, 0.37, -0.2)] == ["0%", "+37%", "-20%"]
-    assert _pct(float("nan")) == "undefined"
+    assert [fmt_pct(x) for x in (-0.004, 0.004, 0.126, -0.2)] == ["0%", "0%", "13%", "-20%"]
+    assert [fmt_pct(x, sign=True) for x in (-0.004, 0.37, -0.2)] == ["0%", "+37%", "-20%"]
+    assert fmt_pct(float("nan")) == "undefined"
     assert _ci((-0.001, -0.02, 0.011), pct=True) == "0% [-2, 1]"
     assert _ci((0.2, float("nan"), float("nan")), pct=True) == "20% (one value: no interval)"
 
