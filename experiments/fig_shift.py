@@ -207,6 +207,13 @@ def loss_measurable(nums: dict, a: str = "proposed", b: str = "ppo") -> bool:
     return nums[a]["area_loss"][1] > 0 or nums[b]["area_loss"][1] > 0
 
 
+def less_loss_text(nums: dict, key: str = "less_loss", a: str = "proposed") -> str:
+    """``nums[key]`` (1 - area_a / area_PPO, seed means) as text, where it means something."""
+    if not loss_measurable(nums, a):
+        return "not measurable (neither area's interval is above 0)"
+    return "undefined (PPO lost nothing)" if nums[key] != nums[key] else fmt_pct(nums[key])
+
+
 def run(ctx: Context) -> dict:
     return {"requests": run_kind(ctx, "requests"), "intent": run_kind(ctx, "intent")}
 
@@ -271,18 +278,13 @@ def run_kind(ctx: Context, kind: str) -> dict:
     lines = [title, "", f"![shift]({name}/{name}.png)", "", "| quantity | " + " | ".join(labels[a] for a in algos) + " |",
              "|---" * (len(algos) + 1) + "|"]
     lines += [f"| {lab} | " + " | ".join(fmt_ci(nums[a][k]) for a in algos) + " |" for k, lab in rows]
-    def less(key, a):  # 1 - area_a / area_PPO, where it means something
-        if not loss_measurable(nums, a):
-            return "not measurable (neither area's interval is above 0)"
-        return fmt_pct(nums[key]) + (" (PPO lost nothing)" if np.isnan(nums[key]) else "")
-
     lines += ["", f"Exact planner: {levels['before']:.3f} before, {levels['after']:.3f} after the change. "
               f"Less loss with the proposed method (1 - area_proposed / area_PPO, seed means): "
-              + less("less_loss", "proposed")
+              + less_loss_text(nums)
               + "." + (f" With the window ({labels['proposed_window']}, `GAILConfig.demo_window`): "
-                       f"{less('less_loss_window', 'proposed_window')}." if "less_loss_window" in nums else "")
+                       f"{less_loss_text(nums, 'less_loss_window', 'proposed_window')}." if "less_loss_window" in nums else "")
               + f" Finding the change itself ({labels['proposed_detect']}): "
-              f"{less('less_loss_detect', 'proposed_detect')}; "
+              f"{less_loss_text(nums, 'less_loss_detect', 'proposed_detect')}; "
               + "changes found (seed: epoch of the test, demonstrations kept from index, p): "
               + ("; ".join(f"{s}: " + (", ".join(f"epoch {c['epoch']}, from {c['regime_start']}, p {c['p']:.4f}"
                                                   for c in found[s]) or "none") for s in sz.seeds)) + ".", ""]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .fig_shift import loss_measurable
+from .fig_shift import less_loss_text
 from .harness import fmt_ci, fmt_pct
 
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
@@ -63,7 +63,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
     f2, f3, f4, f5, f6, f7 = (n.get(k) for k in ("fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters",
                                                  "fig6_reliability", "fig7_scalability"))
     if f2:
-        ll, pl = f2["less_loss"], f2["planner"]
+        pl = f2["planner"]
         q, g = f2["ppo"], f2["proposed"]
         small = max(q["drop"][0], g["drop"][0]) < 0.05
         carry = ("Both learners carry over to the changed world almost at once, so there is little loss to "
@@ -71,9 +71,7 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                  "rather than learned (our reading)." if small else
                  "The proposed method also receives demonstrations of the changed world; PPO only its reward.")
         rows.append(("less performance loss across an environment change (area)", "85%",
-                     "undefined (PPO lost nothing)" if ll != ll else
-                     ("not measurable (both areas' intervals include 0, or there is none)"
-                      if not loss_measurable(f2) else f"{fmt_pct(ll)} (seed means)"),
+                     less_loss_text(f2),
                      f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
                      f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
                      + carry))
@@ -90,18 +88,18 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                  ("recovery PPO vs proposed", "30 vs 15", na, "")]
     f2b = n.get("fig2b_intent_shift")
     if f2b:
-        ll = f2b["less_loss"]
         q, g = f2b["ppo"], f2b["proposed"]
         rows.append(("the same three across an intent change (Fig. 2b, not the paper's change): less loss; drop "
                      "PPO vs proposed; epochs to recover", "85%; 40% vs 6%; 30 vs 15",
-                     fmt_pct(ll) + f"; {_ci(q['drop'], True)} vs "
+                     less_loss_text(f2b) + f"; {_ci(q['drop'], True)} vs "
                      f"{_ci(g['drop'], True)}; {_ci(q['recover_epochs'], d=1)} vs {_ci(g['recover_epochs'], d=1)}",
                      f"Areas of loss (R x epochs): PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}"
                      + (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
-                        f" (less loss than PPO: {fmt_pct(f2b['less_loss_window'])})" if "proposed_window" in f2b else "")
+                        f" (less loss than PPO: {less_loss_text(f2b, 'less_loss_window', 'proposed_window')})"
+                        if "proposed_window" in f2b else "")
                      + (f", proposed finding the change in its demonstrations itself (`detect_change`) "
                         f"{_ci(f2b['proposed_detect']['area_loss'])} (less loss than PPO: "
-                        f"{fmt_pct(f2b['less_loss_detect'])}; changes found in "
+                        f"{less_loss_text(f2b, 'less_loss_detect', 'proposed_detect')}; changes found in "
                         f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds)"
                         if "proposed_detect" in f2b else "")
                      + ". A change that makes the learned policy wrong, which the request shift did not."
@@ -129,14 +127,14 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      "intervals are in the Fig. 5 section. " + (
                          "Below 0.90 at " + ", ".join(f"{k} clusters ({v:.3f})" for k, v in r["ppo"]["per_n"].items()
                                                       if v < 0.9)
-                         + ": the twin imitates " "a fixed number of demonstrations whatever the size of the "
+                         + ": the twin imitates a fixed number of demonstrations whatever the size of the "
                            "problem, PPO optimises the utility itself (our reading)."
                          if r["ppo"]["min"] < 0.9 else "The claim holds at every count.")))
         deg = {m: 1 - mm[m][ks[-1]][0] / max(mm[m][ks[0]][0], 1e-9) for m in ("proposed", "ppo_delayed", "ppo_erroneous")}
         rows.append((f"less degradation from {ks[0]} to {ks[-1]} clusters than PPO delayed / erroneous",
                      "6% / 22%",
-                     f"{100 * (deg['ppo_delayed'] - deg['proposed']):.0f} / {100 * (deg['ppo_erroneous'] - deg['proposed']):.0f} "
-                     "points",
+                     f"{fmt_pct(deg['ppo_delayed'] - deg['proposed'], unit='')} / "
+                     f"{fmt_pct(deg['ppo_erroneous'] - deg['proposed'], unit='')} points",
                      f"Utility lost from {ks[0]} to {ks[-1]} clusters (seed means): proposed {fmt_pct(deg['proposed'])}, "
                      f"PPO delayed {fmt_pct(deg['ppo_delayed'])}, PPO erroneous {fmt_pct(deg['ppo_erroneous'])}. The paper "
                      "does not say whether its figures are points or relative; ours are points."))

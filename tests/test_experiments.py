@@ -156,7 +156,7 @@ def test_epochs_to_converge_and_intervals():
 def test_shift_metrics_split_the_area_into_its_lasting_gap():
     """Fig. 2's metrics on a known curve: R = 1 for 5 epochs, a fall to 0.5, back to a plateau of
     0.9 (planner 0.4 before, 0.2 after the change, so U = 0.2 R after it)."""
-    from experiments.fig_shift import loss_measurable, shift_metrics
+    from experiments.fig_shift import less_loss_text, loss_measurable, shift_metrics
 
     r_post = [0.5, 0.7, 0.9, 0.9, 0.9, 0.9, 0.9, 0.9]
     c = [(e, 0.4) for e in range(5)] + [(5 + i, 0.2 * r) for i, r in enumerate(r_post)]
@@ -168,6 +168,10 @@ def test_shift_metrics_split_the_area_into_its_lasting_gap():
     nothing, some = (0.0, -0.1, 0.1), (1.0, 0.5, 1.5)
     assert not loss_measurable({"proposed": {"area_loss": nothing}, "ppo": {"area_loss": nothing}})
     assert loss_measurable({"proposed": {"area_loss": nothing}, "ppo": {"area_loss": some}})
+    assert less_loss_text({"proposed": {"area_loss": nothing}, "ppo": {"area_loss": nothing},
+                           "less_loss": -232.1}).startswith("not measurable")
+    assert less_loss_text({"proposed": {"area_loss": (0.5, 0.2, 0.8)}, "ppo": {"area_loss": some},
+                           "less_loss": 0.5}) == "50%"
 
 
 def test_report_percentages():
