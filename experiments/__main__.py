@@ -4,6 +4,13 @@ Runs the paper's evaluation through the live system and writes ``results/<run>/r
 (the claims table first), with one directory per figure holding its CSV, PNG and numbers.
 ``--quick`` is the smoke-test size (tiny models, few flights, a few minutes).
 
+Figures: fig1 trajectory snapshot; fig2 training across a change (writes Fig. 2, the request
+shift, and Fig. 2b, the intent change); fig3 utility CDF; fig4 convergence; fig5 utility vs
+number of clusters (writes Fig. 7 too: fig7 is the same run); fig6 reliability vs changed
+clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss).  Sizes: quick (a
+few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
+figure time on two cores).
+
 Exit codes: 0 done, 2 bad input (one line on stderr), 143 / 130 stopped by SIGTERM / SIGINT (the
 time spent so far is kept in ``wall_times.json``; the same command goes on where it stopped).
 """
@@ -23,7 +30,9 @@ ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5"]  # fig5 als
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__.splitlines()[0])
+    doc = __doc__.split("\n\n")
+    ap = argparse.ArgumentParser(prog="python -m experiments", description=doc[1] + "\n\n" + doc[2],
+                                 epilog=doc[3], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", nargs="+", help="all, report, or figures fig1..fig8")
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
@@ -62,6 +71,10 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else ROOT / "results" / size
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out {out}: not a directory")
+        if not what:  # only the report: it needs some figure's output to report
+            from .report import ORDER
+            if not any((out / name / "numbers.json").is_file() for name in ORDER):
+                raise UsageError(f"--out {out}: no figure's output (*/numbers.json) to report: run a figure first")
         size_obj = SIZES[size]
         if args.clusters is not None:
             if set(what) != {"fig5"}:
@@ -147,7 +160,10 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
     header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
               f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; {ran}; "
               f"per figure, the wall time of the run that computed it on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in done.items())
-              + f" (sum {sum(done.values()):.0f} s). Sizes: experiments/common.py.")
+              + f" (sum {sum(done.values()):.0f} s). Sizes: experiments/common.py."
+              + (" **The quick size is a smoke test: too few seeds, epochs and flights for its numbers, or the "
+                 "verdicts drawn from them, to mean anything; it checks that the pipeline runs.**"
+                 if size == "quick" else ""))
     path = report.write(out, header)
     log(f"report: {path}")
     return 0

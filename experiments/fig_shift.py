@@ -20,7 +20,8 @@ seed, R_pre = mean of the last 5 pre-change epochs; drop = (R_pre - min of the f
 post-change epochs) / R_pre; steps to recover = post-change epochs until R is back to 95% of
 the lower of R_pre and the post-change plateau (mean of the last 5 epochs); area of loss = sum
 over post-change epochs of max(0, R_pre - R).  The raw drop in U is reported beside it, and
-the part of the area a lasting shortfall makes, max(0, R_pre - plateau) x post-change epochs:
+the part of the area a lasting shortfall makes, max(0, R_pre - plateau) x the post-change
+evaluations (``shift_post`` + 1: the first is right at the change):
 a learner whose new plateau stays below R_pre accrues area at every epoch, however fast it
 recovered to 95% of that plateau.
 """
@@ -238,7 +239,7 @@ def run_kind(ctx: Context, kind: str) -> dict:
             nums[key] = 1 - nums[a]["area_loss"][0] / a_q if a_q > 1e-9 else float("nan")
     nums["changes_found"] = {str(s): found[s] for s in sz.seeds}
     nums["planner"] = levels
-    nums["post_epochs"] = sz.shift_post
+    nums["post_points"] = len(cs["ppo"][sz.seeds[0]]) - sz.shift_pre  # evaluations from the change on
     nums["per_seed"] = per
     p = plt()
     fig, ax = p.subplots(figsize=(6, 4))
@@ -266,7 +267,7 @@ def run_kind(ctx: Context, kind: str) -> dict:
             ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
             ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
             ("drop_raw", "drop of U itself (includes the environment's own loss)"),
-            ("area_lasting", "of the area: lasting gap, (R_pre - plateau) x epochs")]
+            ("area_lasting", "of the area: lasting gap, (R_pre - plateau) x evaluations after")]
     detect = ("the detecting variant is told nothing: it tests each batch of new demonstrations against its "
               "earlier ones, `GAILConfig.detect_change`")
     title = (f"## Fig. 2: environment shift after epoch {sz.shift_pre} (seeds {list(sz.seeds)}; {detect})"
@@ -285,7 +286,9 @@ def run_kind(ctx: Context, kind: str) -> dict:
                        f"{less_loss_text(nums, 'less_loss_window', 'proposed_window')}." if "less_loss_window" in nums else "")
               + f" Finding the change itself ({labels['proposed_detect']}): "
               f"{less_loss_text(nums, 'less_loss_detect', 'proposed_detect')}; "
-              + "changes found (seed: epoch of the test, demonstrations kept from index, p): "
+              + "changes found (seed: epoch of the test, demonstrations kept from index, p; every seed "
+              "receives the same demonstrations, so the test is the same in every seed and only the learner "
+              "differs): "
               + ("; ".join(f"{s}: " + (", ".join(f"epoch {c['epoch']}, from {c['regime_start']}, p {c['p']:.4f}"
                                                   for c in found[s]) or "none") for s in sz.seeds)) + ".", ""]
     ctx.record(name, nums, "\n".join(lines))

@@ -35,7 +35,8 @@ def _lasting(f: dict) -> str:
     name = {"ppo": "PPO", "proposed": "proposed", "proposed_window": "the window"}
     return (" R before the change -> plateau after: " + ", ".join(
         f"{name[k]} {f[k]['r_pre'][0]:.2f} -> {f[k]['plateau_post'][0]:.2f}" for k in ms)
-        + f". Of each area, the lasting gap (R before - plateau) x {f['post_epochs']} epochs makes "
+        + f". Of each area, the lasting gap (R before - plateau) x the {f['post_points']} evaluations from "
+          "the change on makes "
         + ", ".join(f"{name[k]} {f[k]['area_lasting'][0]:.2f}" for k in ms)
         + ": the area measures mostly how far below its own start a learner settles, the recovery "
           "epochs only how soon it reaches 95% of its new plateau.")
@@ -100,10 +101,11 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      + (f", proposed finding the change in its demonstrations itself (`detect_change`) "
                         f"{_ci(f2b['proposed_detect']['area_loss'])} (less loss than PPO: "
                         f"{less_loss_text(f2b, 'less_loss_detect', 'proposed_detect')}; changes found in "
-                        f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds)"
+                        f"{sum(1 for v in f2b['changes_found'].values() if v)} of {len(f2b['changes_found'])} seeds, "
+                        "one test: every seed receives the same demonstrations)"
                         if "proposed_detect" in f2b else "")
                      + ". A change that makes the learned policy wrong, which the request shift did not."
-                     + (_lasting(f2b) if "area_lasting" in q else "")))
+                     + (_lasting(f2b) if "post_points" in f2b else "")))
     if f5:
         r = f5["proposed_over"]
         mm = f5["mean"]

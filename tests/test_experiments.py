@@ -185,7 +185,7 @@ def test_report_percentages():
 
 @pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"],
                                   ["fig3", "--clusters", "2"], ["fig5", "--quick", "--clusters", "3"],
-                                  ["fig5", "--clusters", "2,x"]])
+                                  ["fig5", "--clusters", "2,x"], ["report", "--out", "/nonexistent/run"]])
 def test_bad_input_is_one_line_and_exit_2(args):
     p = subprocess.run([sys.executable, "-m", "experiments", *args], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
@@ -282,9 +282,11 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     report = (out / "report.md").read_text()
     assert report.index("## The paper's numbers beside ours") < report.index("## Fig. 1")
-    for claim in ("85%", "2.5x", "137% / 62%", "84%", "0.69", "40% vs 6%", "30 vs 15", "0.64 -> 0.25", "2.36x"):
+    for claim in ("85%", "2.5x", "137% / 62%", "84%", "0.69", "40% vs 6%", "30 vs 15", "0.64 -> 0.25", "2.36x",
+                  "6% / 22%"):
         assert claim in report, claim
     assert "not run" not in report
+    assert "The quick size is a smoke test" in report.split("## The paper's numbers")[0]
     for f in FIGS:
         assert list((out / f).glob("*.png")) and list((out / f).glob("*.csv")), f
         assert json.loads((out / f / "numbers.json").read_text())
