@@ -224,6 +224,14 @@ def write_csv(path: Path, header: list[str], rows) -> None:
             w.writerow([f"{x:.6g}" if isinstance(x, (float, np.floating)) else x for x in r])
 
 
+def write_flights_csv(path: Path, keys: list[str], results: dict) -> None:
+    """Every live flight of a sweep, one row each: ``results`` maps a tuple of ``keys`` values
+    (e.g. (clusters, seed)) to ``evaluate_methods``' output (a method that was not flown: None)."""
+    write_csv(path, [*keys, "method", "world_seed", "utility"],
+              [(*k, m, int(ws), float(u)) for k, res in results.items() for m, r in res.items() if r
+               for ws, u in zip(r["world_seeds"], r["utilities"])])
+
+
 def plt():
     import matplotlib
 

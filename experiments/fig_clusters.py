@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import CLUSTERS10, Context, errorbar_ci, evaluate_methods, plt, write_csv
+from .common import CLUSTERS10, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
 from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci, write_scenario
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
@@ -40,7 +40,7 @@ def sweep(ctx: Context) -> dict:
             live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
             out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"],
-                           "u": {m: live[m]["utilities"] for m in METHODS}}
+                           "u": {m: live[m]["utilities"] for m in METHODS}, "live": live}
     return out
 
 
@@ -51,6 +51,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     rows = [(n, s, m, float(np.mean(data[(n, s)]["u"][m]))) for n in sz.clusters for s in sz.sweep_seeds
             for m in METHODS]
     write_csv(d5 / "utility_vs_clusters.csv", ["clusters", "seed", "method", "mean_utility"], rows)
+    write_flights_csv(d5 / "flights.csv", ["clusters", "seed"], {k: v["live"] for k, v in data.items()})
     mean = {m: {n: seed_ci([data[(n, s)]["u"][m] for s in sz.sweep_seeds]) for n in sz.clusters} for m in METHODS}
     ratio = {}
     for b in ("ppo_delayed", "ppo_erroneous", "ppo"):
@@ -98,7 +99,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               "|---" * (len(rel) + len(ratio) + 1) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(rel[m][n], 2) for m in rel) + " | "
               + " | ".join(fmt_ci(ratio[b]["paired"][str(n)], 2) for b in ratio) + " |" for n in sz.clusters]
-    lines += [""]
+    lines += ["", f"Every flight: `{NAME5}/flights.csv`.", ""]
     ctx.record(NAME5, nums5, "\n".join(lines))
     # Fig. 7
     conv = {a: {n: [epochs_to_converge(data[(n, s)][key]) for s in sz.sweep_seeds] for n in sz.clusters}

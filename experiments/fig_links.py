@@ -5,7 +5,7 @@ scenario's, training seed by seed."""
 
 from __future__ import annotations
 
-from .common import Context, errorbar_ci, evaluate_methods, plt, write_csv
+from .common import Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
 from .harness import LABELS, METHODS, fmt_ci, seed_ci
 
 NAME = "fig8_links"
@@ -45,7 +45,7 @@ def run(ctx: Context) -> dict:
     sz = ctx.size
     sweeps = {"delay": sz.delays, "noise": sz.noises, "air_loss": sz.air_losses}
     d = ctx.fig_dir(NAME)
-    nums, rows = {}, []
+    nums, rows, flights = {}, [], {}
     pl = plt()
     fig, axes = pl.subplots(1, 3, figsize=(13, 4))
     lines = [f"## Beyond the paper: utility vs link faults (seeds {list(sz.live_seeds)}, {sz.flights} live flights per "
@@ -58,6 +58,8 @@ def run(ctx: Context) -> dict:
              "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
     for ax, (kind, vals) in zip(axes, sweeps.items()):
         res = _sweep(ctx, kind, vals)
+        flights.update({(kind, v, s): {m: x for m, x in r.items() if not (kind == "delay" and m == "ppo_delayed")}
+                        for (v, s), r in res.items()})  # the delay sweep's PPO is PPO delayed: one row each
         nums[kind] = {}
         shown = [m for m in METHODS if res[(vals[0], sz.live_seeds[0])].get(m) is not None]
         if kind == "delay":
@@ -80,5 +82,7 @@ def run(ctx: Context) -> dict:
     fig.savefig(d / "fig8_links.png", dpi=120)
     pl.close(fig)
     write_csv(d / "utility_vs_faults.csv", ["sweep", "value", "method", "mean", "ci_lo", "ci_hi"], rows)
+    write_flights_csv(d / "flights.csv", ["sweep", "value", "seed"], flights)
+    lines += [f"Every flight: `{NAME}/flights.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
     return nums

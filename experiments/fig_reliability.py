@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv
+from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
 from .harness import LABELS, METHODS, fmt_ci, seed_ci
 
 NAME = "fig6_reliability"
@@ -32,6 +32,7 @@ def run(ctx: Context) -> dict:
     write_csv(d / "utility_vs_portion.csv", ["portion", "seed", "method", "mean_utility"],
               [(p, s, m, float(np.mean(res[(p, s)][m]["utilities"]))) for p in sz.portions for s in sz.live_seeds
                for m in METHODS])
+    write_flights_csv(d / "flights.csv", ["portion", "seed"], res)
     mean = {m: {p: seed_ci([res[(p, s)][m]["utilities"] for s in sz.live_seeds]) for p in sz.portions}
             for m in METHODS}
     p0, p1 = sz.portions[0], sz.portions[-1]
@@ -55,6 +56,7 @@ def run(ctx: Context) -> dict:
              f"![reliability]({NAME}/fig6_reliability.png)", "",
              "| changed | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {100 * p:.0f}% | " + " | ".join(fmt_ci(mean[m][p]) for m in METHODS) + " |" for p in sz.portions]
-    lines += ["", "Degradation from 0% to 100%: " + ", ".join(f"{LABELS[m]} {deg[m]:.0%}" for m in METHODS) + ".", ""]
+    lines += ["", "Degradation from 0% to 100%: " + ", ".join(f"{LABELS[m]} {deg[m]:.0%}" for m in METHODS) + ".",
+              "", f"Every flight: `{NAME}/flights.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
     return nums

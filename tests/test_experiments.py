@@ -301,6 +301,15 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     n3 = json.loads((out / "fig3_cdf" / "numbers.json").read_text())["methods"]
     assert n3["proposed"]["twin_decisions"] > 0 and n3["proposed"]["onboard_decisions"] == 0
     assert all(n3[m]["twin_decisions"] == 0 for m in ("ppo", "ppo_erroneous", "ppo_delayed"))
+    # the sweeps' per-flight CSVs hold the flights their means were made of
+    flights = {}
+    for r in _rows(out / "fig5_clusters" / "flights.csv"):
+        flights.setdefault((r["clusters"], r["seed"], r["method"]), []).append(float(r["utility"]))
+    means = {(r["clusters"], r["seed"], r["method"]): float(r["mean_utility"])
+             for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}
+    assert flights.keys() == means.keys()
+    assert all(len(v) == 3 and np.mean(v) == pytest.approx(means[k], rel=1e-5) for k, v in flights.items())
+    assert {r["sweep"] for r in _rows(out / "fig8_links" / "flights.csv")} == {"delay", "noise", "air_loss"}
     # with the air link fully lossy the proposed DBS gets no actuation: it flies its onboard
     # PPO on delayed perception, after waiting for the twin (it is there, only unreachable) up
     # to the actuation timeout at every decision; PPO delayed has no twin and decides at once
