@@ -89,6 +89,8 @@ def main(argv=None) -> int:
         reuse = Path(args.reuse).resolve() if args.reuse else None
         if reuse is not None and not reuse.is_dir():
             raise UsageError(f"--reuse {reuse}: no such directory")
+        if reuse is not None and not (reuse / "models").is_dir():
+            raise UsageError(f"--reuse {reuse}: not a run directory (no models/ in it)")
     except UsageError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2

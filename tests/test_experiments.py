@@ -185,7 +185,8 @@ def test_report_percentages():
 
 @pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"],
                                   ["fig3", "--clusters", "2"], ["fig5", "--quick", "--clusters", "3"],
-                                  ["fig5", "--clusters", "2,x"], ["report", "--out", "/nonexistent/run"]])
+                                  ["fig5", "--clusters", "2,x"], ["report", "--out", "/nonexistent/run"],
+                                  ["fig1", "--quick", "--reuse", str(ROOT / "docs")]])
 def test_bad_input_is_one_line_and_exit_2(args):
     p = subprocess.run([sys.executable, "-m", "experiments", *args], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
