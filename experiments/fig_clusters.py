@@ -39,8 +39,7 @@ def sweep(ctx: Context) -> dict:
                           eval_every=sz.sweep_eval_every)
             live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
-            out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"],
-                           "u": {m: live[m]["utilities"] for m in METHODS}, "live": live}
+            out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"], "live": live}
     return out
 
 
@@ -48,11 +47,14 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     sz = ctx.size
     data = data or sweep(ctx)
     d5, d7 = ctx.fig_dir(NAME5), ctx.fig_dir(NAME7)
-    rows = [(n, s, m, float(np.mean(data[(n, s)]["u"][m]))) for n in sz.clusters for s in sz.sweep_seeds
+    def u(n, s, m):  # the live utilities of method m, n clusters, training seed s
+        return data[(n, s)]["live"][m]["utilities"]
+
+    rows = [(n, s, m, float(np.mean(u(n, s, m)))) for n in sz.clusters for s in sz.sweep_seeds
             for m in METHODS]
     write_csv(d5 / "utility_vs_clusters.csv", ["clusters", "seed", "method", "mean_utility"], rows)
     write_flights_csv(d5 / "flights.csv", ["clusters", "seed"], {k: v["live"] for k, v in data.items()})
-    mean = {m: {n: seed_ci([data[(n, s)]["u"][m] for s in sz.sweep_seeds]) for n in sz.clusters} for m in METHODS}
+    mean = {m: {n: seed_ci([u(n, s, m) for s in sz.sweep_seeds]) for n in sz.clusters} for m in METHODS}
     ratio = {}
     for b in ("ppo_delayed", "ppo_erroneous", "ppo"):
         r = [mean["proposed"][n][0] / max(mean[b][n][0], 1e-9) for n in sz.clusters]
@@ -61,7 +63,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     # each seed flies its own worlds, so the intervals above include how hard those worlds were;
     # a ratio on the same worlds (per seed, then t across seeds) leaves that out
     def paired(m, b, n):
-        return mean_ci([np.mean(data[(n, s)]["u"][m]) / max(np.mean(data[(n, s)]["u"][b]), 1e-9) for s in sz.sweep_seeds])
+        return mean_ci([np.mean(u(n, s, m)) / max(np.mean(u(n, s, b)), 1e-9) for s in sz.sweep_seeds])
 
     rel = {m: {n: paired(m, "brute_force", n) for n in sz.clusters} for m in METHODS if m != "brute_force"}
     for b in ratio:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
-from .harness import LABELS, METHODS, fmt_ci, seed_ci
+from .harness import LABELS, METHODS, fmt_ci, fmt_pct, seed_ci
 
 NAME = "fig6_reliability"
 SHIFT_T_S, PEAK_SHIFT_S = 600.0, 1200.0
@@ -56,7 +56,7 @@ def run(ctx: Context) -> dict:
              f"![reliability]({NAME}/fig6_reliability.png)", "",
              "| changed | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {100 * p:.0f}% | " + " | ".join(fmt_ci(mean[m][p]) for m in METHODS) + " |" for p in sz.portions]
-    lines += ["", "Degradation from 0% to 100%: " + ", ".join(f"{LABELS[m]} {deg[m]:.0%}" for m in METHODS) + ".",
+    lines += ["", "Degradation from 0% to 100%: " + ", ".join(f"{LABELS[m]} {fmt_pct(deg[m])}" for m in METHODS) + ".",
               "", f"Every flight: `{NAME}/flights.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
     return nums
