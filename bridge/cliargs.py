@@ -1,0 +1,81 @@
+"""Command-line conventions shared by every dronetwin tool (``bridge``, ``physical``, ``twin``,
+``learning``, ``python -m experiments``).
+
+* :class:`Parser` -- an :class:`argparse.ArgumentParser` whose errors are one line on stderr
+  (``PROG: error: MESSAGE``) with exit code 2, instead of the whole usage block, and which
+  does not accept abbreviated options.
+* Argument types that say what they want in that one line: :func:`positive_int`,
+  :func:`nonneg_int`, :func:`positive_float`, :func:`nonneg_float`, :func:`number`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+
+class Parser(argparse.ArgumentParser):
+    """One-line errors, exit code 2, no option abbreviations; subparsers are the same kind."""
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        kw.setdefault("allow_abbrev", False)
+        super().__init__(*a, **kw)
+
+    def error(self, message: str) -> None:  # argparse's contract: does not return
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def add_subparsers(self, **kw: Any) -> Any:
+        kw.setdefault("parser_class", Parser)
+        return super().add_subparsers(**kw)
+
+
+def _num(text: str, kind: type) -> Any:
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                         f"got {text!r}") from None
+    if kind is float and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def number(text: str) -> float:
+    """Any finite number."""
+    return _num(text, float)
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    value = _num(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return value
+
+
+def nonneg_int(text: str) -> int:
+    """An integer >= 0."""
+    value = _num(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    value = _num(text, float)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def nonneg_float(text: str) -> float:
+    """A finite number >= 0."""
+    value = _num(text, float)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+__all__ = ["Parser", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]
