@@ -46,13 +46,22 @@ def evaluate_act(act: ActFn, pool: WorldPool) -> np.ndarray:
     return util
 
 
-def evaluate_baseline(name: str, pool: WorldPool, seed: int = 0) -> np.ndarray:
+BASELINES = ("planner", "greedy", "random")
+
+
+def evaluate_baseline(name: str, pool: WorldPool, seed: int | np.random.Generator = 0,
+                      progress: Callable[[int], object] | None = None) -> np.ndarray:
     """Utilities of ``planner`` (exact optimum on the pool's view, flown in the truth), ``greedy``
-    or ``random`` on every pool world."""
+    or ``random`` (drawing from ``seed``, an int or a Generator) on every pool world.  The
+    planner, one world at a time, calls ``progress(1)`` after each."""
     if name == "planner":
         from physical.core import fly_sequences
 
-        seqs = [list(solve(pool.view, pool.weights, b=i).sequence) for i in range(len(pool))]
+        seqs = []
+        for i in range(len(pool)):
+            seqs.append(list(solve(pool.view, pool.weights, b=i).sequence))
+            if progress is not None:
+                progress(1)
         state, _ = fly_sequences(pool.truth, seqs, b=np.arange(len(pool)))
         return utility_of(pool.truth, pool.weights, state)
     if name == "greedy":
@@ -64,3 +73,28 @@ def evaluate_baseline(name: str, pool: WorldPool, seed: int = 0) -> np.ndarray:
     view = None if pool.view is pool.truth else pool.view
     state, _ = rollout(pool.truth, pol, view=view)
     return utility_of(pool.truth, pool.weights, state)
+
+
+def evaluate_held_out(policy: ActFn | str, scenario, n_seeds: int, perception: Perception | None = None,
+                      seed: int = 0, chunk: int = 500, progress: Callable[[int], object] | None = None) -> np.ndarray:
+    """Utilities of ``policy`` (an ``act`` function or a baseline name) on the first ``n_seeds``
+    held-out worlds, built and flown ``chunk`` worlds at a time so that memory stays bounded
+    and ``progress(k)`` can be told of every ``k`` worlds done.  Each world's utility is the one
+    a single pool of all of them gives, except the random baseline's draws beyond the first
+    chunk (its generator runs on across chunks)."""
+    if isinstance(policy, str) and policy not in BASELINES:
+        raise ValueError(f"unknown baseline {policy!r} (planner, greedy, random)")
+    seeds = eval_seeds(scenario, n_seeds)
+    if scenario.intent is None:
+        raise ValueError("evaluation scores with the intent: load the scenario in the physical role")
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(0, len(seeds), chunk):
+        pool = WorldPool(scenario, seeds[s:s + chunk], perception, scenario.intent.weights)
+        if policy == "planner":
+            out.append(evaluate_baseline(policy, pool, progress=progress))
+            continue
+        out.append(evaluate_baseline(policy, pool, seed=rng) if isinstance(policy, str) else evaluate_act(policy, pool))
+        if progress is not None:
+            progress(len(pool))
+    return np.concatenate(out)
