@@ -46,7 +46,7 @@ import torch.nn.functional as F
 
 from .experts import Demo, stack_demos
 from .nets import ActorCritic, Discriminator, export_torchscript, masked_logits
-from .ppo import PPOConfig, collect_rollout, entropy_coef, ppo_update
+from .ppo import PPOConfig, collect_rollout, entropy_coef, ppo_update, read_checkpoint, save_atomic
 from .vec_env import Perception, VecEnv, WorldPool, train_seeds
 
 
@@ -352,21 +352,25 @@ class GailTrainer:
         directory.mkdir(parents=True, exist_ok=True)
         with self._lock:
             demos = [d.to_msg() for d in self.demos]
-        state = {"model": self.model.state_dict(), "disc": self.disc.state_dict(), "opt": self.opt.state_dict(),
+        state = {"algo": self.algo, "n_clusters": self.env.n_clusters,
+                 "model": self.model.state_dict(), "disc": self.disc.state_dict(), "opt": self.opt.state_dict(),
                  "disc_opt": self.disc_opt.state_dict(), "epoch": self.epoch, "torch_gen": self.torch_gen.get_state(),
                  "rng": self.rng.bit_generator.state, "env_rng": self.env.rng.bit_generator.state,
                  "torch_rng": torch.get_rng_state(), "replay": (self.replay_obs[: self.replay_n].copy(), self.replay_act[: self.replay_n].copy(),
                             self.replay_i), "bc_done": self._bc_done, "demos": demos,
                  "regime": {"start": self.regime_start, "tested": self._tested, "changes": self.changes},
                  "config": dataclasses.asdict(self.cfg), "seed": self.seed}
-        torch.save(state, directory / "checkpoint.pt")
+        save_atomic(state, directory / "checkpoint.pt")
         (directory / "hyperparameters.json").write_text(self.cfg.to_json())
         return directory / "checkpoint.pt"
 
     def load(self, directory) -> None:
         """Go on from a checkpoint: every generator continues where it was saved (the episodes
         under way then are not saved: the environments restart, before the generators are set)."""
-        d = torch.load(Path(directory) / "checkpoint.pt", weights_only=False)
+        self.load_state_dict(read_checkpoint(directory))
+
+    def load_state_dict(self, d: dict) -> None:
+        """:meth:`load` from a checkpoint's state already read (:func:`learning.ppo.read_checkpoint`)."""
         self.model.load_state_dict(d["model"])
         self.disc.load_state_dict(d["disc"])
         self.opt.load_state_dict(d["opt"])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -199,6 +200,33 @@ def entropy_coef(cfg, epoch: int) -> float:
     return cfg.ent_coef + f * (cfg.ent_coef_final - cfg.ent_coef)
 
 
+def save_atomic(state: dict, path) -> None:
+    """``torch.save`` through a temporary file renamed over ``path``: a run killed while saving
+    leaves the previous checkpoint whole."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(directory) -> dict:
+    """The state :class:`PPOTrainer` or :class:`~learning.gail.GailTrainer` saved in
+    ``directory/checkpoint.pt``; :func:`checkpoint_kind` tells which, and for how many clusters."""
+    return torch.load(Path(directory) / "checkpoint.pt", weights_only=False)
+
+
+def checkpoint_kind(state: dict) -> tuple[str, int]:
+    """``(algo, n_clusters)`` of a checkpoint's state; older checkpoints without the two keys
+    are told apart by the discriminator's presence and the actor's output size."""
+    algo = state.get("algo") or ("gail" if "disc" in state else "ppo")
+    n = state.get("n_clusters")
+    if n is None:
+        biases = [k for k in state["model"] if k.startswith("actor.") and k.endswith(".bias")]
+        last = max(biases, key=lambda k: int(k.split(".")[1]))
+        n = int(state["model"][last].shape[0]) - 1
+    return str(algo), int(n)
+
+
 class PPOTrainer:
     """PPO on the task reward: needs the intent (a physical-role scenario).
 
@@ -242,7 +270,8 @@ class PPOTrainer:
                                  torch.as_tensor(mask, dtype=torch.bool)).argmax(-1).numpy()
 
     def state_dict(self) -> dict:
-        return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
+        return {"algo": self.algo, "n_clusters": self.env.n_clusters,
+                "model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
                 "torch_gen": self.torch_gen.get_state(), "env_rng": self.env.rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(), "config": dataclasses.asdict(self.cfg), "seed": self.seed}
 
@@ -261,12 +290,12 @@ class PPOTrainer:
     def save(self, directory) -> Path:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        torch.save(self.state_dict(), directory / "checkpoint.pt")
+        save_atomic(self.state_dict(), directory / "checkpoint.pt")
         (directory / "hyperparameters.json").write_text(self.cfg.to_json())
         return directory / "checkpoint.pt"
 
     def load(self, directory) -> None:
-        self.load_state_dict(torch.load(Path(directory) / "checkpoint.pt", weights_only=False))
+        self.load_state_dict(read_checkpoint(directory))
 
     def export_torchscript(self, path) -> Path:
         from .nets import export_torchscript
