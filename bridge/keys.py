@@ -23,6 +23,9 @@ from __future__ import annotations
 from .errors import KeyExprError
 
 ROOT = "dronetwin"
+#: the fleet of a scenario that names none (scenarios/paper.toml's, so the demo's), and of the
+#: ``bridge`` CLI when given neither ``--scenario`` nor ``--fleet``
+DEFAULT_FLEET = "demo"
 
 #: link names the scenario may configure
 LINKS = ("sensing", "backhaul", "air")

@@ -1,6 +1,7 @@
 """Scenario files: a typed TOML schema with units and ranges, and a role-aware loader.
 
-A scenario is a TOML file (read with :mod:`tomllib`).  Every key is declared below in
+A scenario is a TOML file (read with :mod:`tomllib` through :mod:`bridge.tomlfile`, the one home of
+``[scenario] extends``).  Every key is declared below in
 :data:`SCHEMA` with its type, default, unit and range.  Errors are :class:`ScenarioError`
 and name the file and the dotted key path; an unknown key gets a did-you-mean.
 
@@ -15,11 +16,12 @@ from __future__ import annotations
 
 import difflib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
+
+from bridge.keys import DEFAULT_FLEET
 
 ROLES = ("physical", "twin")
 
@@ -56,7 +58,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "scenario": {
         "name": _f("unnamed", "Scenario name, shown in summaries", t=str),
         "seed": _f(0, "Base seed of world realisations (world i uses seed + i)", t=int, lo=0),
-        "fleet": _f("demo", "Fleet name in every zenoh key (dronetwin/<fleet>/...)", t=str),
+        "fleet": _f(DEFAULT_FLEET, "Fleet name in every zenoh key (dronetwin/<fleet>/...)", t=str),
         "extends": _f("", "Another scenario file (relative to this one) whose keys this file overrides", t=str),
     },
     "area": {
@@ -365,33 +367,13 @@ def _parse_links(file, table):
         raise ScenarioError(file, "", str(e)) from None
 
 
-def _merge(base: dict, top: dict) -> dict:
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+def _read_doc(text: str, file) -> dict:
+    from bridge.tomlfile import TomlFileError, read_layered  # the one home of `extends`
 
-
-def _read_doc(text: str, file, depth: int = 0) -> dict:
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(file, "", f"invalid TOML: {e}") from None
-    ext = doc.get("scenario", {}).get("extends", "") if isinstance(doc.get("scenario"), dict) else ""
-    if ext:
-        if not isinstance(ext, str):
-            raise ScenarioError(file, "scenario.extends", "expected a file name")
-        if depth > 8:
-            raise ScenarioError(file, "scenario.extends", "too deep a chain of extends")
-        base_path = Path(file).parent / ext
-        try:
-            base_text = base_path.read_text(encoding="utf-8")
-        except OSError:
-            raise ScenarioError(file, "scenario.extends", f"cannot read {base_path}") from None
-        base = _read_doc(base_text, base_path, depth + 1)
-        base.get("scenario", {}).pop("extends", None)
-        doc = _merge(base, doc)
-    return doc
+        return read_layered(text, file)
+    except TomlFileError as e:
+        raise ScenarioError(e.file, e.key, e.message) from None
 
 
 def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> Scenario:
