@@ -213,28 +213,42 @@ def user_rates(sc: Scenario, user_xy, centers_of_user, zeta_los, zeta_nlos) -> n
     return model.achievable_rate(p_los, snr_los, snr_nlos, r.bandwidth_hz)
 
 
+#: the world's random components, each drawn from its own stream (so that a key naming one,
+#: e.g. ``users.announce_lead_s = 0``, which skips its draw, changes nothing else); append
+#: new components at the end to keep the earlier streams
+WORLD_STREAMS = ("assignment", "placement", "bits", "peaks", "request_times", "leads", "excess_los",
+                 "excess_nlos", "wind")
+
+
+def world_streams(seed: int) -> dict[str, np.random.Generator]:
+    """One independent generator per world component, all from world seed ``seed``."""
+    children = np.random.SeedSequence([int(seed), 0xD20E]).spawn(len(WORLD_STREAMS))
+    return {name: np.random.default_rng(ss) for name, ss in zip(WORLD_STREAMS, children)}
+
+
 def make_world(sc: Scenario, seed: int) -> World:
     """Draw realisation ``seed`` of a scenario (same scenario and seed, same world)."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xD20E]))
+    rng = world_streams(seed)
     p = Params.from_scenario(sc)
     centers = cluster_sites(sc)
     C, U, T = p.n_clusters, sc.users.count, p.horizon_s
     user_cluster = np.arange(U) % C
-    rng.shuffle(user_cluster)
+    rng["assignment"].shuffle(user_cluster)
     # uniform in a disc of radius d_r
-    rad = p.cluster_radius * np.sqrt(rng.uniform(size=U))
-    ang = rng.uniform(0, 2 * np.pi, size=U)
+    rad = p.cluster_radius * np.sqrt(rng["placement"].uniform(size=U))
+    ang = rng["placement"].uniform(0, 2 * np.pi, size=U)
     user_xy = centers[user_cluster] + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
     sigma_b = sc.users.request_bits_sigma
-    bits = sc.users.request_bits * (np.exp(rng.normal(-0.5 * sigma_b**2, sigma_b, size=U)) if sigma_b > 0 else np.ones(U))
-    peaks = rng.uniform(0.1 * T, 0.9 * T, size=C)
-    req_t = peaks[user_cluster] + rng.normal(0.0, sc.users.peak_spread_s, size=U)
+    bits = sc.users.request_bits * (np.exp(rng["bits"].normal(-0.5 * sigma_b**2, sigma_b, size=U))
+                                    if sigma_b > 0 else np.ones(U))
+    peaks = rng["peaks"].uniform(0.1 * T, 0.9 * T, size=C)
+    req_t = peaks[user_cluster] + rng["request_times"].normal(0.0, sc.users.peak_spread_s, size=U)
     for ev in sc.events:
         if ev.kind == "request_shift":
             hit = np.isin(user_cluster, ev.clusters) & (req_t >= ev.t_s)
             req_t = np.where(hit, np.maximum(req_t + ev.peak_shift_s, ev.t_s), req_t)
     req_t = np.clip(req_t, 0.0, T)
-    lead = rng.exponential(sc.users.announce_lead_s, size=U) if sc.users.announce_lead_s > 0 else np.zeros(U)
+    lead = rng["leads"].exponential(sc.users.announce_lead_s, size=U) if sc.users.announce_lead_s > 0 else np.zeros(U)
     announce = req_t - lead
     for ev in sc.events:  # a shifted request cannot be announced before its shift happened
         if ev.kind == "request_shift":
@@ -242,10 +256,10 @@ def make_world(sc: Scenario, seed: int) -> World:
             announce = np.where(hit, np.maximum(announce, ev.t_s), announce)
     mu_l, sd_l = sc.radio.excess_los_db
     mu_n, sd_n = sc.radio.excess_nlos_db
-    z_los = rng.normal(mu_l, sd_l, size=U)
-    z_nlos = rng.normal(mu_n, sd_n, size=U)
+    z_los = rng["excess_los"].normal(mu_l, sd_l, size=U)
+    z_nlos = rng["excess_nlos"].normal(mu_n, sd_n, size=U)
     rates = user_rates(sc, user_xy, centers[user_cluster], z_los, z_nlos)
-    wind = _wind_field(sc, rng)
+    wind = _wind_field(sc, rng["wind"])
     weights = None if sc.intent is None else np.asarray(sc.intent.weights, dtype=float)
     return World(int(seed), p, np.asarray(sc.area.origin_m, dtype=float), centers, user_cluster, user_xy, bits,
                  req_t, announce, bits / rates, wind, weights, peaks)
@@ -306,10 +320,11 @@ class View:
         time) are Gaussian value noise, the erroneous perception of the paper.
         """
         rng = rng if rng is not None else np.random.default_rng(0)
+        time_rng, wind_rng = rng.spawn(2)  # one stream per noise: setting one leaves the other's draws
         mask = world.announce_t <= at_s
-        t = world.request_t + (rng.normal(0.0, time_noise, size=len(mask)) if time_noise > 0 else 0.0)
+        t = world.request_t + (time_rng.normal(0.0, time_noise, size=len(mask)) if time_noise > 0 else 0.0)
         rt, tr, kn = cls._pad(world, mask, t)
         wind = world.wind.frozen(at_s)
         if wind_noise > 0:
-            wind = replace(wind, values=wind.values + rng.normal(0.0, wind_noise, size=wind.values.shape))
+            wind = replace(wind, values=wind.values + wind_rng.normal(0.0, wind_noise, size=wind.values.shape))
         return cls(world.params, world.origin, world.centers, rt, tr, kn, wind, float(at_s))

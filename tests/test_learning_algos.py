@@ -166,14 +166,16 @@ def test_change_detector_finds_an_intent_change_and_not_more_of_the_same(sc, twi
     tr.train_epoch()
     assert tr.changes == [] and tr.regime_start == 0 and tr.training_demos() == demos[:150]
     w = np.roll(np.asarray(sc.intent.weights, float), -1)
-    after = expert_demos(sc.with_intent(list(w)), seeds=demo_seeds(sc, 200)[150:])
+    # 100 flights after the change: with 50 the test had little power (p = 0.005 > alpha on the
+    # worlds of the current per-component random streams); alpha is unchanged
+    after = expert_demos(sc.with_intent(list(w)), seeds=demo_seeds(sc, 250)[150:])
     tr.add_demonstrations(after[:10])
     tr.train_epoch()  # fewer than change_batch new ones: not tested yet
     assert tr.regime_start == 0
     tr.add_demonstrations(after[10:])
     m = tr.train_epoch()
     assert tr.regime_start == 150 and len(tr.changes) == 1 and m["change_p"] < cfg.change_alpha
-    assert tr.changes[0]["new"] == 50 and tr.changes[0]["reference"] == 150
+    assert tr.changes[0]["new"] == 100 and tr.changes[0]["reference"] == 150
     assert tr.training_demos() == after
     with tempfile.TemporaryDirectory() as d:
         tr.save(d)

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from physical import scenario
@@ -95,3 +96,56 @@ def test_all_shipped_scenarios_load():
     for p in sorted((ROOT / "scenarios").glob("*.toml")):
         scenario.load(p)
         scenario.load(p, role="twin")
+
+
+def test_extends_stays_inside_the_allowed_trees(tmp_path, monkeypatch):
+    """`extends` resolves relative to its file and only inside the scenario's own directory or the
+    search path (the project's scenarios/, DRONETWIN_SCENARIO_PATH); a top-level `extends` says
+    where it belongs; a loop is refused.  Each error names the file and the key."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "base.toml").write_text(GOOD)
+    here = tmp_path / "here"
+    here.mkdir()
+    cases = {
+        "escape.toml": ('[scenario]\nextends = "../../../../../../etc/passwd"\n', "lies outside"),
+        "sideways.toml": ('[scenario]\nextends = "../outside/base.toml"\n', "lies outside"),
+        "top.toml": ('extends = "paper.toml"\n', r"belongs in the \[scenario\] table"),
+        "loop.toml": ('[scenario]\nextends = "loop.toml"\n', "a loop"),
+    }
+    for name, (text, message) in cases.items():
+        p = _write(here, text, name)
+        with pytest.raises(scenario.ScenarioError, match=message) as err:
+            scenario.load(p)
+        assert str(p) in str(err.value) and "extends" in str(err.value)
+        r = _cli("--scenario", str(p), "--check")
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "extends" in r.stderr
+    # the project's scenarios are on the search path, from anywhere
+    ok = _write(here, f'[scenario]\nextends = "{PAPER}"\nname = "mine"\n', "ok.toml")
+    assert scenario.load(ok).scenario.name == "mine"
+    # a documented search-path entry lets a scenario reach another tree
+    monkeypatch.setenv("DRONETWIN_SCENARIO_PATH", str(outside))
+    assert scenario.load(here / "sideways.toml").clusters.count == 5
+
+
+def test_one_key_changes_only_the_draws_it_names():
+    """Each world component has its own random stream: announcing requests at once (lead 0,
+    which skips the lead draw) leaves wind, sites, users and request times unchanged; only the
+    announcement times change.  Likewise, perception noise on request times leaves the wind
+    noise unchanged."""
+    from physical.world import View, make_world
+
+    sc = paper()
+    no_lead = sc.with_overrides(users={"announce_lead_s": 0.0})
+    for seed in range(5):
+        a, b = make_world(sc, seed), make_world(no_lead, seed)
+        np.testing.assert_array_equal(a.wind.values, b.wind.values)
+        np.testing.assert_array_equal(a.user_xy, b.user_xy)
+        np.testing.assert_array_equal(a.request_t, b.request_t)
+        np.testing.assert_array_equal(a.transfer_s, b.transfer_s)
+        np.testing.assert_array_equal(b.announce_t, b.request_t)
+        assert not np.array_equal(a.announce_t, b.announce_t)
+        v1 = View.snapshot(a, 100.0, wind_noise=2.0, time_noise=0.0, rng=np.random.default_rng(3))
+        v2 = View.snapshot(a, 100.0, wind_noise=2.0, time_noise=600.0, rng=np.random.default_rng(3))
+        np.testing.assert_array_equal(v1.wind.values, v2.wind.values)
+        assert not np.array_equal(v1.req_t, v2.req_t)
