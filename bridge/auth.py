@@ -6,8 +6,9 @@ The tag covers the encoded actuation minus the tag: an actuation is encoded with
     ... a3 't' 'a' 'g' c4 20 <32-byte tag> a3 'c' 'r' 'c' c4 04 <crc32>
 
 and ``tag == HMAC-SHA256(key, payload[:-42])`` -- every byte before the tag value.  Any
-client checks it without re-encoding.  The key comes from a file or an environment variable
-(named in the scenario, see :class:`AuthConfig`).
+client checks it without re-encoding.  The key comes from a keys directory made by
+:func:`new_keys` (``bridge keys new DIR``), a file, or an environment variable (the scenario's
+``live.auth_key_file`` / ``live.auth_key_env``).
 
 A :class:`Verifier` rejects, and counts: a bad or missing tag (``bad_tag``), a sequence number
 not newer than the last accepted one from the same ``(src, dbs)`` (``replay``), a timestamp
@@ -21,9 +22,10 @@ import dataclasses
 import hashlib
 import hmac
 import os
+import secrets
 import threading
-from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from pathlib import Path
+from typing import Any, Callable
 
 from .errors import AuthError, BadTagError, ConfigError, ReplayError, StaleError
 from .messages import Actuation, Message, encode
@@ -63,36 +65,33 @@ def load_key(path: str | None = None, env: str | None = None) -> bytes:
     return raw
 
 
-@dataclass(frozen=True)
-class AuthConfig:
-    """Scenario table ``[bridge.auth]``: ``key_file`` or ``key_env``, and ``max_age`` (s)."""
+KEY_FILE = "fleet.key"
 
-    key_file: str = ""
-    key_env: str = ""
-    max_age: float = 5.0
 
-    @classmethod
-    def from_mapping(cls, mapping: Mapping[str, Any], where: str = "bridge.auth") -> "AuthConfig":
-        import difflib
+def key_file_in(keys_dir: str | os.PathLike) -> Path:
+    """The key file of a keys directory made by :func:`new_keys`."""
+    return Path(keys_dir) / KEY_FILE
 
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key, value in mapping.items():
-            if key not in names:
-                close = difflib.get_close_matches(key, names, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(names)})"
-                raise ConfigError(f"unknown key {where}.{key}{hint}")
-            if key == "max_age":
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-                    raise ConfigError(f"{where}.max_age: expected a number > 0, got {value!r}")
-            elif not isinstance(value, str):
-                raise ConfigError(f"{where}.{key}: expected a string, got {value!r}")
-        cfg = cls(**mapping)
-        if bool(cfg.key_file) == bool(cfg.key_env):
-            raise ConfigError(f"{where}: give exactly one of key_file or key_env")
-        return cfg
 
-    def key(self) -> bytes:
-        return load_key(self.key_file or None, self.key_env or None)
+def new_keys(keys_dir: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Create a keys directory (mode 0700) holding a fresh random 32-byte key (``fleet.key``,
+    ``hex:...``, mode 0600, written so it is never readable by others, even for a moment).
+    Refuses to replace an existing key unless ``overwrite``.  Returns the key file."""
+    d = Path(keys_dir)
+    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(d, 0o700)
+    path = key_file_in(d)
+    if path.exists() and not overwrite:
+        raise ConfigError(f"{path}: a key is already there (remove it, or pass --force)")
+    tmp = d / (KEY_FILE + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, ("hex:" + secrets.token_hex(32) + "\n").encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    return path
 
 
 def compute_tag(key: bytes, msg: Actuation) -> bytes:

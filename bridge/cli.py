@@ -1,14 +1,18 @@
-"""The ``bridge`` command: run-time fault injection, live watch, link statistics.
+"""The ``bridge`` command: run-time fault injection, live watch, link statistics, keys, a router.
 
     bridge fault set air --loss 0.3 --delay 2.0 --jitter 0.5 [--direction up|down|both] [--partition]
     bridge fault clear air [--direction ...]
     bridge fault show [LINK ...]
     bridge watch 'dronetwin/**/actuation' [--json] [--count N] [--duration S]
     bridge stats [LINK ...] [--json]
+    bridge keys new DIR [--force]
+    bridge router --listen tcp/127.0.0.1:7447
 
-Common options (on every subcommand): ``--connect tcp/127.0.0.1:PORT`` (repeatable),
-``--fleet NAME``, ``--mode peer|client``, ``--zenoh-config FILE``, ``--cfg PATH:JSON``
-(zenoh config override, repeatable), ``--wait SECONDS`` (how long to collect acks).
+Common options of the commands that talk to a run: ``--connect tcp/127.0.0.1:PORT``
+(repeatable), ``--scenario FILE`` (the fleet is the scenario's) or ``--fleet NAME`` (default
+``demo``, the fleet of scenarios/paper.toml and so of the demo), ``--mode peer|client`` (default:
+the config file's, else client), ``--zenoh-config FILE``, ``--cfg PATH:JSON`` (zenoh config
+override, repeatable), ``--wait SECONDS`` (how long to collect replies).
 Bad input: a one-line error on stderr and exit code 2.  No endpoint answering: exit 1.
 """
 
@@ -23,115 +27,112 @@ import time
 from typing import Any, Sequence
 
 from . import keys
-from .errors import BridgeError, ConfigError, DecodeError
+from .cliargs import Parser, number, positive_float, positive_int, zenoh_options
+from .errors import BridgeError, ConfigError, DecodeError, TransportError
 from .faults import DELAY_DISTS, LinkSpec
-from .keys import DIRECTIONS, LINKS
+from .keys import DEFAULT_FLEET, DIRECTIONS, LINKS
 from .messages import decode, to_dict
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-
-
-class _Parser(argparse.ArgumentParser):
-    def __init__(self, *a: Any, **kw: Any) -> None:
-        kw.setdefault("allow_abbrev", False)
-        super().__init__(*a, **kw)
-
-    def error(self, message: str) -> None:  # one line, exit 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-class UsageError(Exception):
-    """Bad command-line input (exit 2)."""
 
 
 def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
-    g = p.add_argument_group("connection")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_CONNECT})")
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
-                   help="zenoh endpoint to listen on (repeatable; default none)")
-    g.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh mode (default peer)")
-    g.add_argument("--fleet", default="default", help="fleet namespace (default: default)")
-    g.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config file")
-    g.add_argument("--cfg", action="append", default=[], metavar="PATH:JSON",
-                   help="zenoh config override, e.g. 'transport/auth/usrpwd/user:\"twin\"' (repeatable)")
-    g.add_argument("--wait", type=_positive, default=0.5, metavar="S",
+    g = zenoh_options(p, "zenoh endpoint to listen on (repeatable; default none)",
+                      "zenoh endpoint to connect to (repeatable; default $DRONETWIN_ENDPOINT, else tcp/127.0.0.1:7447, "
+                      "unless the --zenoh-config file names some)", modes=("peer", "client"),
+                      mode_default="client: a client reaches every process through the router, a peer may not",
+                      keys=False)
+    g.add_argument("--scenario", metavar="FILE",
+                   help="the run's scenario file: its fleet (and nothing else) is used")
+    g.add_argument("--fleet", default=None,
+                   help=f"fleet namespace (default: the --scenario file's, else {DEFAULT_FLEET!r}, the demo's)")
+    g.add_argument("--wait", type=positive_float, default=0.5, metavar="S",
                    help="seconds to collect endpoint replies (default 0.5)")
-    g.add_argument("--expect", type=int, metavar="N", help="stop waiting once N endpoints replied")
+    g.add_argument("--expect", type=positive_int, metavar="N", help="stop waiting once N endpoints replied")
     return p
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
-
-
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-
-
 def _link_name(text: str) -> str:
-    try:
-        return keys.chunk(text, "link name", wildcard=False)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    if text in LINKS:
+        return text
+    import difflib
+
+    close = difflib.get_close_matches(text, LINKS, n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise argparse.ArgumentTypeError(f"unknown link {text!r} ({hint}links: {', '.join(LINKS)})")
 
 
 def build_parser() -> argparse.ArgumentParser:
     common = _common()
-    common.allow_abbrev = False
-    parser = _Parser(prog="bridge", description="Fault injection, live watch and link statistics for the "
-                                                "dronetwin zenoh links.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="bridge", description="Fault injection, live watch and link statistics for the "
+                                               "dronetwin zenoh links; key files and a standalone router.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     fault = sub.add_parser("fault", help="set, clear or show a link's faults")
-    fsub = fault.add_subparsers(dest="fault_command", required=True, parser_class=_Parser)
+    fsub = fault.add_subparsers(dest="fault_command", required=True, metavar="ACTION")
 
-    fset = fsub.add_parser("set", parents=[common], help="replace a link's faults (unspecified = none)")
+    fset = fsub.add_parser("set", parents=[common], help="replace a link's faults (options not given = no fault)",
+                           description="Replace a link's fault spec at every endpoint of a run (options not given "
+                                       "mean no such fault).")
     fset.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)})")
-    fset.add_argument("--direction", choices=("up", "down", "both"), default="both")
-    fset.add_argument("--delay", type=_number, help="base delay, scenario seconds")
-    fset.add_argument("--jitter", type=_number, help="delay spread, scenario seconds")
+    fset.add_argument("--direction", choices=("up", "down", "both"), default="both",
+                      help="up: toward the twin and onboard perception, down: twin -> DBS (default both)")
+    fset.add_argument("--delay", type=number, help="base delay, scenario seconds")
+    fset.add_argument("--jitter", type=number, help="delay spread, scenario seconds")
     fset.add_argument("--dist", dest="delay_dist", choices=DELAY_DISTS, help="delay distribution")
-    fset.add_argument("--pareto-alpha", type=_number)
+    fset.add_argument("--pareto-alpha", type=number, help="shape of the pareto delay (default 3)")
     fset.add_argument("--reorder", action="store_true", help="let jitter reorder messages (netem-style)")
-    fset.add_argument("--loss", type=_number, help="Bernoulli loss probability")
-    fset.add_argument("--ge", nargs="+", type=_number, metavar="P", help="Gilbert-Elliott p r [h [k]]")
+    fset.add_argument("--loss", type=number, help="Bernoulli loss probability (1: a partition)")
+    fset.add_argument("--ge", nargs="+", type=number, metavar="P",
+                      help="Gilbert-Elliott burst loss: p r [h [k]] (netem's gemodel)")
     fset.add_argument("--noise", action="append", default=[], metavar="FIELD=SIGMA",
-                      help="Gaussian value noise on a message field (repeatable)")
-    fset.add_argument("--corrupt", type=_number, help="byte corruption probability")
-    fset.add_argument("--duplicate", type=_number, help="duplication probability")
-    fset.add_argument("--rate-msgs", type=_number, help="rate limit, messages per scenario second")
-    fset.add_argument("--rate-bytes", type=_number, help="rate limit, bytes per scenario second")
+                      help="Gaussian value noise on a message field (repeatable), e.g. wind_u=0.5")
+    fset.add_argument("--corrupt", type=number, help="byte corruption probability")
+    fset.add_argument("--duplicate", type=number, help="duplication probability")
+    fset.add_argument("--rate-msgs", type=number, help="rate limit, messages per scenario second")
+    fset.add_argument("--rate-bytes", type=number, help="rate limit, bytes per scenario second")
     fset.add_argument("--queue-limit", type=int, help="maximum messages in flight")
     fset.add_argument("--partition", action="store_true", help="deliver nothing")
 
-    fclear = fsub.add_parser("clear", parents=[common], help="restore a link's scenario faults")
-    fclear.add_argument("link", type=_link_name)
-    fclear.add_argument("--direction", choices=("up", "down", "both"), default="both")
+    fclear = fsub.add_parser("clear", parents=[common], help="restore a link's scenario faults",
+                             description="Restore a link's fault spec to each endpoint's scenario spec.")
+    fclear.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)})")
+    fclear.add_argument("--direction", choices=("up", "down", "both"), default="both",
+                        help="which direction to restore (default both)")
 
-    fshow = fsub.add_parser("show", parents=[common], help="print the faults in force at each endpoint")
+    fshow = fsub.add_parser("show", parents=[common], help="print the faults in force at each endpoint",
+                            description="Print the fault spec in force at each endpoint of a run.")
     fshow.add_argument("links", nargs="*", type=_link_name, help=f"links (default: {' '.join(LINKS)})")
-    fshow.add_argument("--json", action="store_true")
+    fshow.add_argument("--json", action="store_true", help="one JSON object per endpoint")
 
-    watch = sub.add_parser("watch", parents=[common], help="print decoded messages live")
+    watch = sub.add_parser("watch", parents=[common], help="print decoded messages live",
+                           description="Print every message matching a key expression as it arrives, decoded.")
     watch.add_argument("keyexpr", help="zenoh key expression, e.g. 'dronetwin/**/actuation'")
     watch.add_argument("--json", action="store_true", help="one JSON object per line")
-    watch.add_argument("--count", type=int, metavar="N", help="exit after N messages")
-    watch.add_argument("--duration", type=_positive, metavar="S", help="exit after S wall seconds")
+    watch.add_argument("--count", type=positive_int, metavar="N", help="exit after N messages")
+    watch.add_argument("--duration", type=positive_float, metavar="S", help="exit after S wall seconds")
 
-    stats = sub.add_parser("stats", parents=[common], help="print per-link counters of each endpoint")
+    stats = sub.add_parser("stats", parents=[common], help="print per-link counters of each endpoint",
+                           description="Print every endpoint's per-link counters.")
     stats.add_argument("links", nargs="*", type=_link_name, help=f"links (default: {' '.join(LINKS)})")
-    stats.add_argument("--json", action="store_true")
+    stats.add_argument("--json", action="store_true", help="one JSON object per endpoint and link")
+
+    kp = sub.add_parser("keys", help="make the fleet's key files", description="Make the fleet's key files.")
+    ksub = kp.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    knew = ksub.add_parser("new", help="a new keys directory with a fresh random key (mode 0600)",
+                           description="Create DIR (mode 0700) with a fresh random 32-byte key (mode 0600) for "
+                                       "--keys DIR of physical and twin.")
+    knew.add_argument("dir", metavar="DIR", help="the keys directory to create")
+    knew.add_argument("--force", action="store_true", help="replace a key already there")
+
+    rp = sub.add_parser("router", help="run a standalone zenoh router (for processes on several hosts)",
+                        description="Run a zenoh router until stopped, for a run whose processes all connect to "
+                                    "it (see docs/live.md).")
+    rp.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="endpoint to listen on (repeatable; default $DRONETWIN_ENDPOINT, else tcp/127.0.0.1:7447)")
+    rp.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file (e.g. with an ACL)")
+    rp.add_argument("--cfg", action="append", default=[], metavar="PATH:JSON", help="zenoh config override")
+    rp.add_argument("--duration", type=positive_float, metavar="S", help="exit after S wall seconds")
     return parser
 
 
@@ -174,22 +175,54 @@ def _directions(choice: str) -> tuple[str, ...]:
     return DIRECTIONS if choice == "both" else (choice,)
 
 
-def _open(args: argparse.Namespace) -> Any:
-    from .transport import ZenohTransport, zenoh_config
+def _fleet(args: argparse.Namespace) -> str:
+    """--fleet, else the --scenario file's fleet, else the default (the demo's)."""
+    if args.fleet is not None:
+        return keys.chunk(args.fleet, "fleet", wildcard=False)
+    if args.scenario:
+        from .tomlfile import load_layered
 
-    overrides: dict[str, Any] = {"connect/timeout_ms": 3000, "connect/exit_on_failure": True}
-    for item in args.cfg:
-        path, sep, value = item.partition(":")
-        if not sep or not path:
-            raise ConfigError(f"--cfg expects PATH:JSON, got {item!r}")
+        doc = load_layered(args.scenario)
+        table = doc.get("scenario", {})
+        fleet = table.get("fleet", DEFAULT_FLEET) if isinstance(table, dict) else DEFAULT_FLEET
         try:
-            json.loads(value)
-        except ValueError:
-            raise ConfigError(f"--cfg {path}: value is not JSON: {value!r}") from None
-        overrides[path] = value
-    conf = zenoh_config(listen=args.listen, connect=args.connect or [DEFAULT_CONNECT], mode=args.mode,
-                        overrides=overrides, file=args.zenoh_config)
-    return ZenohTransport(conf, name="cli")
+            return keys.chunk(fleet, "fleet", wildcard=False)
+        except BridgeError as exc:
+            raise ConfigError(f"{args.scenario}: scenario.fleet: {exc}") from None
+    return DEFAULT_FLEET
+
+
+def _open(args: argparse.Namespace, default_mode: str = "client") -> Any:
+    from .transport import ZenohTransport, default_endpoint, parse_cfg, zenoh_config
+
+    conf = zenoh_config(listen=args.listen, connect=args.connect, mode=args.mode, default_mode=default_mode,
+                        overrides=parse_cfg(args.cfg), file=args.zenoh_config,
+                        defaults={"connect/endpoints": [default_endpoint()], "connect/timeout_ms": 3000,
+                                  "connect/exit_on_failure": True})
+    try:
+        return ZenohTransport(conf, name="cli")
+    except TransportError:
+        from .transport import effective
+
+        where = ", ".join(effective(conf, "connect/endpoints") or []) or "the configured endpoints"
+        raise TransportError(f"nothing answered at {where} within 3 s (is the run started? the demo prints its "
+                             f"port; pass --connect ENDPOINT)") from None
+
+
+def _nobody(args: argparse.Namespace, tr: Any, what: str) -> None:
+    """Say on stderr that nobody answered, and which fleets are alive here, if any."""
+    from .lockstep import alive_roles
+
+    live = alive_roles(tr, "*", timeout=min(args.wait, 1.0))
+    if args.fleet_name in live:
+        hint = f"the fleet's live processes: {', '.join(sorted(live[args.fleet_name]))}; try a longer --wait"
+    elif live:
+        names = sorted(live)
+        hint = f"no process of fleet {args.fleet_name!r} is alive here; live fleets: {', '.join(names)} " \
+               f"(use --fleet {names[0]} or --scenario FILE)"
+    else:
+        hint = "no dronetwin process is alive at this endpoint (is the run started, and is --connect right?)"
+    sys.stderr.write(f"bridge: {what}; {hint}\n")
 
 
 def _print_acks(acks: list, out: Any) -> None:
@@ -198,10 +231,27 @@ def _print_acks(acks: list, out: Any) -> None:
         out.write(f"{ack.endpoint:<28} {ack.spec_hash}  {status}  {json.dumps(ack.spec, sort_keys=True)}\n")
 
 
+def _roles(acks: list) -> set[str]:
+    return {a.endpoint.split("/")[0] for a in acks}
+
+
+def _check_all_answered(args: argparse.Namespace, tr: Any, got: set[str]) -> int:
+    """1 (and a line on stderr) if a process of the fleet that is alive did not answer."""
+    from .lockstep import alive_roles
+
+    live = alive_roles(tr, args.fleet_name, timeout=min(args.wait, 1.0)).get(args.fleet_name, set())
+    missing = sorted(r for r in live - got if r in ("physical", "twin"))
+    if missing:
+        sys.stderr.write(f"bridge: {', '.join(missing)} (alive) did not answer within {args.wait:g} s; "
+                         f"try --wait 2\n")
+        return 1
+    return 0
+
+
 def cmd_fault(args: argparse.Namespace, tr: Any, out: Any) -> int:
     from .control import ControlClient
 
-    client = ControlClient(tr, args.fleet)
+    client = ControlClient(tr, args.fleet_name)
     if args.fault_command == "show":
         rows = []
         for link in args.links or LINKS:
@@ -212,7 +262,7 @@ def cmd_fault(args: argparse.Namespace, tr: Any, out: Any) -> int:
         else:
             _print_acks(rows, out)
         if not rows:
-            sys.stderr.write("bridge: no endpoint answered\n")
+            _nobody(args, tr, "no endpoint answered")
             return 1
         return 0
     if args.fault_command == "set":
@@ -223,10 +273,13 @@ def cmd_fault(args: argparse.Namespace, tr: Any, out: Any) -> int:
         acks = client.clear(args.link, _directions(args.direction), wait=args.wait, expect=args.expect)
     _print_acks(acks, out)
     if not acks:
-        sys.stderr.write(f"bridge: no endpoint of link {args.link!r} acknowledged within {args.wait} s\n")
+        _nobody(args, tr, f"no endpoint of link {args.link!r} in fleet {args.fleet_name!r} acknowledged "
+                          f"within {args.wait:g} s")
         return 1
     out.write(f"{len(acks)} endpoint(s) acknowledged\n")
-    return 1 if any(a.error for a in acks) else 0
+    if any(a.error for a in acks):
+        return 1
+    return _check_all_answered(args, tr, _roles(acks))
 
 
 STAT_COLUMNS = ("sent", "transmitted", "received", "delivered", "dropped", "duplicated", "duplicates",
@@ -246,7 +299,7 @@ def _fmt(value: Any) -> str:
 def cmd_stats(args: argparse.Namespace, tr: Any, out: Any) -> int:
     from .control import ControlClient
 
-    client = ControlClient(tr, args.fleet)
+    client = ControlClient(tr, args.fleet_name)
     rows = []
     for link in args.links or LINKS:
         rows += client.stats(link, wait=args.wait, expect=args.expect)
@@ -260,7 +313,7 @@ def cmd_stats(args: argparse.Namespace, tr: Any, out: Any) -> int:
                       + "\n")
         out.write("(dropped = partition/loss/burst/queue; delays in scenario seconds)\n")
     if not rows:
-        sys.stderr.write("bridge: no endpoint answered\n")
+        _nobody(args, tr, f"no endpoint in fleet {args.fleet_name!r} answered within {args.wait:g} s")
         return 1
     return 0
 
@@ -310,15 +363,47 @@ def cmd_watch(args: argparse.Namespace, tr: Any, out: Any) -> int:
     return 0
 
 
+def cmd_keys(args: argparse.Namespace, out: Any) -> int:
+    from .auth import new_keys
+
+    path = new_keys(args.dir, overwrite=args.force)
+    out.write(f"{path}: a new key (mode 0600); give both processes --keys {args.dir}\n")
+    return 0
+
+
+def cmd_router(args: argparse.Namespace, out: Any) -> int:
+    from .transport import ZenohTransport, default_endpoint, parse_cfg, zenoh_config
+
+    conf = zenoh_config(listen=args.listen, mode="router", overrides=parse_cfg(args.cfg), file=args.zenoh_config,
+                        defaults={"listen/endpoints": [default_endpoint()]})
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with ZenohTransport(conf, name="router") as tr:
+        from .transport import effective
+
+        out.write(f"bridge: router {tr.zid()} listening on {', '.join(effective(conf, 'listen/endpoints'))}\n")
+        out.flush()
+        try:
+            stop.wait(args.duration)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     out = sys.stdout
     try:
+        if args.command == "keys":
+            return cmd_keys(args, out)
+        if args.command == "router":
+            return cmd_router(args, out)
         if args.command == "fault" and args.fault_command == "set":
             spec_from_args(args)  # validate before connecting
-        if args.expect is not None and args.expect < 1:
-            raise ConfigError("--expect must be >= 1")
+        args.fleet_name = _fleet(args)
         tr = _open(args)
     except ConfigError as exc:
         sys.stderr.write(f"bridge: error: {exc}\n")

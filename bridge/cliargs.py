@@ -78,4 +78,25 @@ def nonneg_float(text: str) -> float:
     return value
 
 
-__all__ = ["Parser", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]
+def zenoh_options(ap: argparse.ArgumentParser, listen_help: str, connect_help: str,
+                  modes: tuple = ("router", "peer", "client"), mode_default: str = "the process's own default",
+                  keys: bool = True) -> Any:
+    """The zenoh options every process and tool shares; returns the argument group."""
+    g = ap.add_argument_group("zenoh")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help=listen_help)
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help=connect_help)
+    g.add_argument("--mode", choices=modes, default=None,
+                   help=f"zenoh mode (default: the --zenoh-config file's, else {mode_default})")
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="a zenoh JSON5 config file; the project's defaults (mode, endpoints, multicast scouting "
+                        "off) apply only where it is silent, and --listen / --connect / --mode / --cfg win over it")
+    g.add_argument("--cfg", action="append", default=[], metavar="PATH:JSON",
+                   help="zenoh config override, e.g. 'transport/auth/usrpwd/user:\"twin\"' (repeatable)")
+    if keys:
+        g.add_argument("--keys", metavar="DIR",
+                       help="keys directory made by `bridge keys new DIR` (default: the scenario's "
+                            "live.auth_key_file, else the variable named by live.auth_key_env, DRONETWIN_KEY)")
+    return g
+
+
+__all__ = ["Parser", "zenoh_options", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]

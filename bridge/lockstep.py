@@ -39,40 +39,13 @@ import math
 import threading
 import time
 import uuid
-from dataclasses import dataclass
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, Callable, Mapping
 
 from . import keys
 from .errors import DecodeError
-from .messages import Message, decode, encode, register
+from .messages import ClockAck, ClockTick, decode, encode
 
 log = logging.getLogger(__name__)
-
-
-@register
-@dataclass(frozen=True)
-class ClockTick(Message):
-    """Master -> follower: step ``n`` is at scenario time ``t``; ``sent`` counts payloads the
-    master has transmitted so far per ``link/direction``."""
-
-    kind: ClassVar[str] = "clock_tick"
-    n: int
-    sent: dict
-
-
-@register
-@dataclass(frozen=True)
-class ClockAck(Message):
-    """Follower -> master: step ``n`` handled; ``sent`` as in the tick; ``next_due`` the
-    follower's next scheduled delivery (-1: none)."""
-
-    kind: ClassVar[str] = "clock_ack"
-    n: int
-    endpoint: str
-    sent: dict
-    next_due: float = -1.0
-    instance: str = ""
-    """Random id of the follower process; a new one means it restarted (counts start over)."""
 
 
 def link_id(link: Any) -> str:
@@ -101,13 +74,14 @@ class LockstepMaster:
 
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
                  in_links: Mapping[str, Any], present: Callable[[], bool], wait_s: float = 600.0,
-                 endpoint: str = "master") -> None:
+                 endpoint: str = "master", on_slow: Callable[[str], None] | None = None, slow_s: float = 20.0) -> None:
         self.transport, self.fleet, self.clock = transport, fleet, clock
         self.out_links, self.in_links = dict(out_links), dict(in_links)
         self.present = present
         self.wait_s = wait_s
         self.endpoint = endpoint
         self.resend_s = 0.5
+        self.on_slow, self.slow_s = on_slow, slow_s
         self.n = 0
         self.follower_next_due: float | None = None
         self.missed = 0
@@ -138,9 +112,15 @@ class LockstepMaster:
             return False
         deadline = time.monotonic() + self.wait_s
         resend = time.monotonic() + self.resend_s
+        slow = time.monotonic() + self.slow_s
         with self._cond:
             while n not in self._acks:
                 now = time.monotonic()
+                if self.on_slow is not None and now >= slow:
+                    self.on_slow(f"step {n}: no clock acknowledgement from the follower for {self.slow_s:g} s (it "
+                                 f"may be training; one run with --clock realtime never acknowledges: both "
+                                 f"processes need the same --clock)")
+                    slow = float("inf")
                 left = deadline - now
                 if left <= 0 or not self.present():
                     self.missed += 1
@@ -174,7 +154,7 @@ class LockstepFollower:
 
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
                  in_links: Mapping[str, Any], on_step: Callable[[float], None], wait_s: float = 30.0,
-                 endpoint: str = "follower") -> None:
+                 endpoint: str = "follower", on_mismatch: Callable[[str], None] | None = None) -> None:
         self.transport, self.fleet, self.clock = transport, fleet, clock
         self.out_links, self.in_links = dict(out_links), dict(in_links)
         self.on_step = on_step
@@ -190,6 +170,7 @@ class LockstepFollower:
         self._ticks: list[ClockTick] = []
         self._cond = threading.Condition()
         self._closed = False
+        self.on_mismatch = on_mismatch
         self._sub = transport.subscribe(keys.clock(fleet, "tick"), self._on_tick)
 
     def _on_tick(self, key: str, payload: bytes) -> None:
@@ -198,6 +179,10 @@ class LockstepFollower:
         except DecodeError:
             return
         if isinstance(msg, ClockTick):
+            if msg.n == 0:  # a realtime master's time announcement: nobody here will ever get a step
+                if self.on_mismatch is not None:
+                    self.on_mismatch(MISMATCH_REALTIME_MASTER)
+                return
             with self._cond:
                 self._ticks.append(msg)
                 self._cond.notify_all()
@@ -251,13 +236,22 @@ class LockstepFollower:
         self._sub.close()
 
 
+MISMATCH_REALTIME_MASTER = ("the physical process runs --clock realtime and this process --clock lockstep: "
+                            "restart this one with --clock realtime (both processes need the same --clock)")
+MISMATCH_LOCKSTEP_MASTER = ("the physical process runs --clock lockstep and waits for this process, which runs "
+                            "--clock realtime: restart this one with --clock lockstep (both processes need the "
+                            "same --clock)")
+
+
 def publish_time(transport: Any, fleet: str, clock: Any, src: str, n: int = 0) -> None:
     """Realtime mode: announce the clock (a tick nobody acks) so followers can align to it."""
     transport.publish(keys.clock(fleet, "tick"), encode(ClockTick(n=n, sent={}, t=clock.now(), src=src, seq=n)))
 
 
-def follow_time(transport: Any, fleet: str, clock: Any) -> Any:
-    """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time."""
+def follow_time(transport: Any, fleet: str, clock: Any, on_mismatch: Callable[[str], None] | None = None) -> Any:
+    """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time.  A tick
+    of a lockstep master (``n >= 1``) calls ``on_mismatch`` instead: it waits for an ack that a
+    realtime follower never sends."""
 
     def on_tick(key: str, payload: bytes) -> None:
         try:
@@ -265,6 +259,10 @@ def follow_time(transport: Any, fleet: str, clock: Any) -> Any:
         except DecodeError:
             return
         if isinstance(msg, ClockTick):
+            if msg.n >= 1:
+                if on_mismatch is not None:
+                    on_mismatch(MISMATCH_LOCKSTEP_MASTER)
+                return
             clock.align(msg.t)
 
     return transport.subscribe(keys.clock(fleet, "tick"), on_tick)
@@ -295,6 +293,23 @@ def watch_liveliness(transport: Any, keyexpr: str, on_change: Callable[[str, boo
     return sub
 
 
-__all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "watch_liveliness", "link_id",
+def alive_roles(transport: Any, fleet: str = "*", timeout: float = 0.5) -> dict[str, set[str]]:
+    """The liveliness tokens present now: {fleet: {role, ...}} (a zenoh liveliness query)."""
+    out: dict[str, set[str]] = {}
+    try:
+        replies = transport.session.liveliness().get(keys.liveliness(fleet, "*"), timeout=timeout)
+        for reply in replies:
+            try:
+                parts = keys.parse(str(reply.ok.key_expr))
+            except Exception:  # an error reply or a key of another shape
+                continue
+            if "role" in parts:
+                out.setdefault(parts["fleet"], set()).add(parts["role"])
+    except Exception as exc:  # no session (memory transport) or the query failed
+        log.debug("liveliness query failed: %s", exc)
+    return out
+
+
+__all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "watch_liveliness", "alive_roles", "link_id",
            "publish_time", "follow_time",
            "transmitted"]

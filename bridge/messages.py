@@ -328,6 +328,33 @@ _WIRE: dict[type, tuple[tuple[str, ...], Any, tuple[tuple[str, str], ...]]] = {}
 _CRC0 = b"\x00\x00\x00\x00"
 
 
+# the lockstep barrier's messages (bridge.lockstep)
+@register
+@dataclass(frozen=True)
+class ClockTick(Message):
+    """Master -> follower: step ``n`` is at scenario time ``t``; ``sent`` counts payloads the
+    master has transmitted so far per ``link/direction``."""
+
+    kind: ClassVar[str] = "clock_tick"
+    n: int
+    sent: dict
+
+
+@register
+@dataclass(frozen=True)
+class ClockAck(Message):
+    """Follower -> master: step ``n`` handled; ``sent`` as in the tick; ``next_due`` the
+    follower's next scheduled delivery (-1: none)."""
+
+    kind: ClassVar[str] = "clock_ack"
+    n: int
+    endpoint: str
+    sent: dict
+    next_due: float = -1.0
+    instance: str = ""
+    """Random id of the follower process; a new one means it restarted (counts start over)."""
+
+
 def _wire(cls: type) -> tuple[tuple[str, ...], Any, tuple[tuple[str, str], ...]]:
     """(wire field names after v/kind, getter of their values, (name, kind) pairs) of a class."""
     entry = _WIRE.get(cls)

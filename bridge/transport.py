@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 from typing import Any, Callable, Iterable, Mapping, Protocol
 
@@ -132,36 +133,93 @@ class MemoryTransport:
 
 
 # --------------------------------------------------------------------------- zenoh
-def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer",
-                 overrides: Mapping[str, Any] | None = None, file: str | None = None) -> Any:
-    """A ``zenoh.Config``: multicast scouting off, explicit endpoints, optional config file.
+#: where a run's router listens and everyone else connects unless told otherwise
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENDPOINT_ENV = "DRONETWIN_ENDPOINT"
 
-    ``overrides`` maps a zenoh config path to a JSON value, applied last with
+
+def default_endpoint() -> str:
+    """``$DRONETWIN_ENDPOINT`` if set (one setting for every process and tool on a machine
+    shared with another run), else ``tcp/127.0.0.1:7447``."""
+    return os.environ.get(ENDPOINT_ENV, "").strip() or DEFAULT_ENDPOINT
+
+
+def _silent(conf: Any, path: str, default_value: str | None = None) -> bool:
+    """True if ``conf`` (a zenoh.Config read from a user's file) does not set ``path``."""
+    value = conf.get_json(path)
+    return value == "null" or (default_value is not None and value == default_value)
+
+
+def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
+                 overrides: Mapping[str, Any] | None = None, file: str | None = None, default_mode: str = "peer",
+                 defaults: Mapping[str, Any] | None = None) -> Any:
+    """A ``zenoh.Config`` from, in order of precedence: explicit arguments (``mode``, a
+    non-empty ``listen`` / ``connect``, ``overrides``), the user's config ``file``, and the
+    project's defaults (``default_mode``, multicast scouting off, no listen endpoint unless a
+    router, then ``defaults``), each default applied only where the file is silent.
+
+    ``overrides`` and ``defaults`` map a zenoh config path to a JSON value, inserted with
     ``insert_json5`` (as zenoh's own examples do with ``--cfg``), e.g.
     ``{"transport/auth/usrpwd/user": "twin"}``.
     """
     import zenoh
 
-    if mode not in ("peer", "client", "router"):
-        raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    for m in (mode, default_mode):
+        if m is not None and m not in ("peer", "client", "router"):
+            raise ConfigError(f"zenoh mode must be peer, client or router, got {m!r}")
     try:
-        conf = zenoh.Config.from_file(file) if file else zenoh.Config()
-        conf.insert_json5("mode", json.dumps(mode))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        if file:
+            conf = zenoh.Config.from_file(file)
+        else:
+            conf = zenoh.Config()
+        pristine = zenoh.Config()
+        if mode is not None:
+            conf.insert_json5("mode", json.dumps(mode))
+        elif _silent(conf, "mode"):
+            conf.insert_json5("mode", json.dumps(default_mode))
+        eff_mode = json.loads(conf.get_json("mode"))
+        if _silent(conf, "scouting/multicast/enabled"):
+            conf.insert_json5("scouting/multicast/enabled", "false")
         listen, connect = list(listen), list(connect)
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
-        elif mode != "router":
+        elif _silent(conf, "listen/endpoints", pristine.get_json("listen/endpoints")) and eff_mode != "router":
             conf.insert_json5("listen/endpoints", "[]")
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
+        for path, value in (defaults or {}).items():
+            if _silent(conf, path, pristine.get_json(path) if pristine.get_json(path) != "null" else None):
+                conf.insert_json5(path, _json_text(value))
         for path, value in (overrides or {}).items():
-            conf.insert_json5(path, value if isinstance(value, str) and _is_json5(value) else json.dumps(value))
+            conf.insert_json5(path, _json_text(value))
     except ConfigError:
         raise
     except Exception as exc:  # zenoh reports config problems as ZError / ValueError
-        raise ConfigError(f"zenoh config: {short_error(exc)}") from None
+        where = f"{file}: " if file else ""
+        raise ConfigError(f"zenoh config: {where}{short_error(exc)}") from None
     return conf
+
+
+def _json_text(value: Any) -> str:
+    return value if isinstance(value, str) and _is_json5(value) else json.dumps(value)
+
+
+def parse_cfg(items: Iterable[str]) -> dict[str, str]:
+    """``--cfg PATH:JSON`` items (zenoh's own convention) -> {path: json text}; ConfigError if malformed."""
+    out: dict[str, str] = {}
+    for item in items:
+        path, sep, value = item.partition(":")
+        if not sep or not path:
+            raise ConfigError(f"--cfg expects PATH:JSON, got {item!r}")
+        if not _is_json5(value):
+            raise ConfigError(f"--cfg {path}: value is not JSON: {value!r}")
+        out[path] = value
+    return out
+
+
+def effective(conf: Any, path: str) -> Any:
+    """A value of a built config (decoded JSON; None where unset)."""
+    return json.loads(conf.get_json(path))
 
 
 def short_error(exc: BaseException) -> str:

@@ -6,10 +6,14 @@ processes, relays their output, stops the twin when the physical process has flo
 flights, and prints a summary table per flight: utility (and the exact planner's on the same
 world, for reference), decisions from the twin vs the onboard controller, and link counters.
 
-While it runs, in another terminal (the command is printed at start)::
+The two processes authenticate with a fresh key made for the run (``OUT/keys``, mode 0600,
+as ``bridge keys new`` makes it).  While it runs, in another terminal (the commands are
+printed at start, with the port)::
 
-    bridge watch 'dronetwin/**/actuation' --connect tcp/127.0.0.1:PORT
-    bridge fault set air --loss 1 --connect tcp/127.0.0.1:PORT      # partition the air link
+    .venv/bin/bridge watch 'dronetwin/**/actuation' --connect tcp/127.0.0.1:PORT
+    .venv/bin/bridge fault set air --loss 1 --connect tcp/127.0.0.1:PORT      # partition the air link
+    .venv/bin/bridge fault clear air --connect tcp/127.0.0.1:PORT
+    .venv/bin/bridge stats --connect tcp/127.0.0.1:PORT
 """
 
 from __future__ import annotations
@@ -17,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import shutil
 import signal
 import socket
@@ -54,16 +57,36 @@ def start(cmd: list[str], env: dict) -> subprocess.Popen:
                             bufsize=1)
 
 
+def bridge_command() -> str:
+    """How to call the ``bridge`` tool of this installation, as a user would type it here."""
+    exe = Path(sys.executable).parent / "bridge"
+    try:
+        return str(exe.relative_to(Path.cwd())) if exe.is_file() else f"{sys.executable} -m bridge.cli"
+    except ValueError:
+        return str(exe)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m experiments.live", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE")
-    ap.add_argument("--out", default="runs/live", metavar="DIR", help="run directory (replaced)")
-    ap.add_argument("--flights", type=int, default=10, help="live flights (default 10)")
-    ap.add_argument("--historical", type=int, default=64, help="historical expert flights first (default 64)")
-    ap.add_argument("--warmup-epochs", type=int, default=60, help="twin: GAIL epochs before the first actuation")
-    ap.add_argument("--train-every", type=float, default=600.0, help="twin: scenario s between later epochs")
-    ap.add_argument("--steps-per-epoch", type=int, default=1000, help="twin: generator steps per epoch")
-    ap.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
+    from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int
+
+    ap = Parser(prog="python -m experiments.live",
+                description="Launch the live system (the physical and twin processes over zenoh on a loopback "
+                            "port) and print a summary table per flight.")
+    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE",
+                    help="scenario file (default scenarios/paper.toml)")
+    ap.add_argument("--out", default="runs/live", metavar="DIR", help="run directory (replaced; default runs/live)")
+    ap.add_argument("--flights", type=positive_int, default=10, metavar="N", help="live flights (default 10)")
+    ap.add_argument("--historical", type=nonneg_int, default=64, metavar="N",
+                    help="historical expert flights first (default 64)")
+    ap.add_argument("--warmup-epochs", type=nonneg_int, default=60, metavar="N",
+                    help="twin: GAIL epochs before the first actuation (default 60)")
+    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
+                    help="twin: scenario seconds between later epochs (default 600)")
+    ap.add_argument("--steps-per-epoch", type=positive_int, default=1000, metavar="N",
+                    help="twin: generator steps per epoch (default 1000)")
+    ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",
+                    help="twin: synthetic training worlds (default: the twin's, 4096)")
+    ap.add_argument("--port", type=nonneg_int, default=0, help="loopback port (default: a free one)")
     ap.add_argument("--quiet", action="store_true", help="print only the summary")
     return ap
 
@@ -72,31 +95,48 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from physical.scenario import load_or_exit
 
+    from bridge.auth import new_keys
+
     sc = load_or_exit("live", args.scenario)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"live: error: --out {out}: not a directory", file=sys.stderr)
+        return 2
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
+    new_keys(out / "keys")  # this run's key, readable by its owner only
     port = args.port or free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ)
-    env.setdefault(sc.live.auth_key_env, "hex:" + secrets.token_hex(32))
     env["OMP_NUM_THREADS"] = "1"
     py = sys.executable
+    br = bridge_command()
     print(f"live: {sc.scenario.name}: {args.flights} flights after {args.historical} historical demonstrations; "
-          f"zenoh on {ep}")
-    print(f"live: watch actuations:  {py} -m bridge.cli watch 'dronetwin/**/actuation' --connect {ep}")
+          f"zenoh on {ep}, fleet {sc.scenario.fleet}, key {out / 'keys'}")
+    print(f"live: in another terminal, while it runs:\n"
+          f"live:   {br} watch 'dronetwin/**/actuation' --connect {ep}\n"
+          f"live:   {br} fault set air --loss 1 --connect {ep}    # partition: the DBS falls back\n"
+          f"live:   {br} fault clear air --connect {ep}\n"
+          f"live:   {br} stats --connect {ep}", flush=True)
     t0 = time.time()
     twin_lines, phys_lines = [], []
     twin = start([py, "-m", "twin.cli", "--scenario", args.scenario, "--state", str(out / "twin"), "--connect", ep,
-                  "--warmup-epochs", str(args.warmup_epochs), "--train-every", str(args.train_every),
-                  "--steps-per-epoch", str(args.steps_per_epoch)], env)
+                  "--keys", str(out / "keys"), "--warmup-epochs", str(args.warmup_epochs), "--train-every",
+                  str(args.train_every), "--steps-per-epoch", str(args.steps_per_epoch)]
+                 + (["--train-worlds", str(args.train_worlds)] if args.train_worlds else []), env)
     th_t = _relay(twin, "[twin]    ", twin_lines, args.quiet)
     phys = start([py, "-m", "physical.cli", "--scenario", args.scenario, "--listen", ep, "--out", str(out / "physical"),
-                  "--flights", str(args.flights), "--historical", str(args.historical), "--wait-twin", "60"], env)
+                  "--keys", str(out / "keys"), "--flights", str(args.flights), "--historical", str(args.historical),
+                  "--wait-twin", "60"], env)
     th_p = _relay(phys, "[physical]", phys_lines, args.quiet)
+    def on_term(*_):  # stopping the launcher stops both processes, as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         rc = phys.wait()
     except KeyboardInterrupt:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         phys.send_signal(signal.SIGTERM)
         rc = phys.wait()
     twin.send_signal(signal.SIGTERM)

@@ -1,7 +1,8 @@
 """``physical``: validate a scenario, or run the physical world (DBS, users, requests, wind)
 against the twin over zenoh and the faulty links.
 
-Exit codes: 0 success, 2 bad input (one line on stderr naming the file and the key).
+Exit codes: 0 success, 1 a peer that never answers (``--connect`` to nothing), 2 bad input
+(one line on stderr naming the file and the key, or the option), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -13,35 +14,47 @@ import sys
 import threading
 import time
 
+from bridge.cliargs import Parser, nonneg_float, nonneg_int, positive_float, zenoh_options
+
 from .scenario import load_or_exit
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="physical", description="The physical world of dronetwin: DBS, users, "
-                                 "requests, wind field, sensors. Validate a scenario with --check, or run it "
-                                 "against a twin process over zenoh.")
-    ap.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file (e.g. scenarios/paper.toml)")
-    ap.add_argument("--check", action="store_true", help="validate the scenario, print a summary and exit")
-    ap.add_argument("--seed", type=int, default=None, help="world realisation to describe with --check")
+def clock_options(ap: argparse.ArgumentParser, lockstep_help: str) -> None:
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                    help="lockstep: a barrier with the twin, deterministic and as fast as the CPU allows; "
-                         "realtime: time_scale x wall time (default lockstep)")
-    ap.add_argument("--time-scale", type=float, default=None, help="realtime: scenario seconds per wall second")
-    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                    help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447); repeatable")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to")
-    ap.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file (endpoints still apply)")
+                    help=lockstep_help + "; both processes must use the same (default lockstep)")
+    ap.add_argument("--time-scale", type=positive_float, default=None,
+                    help="realtime: scenario seconds per wall second (default: the scenario's live.time_scale)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = Parser(prog="physical", description="The physical world of dronetwin: DBS, users, requests, wind field, "
+                "sensors. Validate a scenario with --check, or run it against a twin process over zenoh.")
+    ap.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file (e.g. scenarios/paper.toml)")
+    ap.add_argument("--check", action="store_true",
+                    help="validate the scenario (and the key, if one is given), print a summary and exit")
+    ap.add_argument("--seed", type=nonneg_int, default=None, metavar="S",
+                    help="world realisation to describe with --check (default: the scenario's seed)")
+    clock_options(ap, "lockstep: a barrier with the twin, deterministic and as fast as the CPU allows; "
+                      "realtime: time_scale x wall time")
+    zenoh_options(ap, "zenoh endpoint to listen on (repeatable; default $DRONETWIN_ENDPOINT, else tcp/127.0.0.1:7447, unless the config file "
+                      "or --connect says otherwise)",
+                  "zenoh endpoint to connect to, e.g. a standalone router (`bridge router`) on another host",
+                  mode_default="router")
     ap.add_argument("--out", default="runs/physical", metavar="DIR", help="flight log directory (flights.jsonl)")
     ap.add_argument("--onboard", metavar="POLICY.pt", help="TorchScript onboard policy (default: greedy)")
-    ap.add_argument("--flights", type=int, help="live flights (default: the scenario's live.flights)")
-    ap.add_argument("--historical", type=int, help="historical expert flights published first")
-    ap.add_argument("--wait-twin", type=float, default=30.0, metavar="S",
+    ap.add_argument("--flights", type=nonneg_int, metavar="N", help="live flights (default: the scenario's live.flights)")
+    ap.add_argument("--historical", type=nonneg_int, metavar="N",
+                    help="historical expert flights published first (default: the scenario's live.historical_flights)")
+    ap.add_argument("--wait-twin", type=nonneg_float, default=30.0, metavar="S",
                     help="wall seconds to wait for the twin to appear before flying (default 30; 0: do not wait)")
     return ap
 
 
-def _check(sc, seed) -> int:
+def _check(sc, seed, keys_dir) -> int:
     print(sc.summary())
+    from bridge.errors import ConfigError
+
+    from .process import auth_key, key_source
     from .world import make_world
 
     seed = sc.scenario.seed if seed is None else seed
@@ -50,6 +63,16 @@ def _check(sc, seed) -> int:
     print(f"  world seed {seed}: requesting users per cluster {n.tolist()}, "
           f"max wind {w.wind.max_speed():.1f} m/s, "
           f"hover-binding users {int((w.transfer_s > 2 * sc.clusters.radius_m / sc.dbs.ground_speed_mps).sum())}")
+    src = key_source(sc, keys_dir)
+    try:
+        auth_key(sc, keys_dir)
+        print(f"  authentication key: ok ({src})")
+    except ConfigError as e:
+        if keys_dir or sc.live.auth_key_file or "is not set" not in str(e):
+            print(f"physical: error: {src}: {e}", file=sys.stderr)
+            return 2
+        print(f"  authentication key: none given yet ({src} is not set; a run needs it, or --keys DIR from "
+              f"`bridge keys new DIR`)")
     print("ok")
     return 0
 
@@ -58,22 +81,32 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     sc = load_or_exit("physical", args.scenario)
     if args.check:
-        return _check(sc, args.seed)
+        return _check(sc, args.seed, args.keys)
+    if args.onboard:
+        from pathlib import Path
+
+        if not Path(args.onboard).is_file():
+            print(f"physical: error: --onboard {args.onboard}: no such file", file=sys.stderr)
+            return 2
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
 
-    from .process import PhysicalProcess, StartError, open_endpoint
+    from .process import PeerError, PhysicalProcess, StartError, open_endpoint
 
     try:
-        sc, transport, listen, clock = open_endpoint("physical", args.scenario, "physical", args.listen,
-                                                     args.connect, "router", args.zenoh_config, args.clock,
-                                                     args.time_scale)
+        sc, transport, endpoints, clock, key = open_endpoint(
+            "physical", args.scenario, "physical", args.listen, args.connect, mode=args.mode, default_mode="router",
+            config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
+            keys_dir=args.keys, echo=lambda s: print(s, flush=True))
     except StartError as e:
         print(e, file=sys.stderr)
         return 2
+    except PeerError as e:
+        print(e, file=sys.stderr)
+        return 1
     twin_alive = threading.Event()
 
-    def on_live(key, alive):
+    def on_live(key_expr, alive):
         if alive and not twin_alive.is_set():
             print("physical: twin appeared", flush=True)
             twin_alive.set()
@@ -85,14 +118,18 @@ def main(argv=None) -> int:
     try:
         watch_liveliness(transport, liveliness(sc.scenario.fleet, "twin"), on_live)
         if args.wait_twin > 0:
-            print(f"physical: listening on {', '.join(listen) or '-'}; waiting up to {args.wait_twin:g} s for the twin",
-                  flush=True)
+            print(f"physical: listening on {', '.join(endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
+                  f"{args.clock}); waiting up to {args.wait_twin:g} s for the twin", flush=True)
             twin_alive.wait(args.wait_twin)
+            if not twin_alive.is_set():
+                print(f"physical: no twin appeared within {args.wait_twin:g} s: flying on the onboard controller "
+                      f"(start `twin --scenario {args.scenario} --connect {(endpoints or ['ENDPOINT'])[0]}` to "
+                      f"join)", flush=True)
         signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
         proc = PhysicalProcess(sc, transport, clock, args.out, onboard=args.onboard,
                                lockstep=args.clock == "lockstep", twin_present=twin_alive.is_set,
                                flights=args.flights, historical=args.historical,
-                               echo=lambda s: print(s, flush=True))
+                               echo=lambda s: print(s, flush=True), key=key)
         t0 = time.time()
         summaries = proc.run()
         tw = sum(s["twin"] for s in summaries)

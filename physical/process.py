@@ -54,47 +54,95 @@ class StartError(Exception):
     """A process cannot start: bad scenario, key or zenoh config (one line, exit code 2)."""
 
 
-def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connect: list, mode: str,
-                  config_file: str | None, clock: str = "lockstep", time_scale: float | None = None,
-                  default: str = "tcp/127.0.0.1:7447"):
-    """Load the scenario in ``role``, check the actuation key, open the zenoh session, make the
-    clock (``lockstep``: a ManualClock; ``realtime``: a RealtimeClock at ``time_scale`` or the
-    scenario's ``live.time_scale``).
+def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connect: list,
+                  mode: str | None = None, default_mode: str = "router", config_file: str | None = None,
+                  cfg: list | None = None, clock: str = "lockstep", time_scale: float | None = None,
+                  keys_dir: str | None = None, connect_wait_s: float = 60.0,
+                  default: str | None = None, echo: Callable[[str], None] | None = None):
+    """Load the scenario in ``role``, check the authentication key, open the zenoh session,
+    make the clock (``lockstep``: a ManualClock; ``realtime``: a RealtimeClock at
+    ``time_scale`` or the scenario's ``live.time_scale``).
 
-    Returns (scenario, transport, endpoints, clock); raises :class:`StartError` with a one-line
-    message naming the file and key.  The router listens on ``default`` unless told
-    otherwise; a peer or client connects to it."""
+    zenoh: explicit ``mode`` / ``listen`` / ``connect`` / ``cfg`` win over the user's
+    ``config_file``, which wins over the project's defaults (``default_mode``; a router
+    listens on ``default`` (:func:`bridge.transport.default_endpoint`), a peer or client
+    connects to it, and waits up to
+    ``connect_wait_s`` wall seconds for it).
+
+    Returns (scenario, transport, endpoints, clock, key); raises :class:`StartError` with a
+    one-line message naming the file and key (bad input), or :class:`PeerError` when the
+    endpoint to connect to never answers."""
     from bridge.errors import BridgeError, ConfigError
-    from bridge.transport import ZenohTransport, zenoh_config
+    from bridge.transport import ZenohTransport, default_endpoint, effective, parse_cfg, zenoh_config
 
     from .scenario import ScenarioError, load
+
+    default = default or default_endpoint()
 
     try:
         sc = load(scenario_path, role=role)
     except ScenarioError as e:
         raise StartError(f"{prog}: error: {e}") from None
     try:
-        auth_key(sc)
+        key = auth_key(sc, keys_dir)
     except ConfigError as e:
-        raise StartError(f"{prog}: error: {scenario_path}: live.auth_key_*: {e}") from None
-    if mode == "router":
-        listen = list(listen) or ([] if connect else [default])
-        shown = listen
-    else:
-        connect = list(connect) or ([] if listen else [default])
-        shown = connect
+        raise StartError(f"{prog}: error: {key_source(sc, keys_dir)}: {e}") from None
     try:
-        transport = ZenohTransport(zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file), name=prog)
+        overrides = parse_cfg(cfg or [])
+        probe = zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file, default_mode=default_mode,
+                             overrides=overrides)
+        eff_mode = effective(probe, "mode")
+        defaults: dict = {}
+        if eff_mode == "router":
+            defaults["listen/endpoints"] = [] if (connect or effective(probe, "connect/endpoints")) else [default]
+        else:
+            defaults["connect/endpoints"] = [] if listen else [default]
+            defaults["connect/timeout_ms"] = int(connect_wait_s * 1000)
+            defaults["connect/exit_on_failure"] = True
+        conf = zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file, default_mode=default_mode,
+                            overrides=overrides, defaults=defaults)
+    except ConfigError as e:
+        raise StartError(f"{prog}: error: {e}") from None
+    shown = effective(conf, "listen/endpoints" if eff_mode == "router" else "connect/endpoints") or []
+    shown = shown if isinstance(shown, list) else []
+    if eff_mode != "router" and shown and echo is not None:
+        echo(f"{prog}: connecting to {', '.join(shown)} (waiting up to {connect_wait_s:g} s)")
+    try:
+        transport = ZenohTransport(conf, name=prog)
     except BridgeError as e:
+        if eff_mode != "router" and shown:
+            raise PeerError(f"{prog}: nothing answered at {', '.join(shown)} within {connect_wait_s:g} s: start the "
+                            f"physical process first (physical --scenario ... --listen {shown[0]}), or pass "
+                            f"--connect ENDPOINT") from None
         raise StartError(f"{prog}: error: {e}") from None
     from bridge.clock import ManualClock, RealtimeClock
 
     clk = ManualClock() if clock == "lockstep" else RealtimeClock(time_scale or sc.live.time_scale)
-    return sc, transport, shown, clk
+    return sc, transport, shown, clk, key
 
 
-def auth_key(sc: Scenario) -> bytes:
+class PeerError(Exception):
+    """A process cannot reach its peer (one line, exit code 1)."""
+
+
+def key_source(sc: Scenario, keys_dir: str | None = None) -> str:
+    """Where the authentication key comes from, for messages."""
+    if keys_dir:
+        return f"--keys {keys_dir}"
+    if sc.live.auth_key_file:
+        return f"{sc.path}: live.auth_key_file"
+    return f"{sc.path}: live.auth_key_env ({sc.live.auth_key_env})"
+
+
+def auth_key(sc: Scenario, keys_dir: str | None = None) -> bytes:
+    """The fleet's authentication key: ``--keys DIR`` (its key file, made by ``bridge keys new``),
+    else the scenario's ``live.auth_key_file`` (relative to the scenario), else the environment
+    variable ``live.auth_key_env``."""
+    from bridge.auth import key_file_in
+
     lv = sc.live
+    if keys_dir:
+        return load_key(path=str(key_file_in(keys_dir)))
     if lv.auth_key_file:
         return load_key(path=str(Path(sc.path).parent / lv.auth_key_file))
     return load_key(env=lv.auth_key_env)
@@ -105,7 +153,8 @@ class PhysicalProcess:
 
     def __init__(self, sc: Scenario, transport: Any, clock: Any, out_dir: str | Path, onboard=None,
                  lockstep: bool = True, twin_present: Callable[[], bool] | None = None, dbs: int = 0,
-                 flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print):
+                 flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print,
+                 key: bytes | None = None):
         if sc.intent is None:
             raise ValueError("the physical process needs the physical-role scenario (the intent)")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -128,7 +177,7 @@ class PhysicalProcess:
         self.stamp = Stamper("physical", clock)
         self.perception = Perception(sc)
         self.onboard = OnboardController(onboard)
-        self.verifier = Verifier(auth_key(sc), clock, max_age=sc.live.actuation_max_age_s)
+        self.verifier = Verifier(auth_key(sc) if key is None else key, clock, max_age=sc.live.actuation_max_age_s)
         self._inbox: dict[tuple[int, int], Any] = {}
         self._lock = threading.Lock()
         self.counters = Counter()
@@ -140,7 +189,8 @@ class PhysicalProcess:
             self.lockstep = LockstepMaster(transport, self.fleet, clock,
                                            out_links={link_id(l): l for l in (self.back, self.air_up)},
                                            in_links={link_id(self.air_down): self.air_down},
-                                           present=twin_present or (lambda: False), endpoint="physical")
+                                           present=twin_present or (lambda: False), endpoint="physical",
+                                           on_slow=lambda text: echo(f"physical: {text}"))
         self.summaries: list[dict] = []
 
     # ------------------------------------------------------------------ receiving

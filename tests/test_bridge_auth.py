@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from bridge.auth import AuthConfig, Signer, Verifier, compute_tag, load_key, payload_tag_ok
+from bridge.auth import Signer, Verifier, compute_tag, key_file_in, load_key, new_keys, payload_tag_ok
 from bridge.clock import ManualClock
 from bridge.errors import BadTagError, ConfigError, ReplayError, StaleError
 from bridge.faults import LinkSpec
@@ -88,8 +88,6 @@ def test_key_loading(tmp_path, monkeypatch):
     assert load_key(path=str(f)) == b"0123456789abcdef0123"
     monkeypatch.setenv("DT_KEY", "hex:" + "ab" * 16)
     assert load_key(env="DT_KEY") == b"\xab" * 16
-    cfg = AuthConfig.from_mapping({"key_env": "DT_KEY", "max_age": 2.0})
-    assert cfg.key() == b"\xab" * 16
     for kwargs, text in [({"env": "NOPE_NOT_SET"}, "not set"), ({"path": str(tmp_path / "x")}, "cannot read"),
                          ({}, "exactly one")]:
         with pytest.raises(ConfigError, match=text):
@@ -97,10 +95,23 @@ def test_key_loading(tmp_path, monkeypatch):
     monkeypatch.setenv("DT_SHORT", "short")
     with pytest.raises(ConfigError, match="at least 16"):
         load_key(env="DT_SHORT")
-    with pytest.raises(ConfigError, match="did you mean 'key_file'"):
-        AuthConfig.from_mapping({"key_fil": "x"})
-    with pytest.raises(ConfigError, match="exactly one"):
-        AuthConfig.from_mapping({"key_file": "a", "key_env": "b"})
+
+
+def test_new_keys_directory_is_private_and_never_overwritten(tmp_path):
+    """``bridge keys new DIR``: a fresh 32-byte key readable by its owner only, refused twice."""
+    import os
+    import stat
+
+    path = new_keys(tmp_path / "keys")
+    assert path == key_file_in(tmp_path / "keys")
+    assert stat.S_IMODE(os.stat(tmp_path / "keys").st_mode) == 0o700
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    key = load_key(path=str(path))
+    assert len(key) == 32
+    with pytest.raises(ConfigError, match="already there"):
+        new_keys(tmp_path / "keys")
+    assert load_key(path=str(path)) == key
+    assert load_key(path=str(new_keys(tmp_path / "keys", overwrite=True))) != key
 
 
 def test_tag_covers_everything_but_the_tag():

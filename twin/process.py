@@ -62,7 +62,7 @@ class TwinProcess:
                  config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
                  epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
-                 dbs: int = 0):
+                 dbs: int = 0, key: bytes | None = None):
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -96,24 +96,34 @@ class TwinProcess:
         self.quiet_s = 10.0
         self._metrics_fh = None
         self._restore()
-        self.signer = Signer(auth_key(sc))
+        self.signer = Signer(auth_key(sc) if key is None else key)
         self.stamp = Stamper("twin", clock, start=self._read_seq() + 1)
         self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report)
         self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry)
         self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo)
         self.follower = None
+        self._stop = threading.Event()
+        self.mismatch: str | None = None
+        self._run_stop: threading.Event | None = None
         if not lockstep and hasattr(clock, "align"):
-            follow_time(transport, self.fleet, clock)
+            follow_time(transport, self.fleet, clock, on_mismatch=self._on_mismatch)
         if lockstep:
             self.follower = LockstepFollower(transport, self.fleet, clock,
                                              out_links={link_id(self.air_down): self.air_down},
                                              in_links={link_id(self.back): self.back,
                                                        link_id(self.air_up): self.air_up},
-                                             on_step=self.step, endpoint="twin")
-        self._stop = threading.Event()
+                                             on_step=self.step, endpoint="twin", on_mismatch=self._on_mismatch)
         self._thread = None
         if hasattr(transport, "declare_token"):
             transport.declare_token(keys.liveliness(self.fleet, "twin"))
+
+    def _on_mismatch(self, text: str) -> None:
+        """The physical process runs the other clock: say so once and stop serving."""
+        if self.mismatch is None:
+            self.mismatch = text
+            self._stop.set()
+            if self._run_stop is not None:
+                self._run_stop.set()
 
     # ------------------------------------------------------------------ persistence
     def _ckpt_dir(self) -> Path:
@@ -263,6 +273,9 @@ class TwinProcess:
     def run(self, stop: threading.Event | None = None, idle_exit_s: float | None = None) -> None:
         """Serve until ``stop`` is set (or, with ``idle_exit_s``, no tick came for that long)."""
         stop = stop or self._stop
+        self._run_stop = stop
+        if self.mismatch is not None:
+            stop.set()
         last = time.monotonic()
         if self.follower is None:
             self._thread = threading.Thread(target=self._train_forever, args=(stop,), daemon=True)

@@ -1,0 +1,206 @@
+"""Every command README.md and docs/live.md show, run verbatim against a live system.
+
+The commands are read from the documents' code blocks, so a change to the docs is a change to
+these tests.  Only placeholders the docs name are substituted (``PORT``, ``HOST_A``, the
+listen-everywhere address of a router) and ``.venv/bin/`` becomes this interpreter's bin
+directory; the fixed port the hand-run commands use by default comes from
+``DRONETWIN_ENDPOINT``, set to a free port as a user sharing a machine would.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.live_fixtures import ROOT, Proc, free_port
+
+BIN = Path(sys.executable).parent
+
+
+def code_blocks(path: Path) -> list[str]:
+    return re.findall(r"```[a-z0-9]*\n(.*?)```", path.read_text(), re.S)
+
+
+def commands(path: Path, prefix: str = ".venv/bin/") -> list[str]:
+    """The command lines of a document's code blocks (comments after `#` dropped)."""
+    out = []
+    for block in code_blocks(path):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip()
+            if line.startswith(prefix):
+                out.append(line)
+    return out
+
+
+def argv(line: str, **subst: str) -> list[str]:
+    for k, v in subst.items():
+        line = line.replace(k, v)
+    return [a.replace(".venv/bin/", f"{BIN}/") if i == 0 else a for i, a in enumerate(shlex.split(line))]
+
+
+def test_readme_shows_the_live_commands_and_their_output():
+    cmds = commands(ROOT / "README.md")
+    kinds = [c.split()[1:3] for c in cmds if c.startswith(".venv/bin/bridge")]
+    for want in (["watch", "'dronetwin/**/actuation'"], ["fault", "set"], ["fault", "clear"], ["stats", "--connect"]):
+        assert want in kinds, (want, kinds)
+
+
+def _wait_flight(demo: Proc, start: int, pred, timeout: float = 300.0) -> tuple[int, str]:
+    """The first demo flight line after line ``start`` for which ``pred(line)`` holds."""
+    deadline = time.monotonic() + timeout
+    i = start
+    while time.monotonic() < deadline:
+        lines = list(demo.lines)
+        while i < len(lines):
+            if "physical: flight " in lines[i] and pred(lines[i]):
+                return i, lines[i]
+            i += 1
+        if demo.p.poll() is not None:
+            break
+        time.sleep(0.2)
+    raise AssertionError("no such flight; demo output:\n" + "\n".join(demo.lines[-30:]))
+
+
+def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
+    """A fresh user's first ten minutes: the demo runs; in another terminal the README's commands,
+    as written (with the demo's port), watch the twin's actuations, partition the `air` link (every
+    endpoint of both processes acknowledges, and the DBS falls back), clear it (the DBS follows the
+    twin again) and read every endpoint's counters."""
+    port = free_port()
+    ep = {"PORT": str(port)}
+    bridge = {c.split()[1] + (" " + c.split()[2] if c.split()[1] == "fault" else ""): c
+              for c in commands(ROOT / "README.md") if c.startswith(".venv/bin/bridge") and "PORT" in c}
+    assert set(bridge) == {"watch", "fault set", "fault clear", "stats"}, bridge
+    environ = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    demo = Proc(["experiments.live", "--port", str(port), "--out", str(tmp_path / "live"), "--flights", "200",
+                 "--historical", "12", "--warmup-epochs", "4", "--steps-per-epoch", "300", "--train-worlds", "64",
+                 "--train-every", "100000"], environ)
+    watch = None
+    try:
+        line = demo.wait_for("zenoh on tcp/127.0.0.1:", timeout=60)
+        assert f":{port}," in line
+        for cmd in bridge.values():  # the demo prints the README's commands with its port
+            assert cmd.replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in \
+                "\n".join(demo.lines).replace(".venv/bin/bridge", "bridge").replace(f"{BIN}/bridge", "bridge")
+        _, first = _wait_flight(demo, 0, lambda l: " twin 0 " not in l)  # the DBS follows the twin
+
+        watch = subprocess.Popen(argv(bridge["watch"], **ep), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
+        got = watch.stdout.readline()
+        assert "actuation" in got and "src=twin" in got and "next_node=" in got, got + watch.stderr.read()
+        watch.terminate()
+        watch.wait(30)
+
+        r = subprocess.run(argv(bridge["fault set"], **ep), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        acked = {l.split()[0] for l in r.stdout.splitlines() if " ok " in l}
+        assert acked == {"physical/air/up", "physical/air/down", "twin/air/up", "twin/air/down"}, r.stdout
+        assert "4 endpoint(s) acknowledged" in r.stdout
+        n = len(demo.lines)
+        # the flight under way may still have had its actuations; a whole later one falls back
+        i, part = _wait_flight(demo, n, lambda l: " twin 0 onboard " in l and " onboard 0 " not in l)
+
+        r = subprocess.run(argv(bridge["fault clear"], **ep), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "4 endpoint(s) acknowledged" in r.stdout, r.stdout + r.stderr
+        _wait_flight(demo, len(demo.lines), lambda l: " twin 0 " not in l)  # follows the twin again
+
+        r = subprocess.run(argv(bridge["stats"], **ep), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        rows = {l.split()[0] for l in r.stdout.splitlines()[1:] if "/" in l.split()[0]}
+        assert {"physical/air/up", "physical/air/down", "physical/sensing/up", "physical/backhaul/up",
+                "twin/air/up", "twin/air/down", "twin/backhaul/up"} <= rows, r.stdout
+    finally:
+        if watch is not None and watch.poll() is None:
+            watch.kill()
+        demo.p.send_signal(signal.SIGTERM)  # the launcher stops both processes
+        try:
+            demo.p.wait(60)
+        except subprocess.TimeoutExpired:
+            demo.p.kill()
+    assert demo.p.returncode is not None
+
+
+@pytest.fixture
+def user_dir(tmp_path):
+    """A directory laid out like the repository root for the docs' relative paths."""
+    (tmp_path / "scenarios").symlink_to(ROOT / "scenarios")
+    (tmp_path / ".venv").mkdir()
+    (tmp_path / ".venv" / "bin").symlink_to(BIN)
+    return tmp_path
+
+
+def _run_block(lines: list[str], cwd: Path, environ: dict, subst: dict, timeout: float = 400.0) -> list:
+    """Run a block of documented commands in order: a line ending in `&` in the background, the
+    others to completion.  Returns the background processes (still running)."""
+    bg = []
+    for line in lines:
+        background = line.endswith("&")
+        args = argv(line.rstrip("&").strip(), **subst)
+        if background:
+            bg.append(subprocess.Popen(args, cwd=cwd, env=environ, stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, text=True))
+        else:
+            r = subprocess.run(args, cwd=cwd, env=environ, capture_output=True, text=True, timeout=timeout)
+            assert r.returncode == 0, (line, r.stdout[-3000:], r.stderr[-3000:])
+    return bg
+
+
+def _stop(procs) -> list[str]:
+    out = []
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            out.append(p.communicate(timeout=60)[0])
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out.append(p.communicate()[0])
+    return out
+
+
+def test_readme_hand_run_verbatim(user_dir):
+    """The README's by-hand run: a key, the twin in the background, the physical process in front;
+    the DBS follows the twin."""
+    block = [c for c in commands(ROOT / "README.md") if "keys new" in c or c.startswith((".venv/bin/twin",
+                                                                                          ".venv/bin/physical"))]
+    assert [c.split()[0] for c in block] == [".venv/bin/bridge", ".venv/bin/twin", ".venv/bin/physical"], block
+    environ = dict(os.environ, OMP_NUM_THREADS="1", DRONETWIN_ENDPOINT=f"tcp/127.0.0.1:{free_port()}")
+    environ.pop("DRONETWIN_KEY", None)
+    bg = _run_block(block, user_dir, environ, {})
+    twin_out = _stop(bg)[0]
+    flights = (user_dir / "runs" / "physical" / "flights.jsonl").read_text().splitlines()
+    assert len(flights) == 3
+    assert any('"twin": 0' not in f for f in flights), twin_out[-2000:]
+    assert oct((user_dir / "runs" / "keys" / "fleet.key").stat().st_mode & 0o777) == "0o600"
+
+
+def test_two_host_run_through_a_standalone_router(user_dir):
+    """docs/live.md's run over several hosts: a router process, then the physical process and the
+    twin each connecting to it (three processes; the two sessions that fly share none); here every
+    host is loopback."""
+    block = [c for c in commands(ROOT / "docs" / "live.md") if "HOST_A" in c or "bridge router" in c
+             or "keys new" in c]
+    assert any("bridge router" in c for c in block) and sum("HOST_A" in c for c in block) >= 2, block
+    port = free_port()
+    subst = {"tcp/0.0.0.0:7447": f"tcp/127.0.0.1:{port}", "HOST_A:7447": f"127.0.0.1:{port}"}
+    environ = dict(os.environ, OMP_NUM_THREADS="1")
+    environ.pop("DRONETWIN_KEY", None)
+    router_line = [c for c in block if "bridge router" in c]
+    router = subprocess.Popen(argv(router_line[0].rstrip("&").strip(), **subst), cwd=user_dir, env=environ,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "listening on" in router.stdout.readline()
+        bg = _run_block([c for c in block if c not in router_line], user_dir, environ, subst)
+        _stop(bg)
+    finally:
+        _stop([router])
+    flights = (user_dir / "runs" / "physical" / "flights.jsonl").read_text().splitlines()
+    assert flights and any('"twin": 0' not in f for f in flights)
