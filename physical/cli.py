@@ -82,11 +82,13 @@ def main(argv=None) -> int:
     sc = load_or_exit("physical", args.scenario)
     if args.check:
         return _check(sc, args.seed, args.keys)
-    if args.onboard:
-        from pathlib import Path
+    if args.onboard:  # checked before anything is opened: a file, TorchScript, for this cluster count
+        from .policy_file import PolicyFileError, load_torchscript
 
-        if not Path(args.onboard).is_file():
-            print(f"physical: error: --onboard {args.onboard}: no such file", file=sys.stderr)
+        try:
+            load_torchscript(args.onboard, sc.clusters.count)
+        except (FileNotFoundError, PolicyFileError) as e:
+            print(f"physical: error: --onboard {e}", file=sys.stderr)
             return 2
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness

@@ -68,20 +68,15 @@ class OnboardController:
     actions int64 [N]``), any callable with that signature, or None for greedy.
     """
 
-    def __init__(self, policy=None):
+    def __init__(self, policy=None, n_clusters: int | None = None):
+        """``n_clusters``: refuse a policy file made for another cluster count
+        (:class:`physical.policy_file.PolicyFileError`)."""
         self.kind = "greedy"
         self._fn = None
         if isinstance(policy, str):
-            import torch  # only to load the onboard policy file
+            from .policy_file import load_torchscript  # imports torch, only for the onboard policy file
 
-            mod = torch.jit.load(policy)
-            mod.eval()
-
-            def fn(obs, mask):
-                with torch.no_grad():
-                    return mod(torch.from_numpy(obs), torch.from_numpy(mask)).numpy()
-
-            self._fn, self.kind = fn, f"policy {policy}"
+            self._fn, self.kind = load_torchscript(policy, n_clusters), f"policy {policy}"
         elif callable(policy):
             self._fn, self.kind = policy, "policy"
 

@@ -176,7 +176,7 @@ class PhysicalProcess:
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock)
         self.stamp = Stamper("physical", clock)
         self.perception = Perception(sc)
-        self.onboard = OnboardController(onboard)
+        self.onboard = OnboardController(onboard, sc.clusters.count)
         self.verifier = Verifier(auth_key(sc) if key is None else key, clock, max_age=sc.live.actuation_max_age_s)
         self._inbox: dict[tuple[int, int], Any] = {}
         self._lock = threading.Lock()
