@@ -28,6 +28,7 @@ from bridge.clock import ManualClock  # noqa: E402
 from bridge.link import FaultyLink  # noqa: E402
 from bridge.messages import Telemetry, encode  # noqa: E402
 from bridge.transport import ZenohTransport, zenoh_config  # noqa: E402
+from bridge.cliargs import Parser, first_paragraph
 
 PING, PONG = "dronetwin/bench/dbs/0/telemetry", "dronetwin/bench/dbs/1/telemetry"
 
@@ -119,7 +120,7 @@ class Pair:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=first_paragraph(__doc__))
     ap.add_argument("--rounds", type=int, default=4000, help="round trips per path (default 4000)")
     ap.add_argument("--burst", type=int, default=5000, help="messages per throughput run (default 5000)")
     args = ap.parse_args(argv)

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from physical import scenario as scn  # noqa: E402
 from learning.vec_env import VecEnv, WorldPool, train_seeds  # noqa: E402
+from bridge.cliargs import Parser, first_paragraph
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 
@@ -101,10 +102,11 @@ def bench_gail(sc_phys, twin, minutes: float, eval_every: int, seed: int = 0, de
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--skip-gail", action="store_true")
-    ap.add_argument("--gail-minutes", type=float, default=10.0)
-    ap.add_argument("--eval-every", type=int, default=10)
+    ap = Parser(description=first_paragraph(__doc__))
+    ap.add_argument("--skip-gail", action="store_true", help="measure the environment and PPO only")
+    ap.add_argument("--gail-minutes", type=float, default=10.0,
+                    help="wall-time budget of the GAIL-to-goal run, minutes (default 10)")
+    ap.add_argument("--eval-every", type=int, default=10, help="epochs between held-out evaluations (default 10)")
     ap.add_argument("--demos", type=int, default=2000, help="GAIL: planner demonstrations (default 2000)")
     ap.add_argument("--reward", choices=("logit", "positive"), default="positive", help="GAIL reward (default positive)")
     args = ap.parse_args(argv)

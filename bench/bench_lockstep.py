@@ -23,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bridge.link import FaultyLink  # noqa: E402
+from bridge.cliargs import Parser, first_paragraph
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
@@ -51,7 +52,7 @@ def per_flight(n: int, kind: str, tmp: Path) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=first_paragraph(__doc__))
     ap.add_argument("--flights", type=int, default=80, help="flights of the long run (the short one flies 5)")
     ap.add_argument("--repeat", type=int, default=2, help="rounds, in alternating order")
     args = ap.parse_args(argv)

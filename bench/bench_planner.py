@@ -16,13 +16,15 @@ import numpy as np
 from physical import core, planner
 from physical.scenario import load
 from physical.world import View, make_world
+from bridge.cliargs import Parser, first_paragraph
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "clusters10.toml"))
+    ap = Parser(description=first_paragraph(__doc__))
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "clusters10.toml"),
+                    help="scenario file (default scenarios/clusters10.toml)")
     ap.add_argument("--worlds", type=int, default=20, help="worlds solved by the planner")
     ap.add_argument("--plain-worlds", type=int, default=1, help="worlds also solved by plain enumeration")
     args = ap.parse_args()

@@ -21,6 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from twin import store  # noqa: E402
+from bridge.cliargs import Parser, first_paragraph
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
@@ -56,7 +57,7 @@ def per_append(records: list[dict], kind: str, tmp: Path) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = Parser(description=first_paragraph(__doc__))
     ap.add_argument("--records", type=int, default=200, help="demonstrations appended per round")
     ap.add_argument("--repeat", type=int, default=3, help="rounds, in alternating order")
     ap.add_argument("--dir", default=None, help="where the temporary stores go (default: the system's temporary directory)")

@@ -30,6 +30,13 @@ class Parser(argparse.ArgumentParser):
         return super().add_subparsers(**kw)
 
 
+def first_paragraph(doc: str | None) -> str:
+    """A module docstring's first paragraph as one line (a description that ends where its
+    sentence does, not at the end of the first source line)."""
+    para = (doc or "").strip().split("\n\n")[0]
+    return " ".join(line.strip() for line in para.splitlines())
+
+
 def _num(text: str, kind: type) -> Any:
     try:
         value = kind(text)
@@ -99,4 +106,4 @@ def zenoh_options(ap: argparse.ArgumentParser, listen_help: str, connect_help: s
     return g
 
 
-__all__ = ["Parser", "zenoh_options", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]
+__all__ = ["Parser", "first_paragraph", "zenoh_options", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]

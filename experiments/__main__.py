@@ -31,8 +31,10 @@ ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5"]  # fig5 als
 
 def build_parser() -> argparse.ArgumentParser:
     doc = __doc__.split("\n\n")
-    ap = argparse.ArgumentParser(prog="python -m experiments", description=doc[1] + "\n\n" + doc[2],
-                                 epilog=doc[3], formatter_class=argparse.RawDescriptionHelpFormatter)
+    from bridge.cliargs import Parser
+
+    ap = Parser(prog="python -m experiments", description=doc[1] + "\n\n" + doc[2],
+                epilog=doc[3], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", nargs="+", help="all, report, or figures fig1..fig8")
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import shutil
 import subprocess
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .live import free_port, start
+from bridge.cliargs import Parser, first_paragraph, nonneg_int, positive_float, positive_int
 
 
 def paired(a: list[dict], b: list[dict]) -> dict:
@@ -40,15 +40,21 @@ def paired(a: list[dict], b: list[dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.delay_matters", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="scenarios/paper.toml")
+    ap = Parser(prog="python -m experiments.delay_matters", description=first_paragraph(__doc__))
+    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE",
+                    help="scenario file (default scenarios/paper.toml)")
     ap.add_argument("--onboard", required=True, metavar="POLICY.pt", help="the onboard TorchScript policy (PPO)")
-    ap.add_argument("--flights", type=int, default=50)
-    ap.add_argument("--historical", type=int, default=64)
-    ap.add_argument("--warmup-epochs", type=int, default=60)
-    ap.add_argument("--steps-per-epoch", type=int, default=1000)
-    ap.add_argument("--train-every", type=float, default=600.0)
-    ap.add_argument("--out", default="results/delay_matters")
+    ap.add_argument("--flights", type=positive_int, default=50, metavar="N", help="flights per run (default 50)")
+    ap.add_argument("--historical", type=nonneg_int, default=64, metavar="N",
+                    help="run B: historical expert flights before the first (default 64)")
+    ap.add_argument("--warmup-epochs", type=nonneg_int, default=60, metavar="N",
+                    help="run B: the twin's GAIL epochs before its first actuation (default 60)")
+    ap.add_argument("--steps-per-epoch", type=positive_int, default=1000, metavar="N",
+                    help="run B: the twin's generator steps per epoch (default 1000)")
+    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
+                    help="run B: scenario seconds between the twin's later epochs (default 600)")
+    ap.add_argument("--out", default="results/delay_matters", metavar="DIR",
+                    help="output directory (replaced; default results/delay_matters)")
     args = ap.parse_args(argv)
     if not Path(args.onboard).is_file():
         print(f"delay_matters: error: {args.onboard}: no such policy file", file=sys.stderr)
@@ -60,10 +66,12 @@ def main(argv=None) -> int:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.setdefault(sc.live.auth_key_env, "hex:" + secrets.token_hex(32))
+    from bridge.auth import new_keys
+
+    new_keys(out / "keys")  # this run's key
     py = sys.executable
-    phys = [py, "-m", "physical.cli", "--scenario", args.scenario, "--flights", str(args.flights), "--onboard",
-            args.onboard]
+    phys = [py, "-m", "physical.cli", "--scenario", args.scenario, "--keys", str(out / "keys"), "--flights",
+            str(args.flights), "--onboard", args.onboard]
     t0 = time.time()
     ep = f"tcp/127.0.0.1:{free_port()}"
     print(f"delay_matters: run A, onboard only ({args.flights} flights)", flush=True)
@@ -77,7 +85,7 @@ def main(argv=None) -> int:
     print("delay_matters: run B, following the twin", flush=True)
     twin_log = open(out / "twin.log", "w")
     tw = subprocess.Popen([py, "-m", "twin.cli", "--scenario", args.scenario, "--state", str(out / "twin_state"),
-                           "--connect", ep, "--warmup-epochs", str(args.warmup_epochs), "--steps-per-epoch",
+                           "--keys", str(out / "keys"), "--connect", ep, "--warmup-epochs", str(args.warmup_epochs), "--steps-per-epoch",
                            str(args.steps_per_epoch), "--train-every", str(args.train_every)],
                           env=env, stdout=twin_log, stderr=subprocess.STDOUT)
     b = start(phys + ["--listen", ep, "--out", str(out / "twin"), "--historical", str(args.historical),

@@ -29,6 +29,7 @@ from physical.planner import solve
 from physical.policies import greedy, make_random, rollout
 from physical.scenario import load_or_exit
 from physical.world import View, make_world
+from bridge.cliargs import Parser, first_paragraph, positive_int
 
 
 def mean_ci(x) -> tuple[float, float]:
@@ -37,10 +38,13 @@ def mean_ci(x) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.model_evidence", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="scenarios/paper.toml")
-    ap.add_argument("--worlds", type=int, default=200)
-    ap.add_argument("--out", default="results/model_evidence")
+    ap = Parser(prog="python -m experiments.model_evidence", description=first_paragraph(__doc__))
+    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE",
+                    help="scenario file (default scenarios/paper.toml)")
+    ap.add_argument("--worlds", type=positive_int, default=200, metavar="N",
+                    help="world realisations scored by every decision maker (default 200)")
+    ap.add_argument("--out", default="results/model_evidence", metavar="DIR",
+                    help="output directory (default results/model_evidence)")
     args = ap.parse_args(argv)
     sc = load_or_exit("model_evidence", args.scenario)
     out = Path(args.out)

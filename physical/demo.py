@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from bridge.cliargs import Parser, first_paragraph, positive_int
+
 from .core import Batch, State, step, utility_of
 from .planner import solve
 from .policies import greedy, make_random, rollout
@@ -35,9 +37,10 @@ def replan_delayed(world, weights, delay_s, wind_noise=0.0, time_noise=0.0, seed
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m physical.demo", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE")
-    ap.add_argument("--worlds", type=int, default=50, help="world realisations (default 50)")
+    ap = Parser(prog="python -m physical.demo", description=first_paragraph(__doc__))
+    ap.add_argument("--scenario", default="scenarios/paper.toml", metavar="FILE",
+                    help="scenario file (default scenarios/paper.toml)")
+    ap.add_argument("--worlds", type=positive_int, default=50, metavar="N", help="world realisations (default 50)")
     args = ap.parse_args(argv)
     sc = load_or_exit("demo", args.scenario)
     print(sc.summary())
