@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from .common import Context, evaluate_methods, plt, write_csv
-from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
+from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci, progress_bar
 
 NAME = "fig3_cdf"
 
@@ -24,7 +24,7 @@ def run(ctx: Context) -> dict:
     sz = ctx.size
     per_seed = math.ceil(sz.cdf_flights / len(sz.seeds))
     res = {}
-    for s in sz.seeds:
+    for s in progress_bar(sz.seeds, desc=NAME, unit="seed"):
         log(f"[{NAME}] training seed {s}: {per_seed} live flights per method")
         res[s] = evaluate_methods(ctx, "cdf", s, per_seed, world_block=s)
     d = ctx.fig_dir(NAME)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .common import CLUSTERS10, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
-from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci, write_scenario
+from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci, write_scenario
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
 
@@ -29,6 +29,7 @@ def sweep(ctx: Context) -> dict:
 
     sz = ctx.size
     out = {}
+    points = progress_bar(total=len(sz.clusters) * len(sz.sweep_seeds), desc="clusters", unit="point")
     for n in sz.clusters:
         path = variant(ctx, n)
         spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
@@ -40,6 +41,8 @@ def sweep(ctx: Context) -> dict:
             live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
             out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"], "live": live}
+            points.update()
+    points.close()
     return out
 
 

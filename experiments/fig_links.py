@@ -6,7 +6,7 @@ scenario's, training seed by seed."""
 from __future__ import annotations
 
 from .common import Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
-from .harness import LABELS, METHODS, fmt_ci, seed_ci
+from .harness import LABELS, METHODS, fmt_ci, progress_bar, seed_ci
 
 NAME = "fig8_links"
 
@@ -14,21 +14,20 @@ NAME = "fig8_links"
 def _sweep(ctx, kind, values):
     sz = ctx.size
     res = {}
-    for v in values:
-        for s in sz.live_seeds:
-            if kind == "delay":
-                r = evaluate_methods(ctx, f"links/delay{v:g}", s, sz.flights, world_block=s, delay=v,
-                                     methods=("brute_force", "ppo", "proposed"))
-                r["ppo_delayed"], r["ppo_erroneous"] = r["ppo"], None
-            elif kind == "noise":
-                r = evaluate_methods(ctx, f"links/noise{v:g}", s, sz.flights, world_block=s, noise=v,
-                                     methods=("brute_force", "ppo_erroneous", "proposed"),
-                                     extra_tables={"links.sensing": {"noise": _noise(ctx, v)}})
-                r["ppo"], r["ppo_delayed"] = None, None
-            else:
-                r = evaluate_methods(ctx, f"links/airloss{v:g}", s, sz.flights, world_block=s,
-                                     extra_tables={"links.air": {"loss": float(v)}})
-            res[(v, s)] = r
+    for v, s in progress_bar([(v, s) for v in values for s in sz.live_seeds], desc=f"{NAME} {kind}", unit="point"):
+        if kind == "delay":
+            r = evaluate_methods(ctx, f"links/delay{v:g}", s, sz.flights, world_block=s, delay=v,
+                                 methods=("brute_force", "ppo", "proposed"))
+            r["ppo_delayed"], r["ppo_erroneous"] = r["ppo"], None
+        elif kind == "noise":
+            r = evaluate_methods(ctx, f"links/noise{v:g}", s, sz.flights, world_block=s, noise=v,
+                                 methods=("brute_force", "ppo_erroneous", "proposed"),
+                                 extra_tables={"links.sensing": {"noise": _noise(ctx, v)}})
+            r["ppo"], r["ppo_delayed"] = None, None
+        else:
+            r = evaluate_methods(ctx, f"links/airloss{v:g}", s, sz.flights, world_block=s,
+                                 extra_tables={"links.air": {"loss": float(v)}})
+        res[(v, s)] = r
     return res
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
-from .harness import LABELS, METHODS, fmt_ci, fmt_pct, seed_ci
+from .harness import LABELS, METHODS, fmt_ci, fmt_pct, progress_bar, seed_ci
 
 NAME = "fig6_reliability"
 SHIFT_T_S, PEAK_SHIFT_S = 600.0, 1200.0
@@ -21,13 +21,11 @@ def run(ctx: Context) -> dict:
     sz = ctx.size
     K = load(PAPER).clusters.count
     res = {}
-    for p in sz.portions:
+    for p, s in progress_bar([(p, s) for p in sz.portions for s in sz.live_seeds], desc=NAME, unit="point"):
         k = int(round(p * K))
         ev = [{"kind": "request_shift", "t_s": SHIFT_T_S, "clusters": list(range(k)), "peak_shift_s": PEAK_SHIFT_S}] \
             if k else None
-        for s in sz.live_seeds:
-            res[(p, s)] = evaluate_methods(ctx, f"reliability/p{int(p * 100)}", s, sz.flights, world_block=s,
-                                           events=ev)
+        res[(p, s)] = evaluate_methods(ctx, f"reliability/p{int(p * 100)}", s, sz.flights, world_block=s, events=ev)
     d = ctx.fig_dir(NAME)
     write_csv(d / "utility_vs_portion.csv", ["portion", "seed", "method", "mean_utility"],
               [(p, s, m, float(np.mean(res[(p, s)][m]["utilities"]))) for p in sz.portions for s in sz.live_seeds

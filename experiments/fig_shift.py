@@ -34,7 +34,7 @@ import shutil
 import numpy as np
 
 from .common import PAPER, SHIFT, Context, _request, plt, write_csv
-from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, write_json
+from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, progress_bar, write_json
 
 NAME = "fig2_shift"
 NAME_INTENT = "fig2b_intent_shift"
@@ -114,7 +114,7 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
         tr.add_demonstrations(expert_demos(load(PAPER), n=sz.shift_demos))
     pool = eval_pool(load(PAPER), sz.eval_seeds)
     out = []
-    for e in range(sz.shift_pre):
+    for e in progress_bar(range(sz.shift_pre), desc=f"{learner} seed {seed}, before the change", unit="epoch"):
         out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
         if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
             log(f"[{NAME}] {learner} seed {seed}: epoch {e} utility {out[-1][1]:.4f} (before the change)")
@@ -165,7 +165,8 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
         tr.load(_before_dir(ctx, LEARNERS[algo], seed) / "ckpt")  # the model, optimisers, generators and (GAIL) demonstrations at the change
         pool = eval_pool(change(tr, algo, kind, ctx), sz.eval_seeds)
         out = list(pre["curve"])
-        for e in range(sz.shift_pre, sz.shift_pre + sz.shift_post + 1):
+        for e in progress_bar(range(sz.shift_pre, sz.shift_pre + sz.shift_post + 1), desc=f"{kind}: {algo} seed {seed}",
+                              unit="epoch"):
             out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
             if e % max(1, (sz.shift_pre + sz.shift_post) // 8) == 0:
                 log(f"[{NAME}:{kind}] {algo} seed {seed}: epoch {e} utility {out[-1][1]:.4f}")
@@ -224,7 +225,10 @@ def run_kind(ctx: Context, kind: str) -> dict:
     name = NAME if kind == "requests" else NAME_INTENT
     algos = ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
     found = {s: [] for s in sz.seeds}
-    cs = {a: {s: curve(a, s, ctx, kind, found[s]) for s in sz.seeds} for a in algos}
+    todo = progress_bar([(a, s) for a in algos for s in sz.seeds], desc=name, unit="curve")
+    cs = {}
+    for a, s in todo:
+        cs.setdefault(a, {})[s] = curve(a, s, ctx, kind, found[s])
     d = ctx.fig_dir(name)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])

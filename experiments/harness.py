@@ -54,7 +54,23 @@ class UsageError(Exception):
 
 
 def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+    line = f"[{time.strftime('%H:%M:%S')}] {msg}"
+    tq = sys.modules.get("tqdm")
+    if tq is not None and len(tq.tqdm._instances):  # a progress bar is on the terminal: print above it
+        tq.tqdm.write(line, file=sys.stderr)
+        sys.stderr.flush()
+    else:
+        print(line, file=sys.stderr, flush=True)
+
+
+def progress_bar(iterable=None, total: int | None = None, desc: str = "", unit: str = "it", initial: int = 0):
+    """A progress bar on stderr (count, rate, elapsed and time left) over ``iterable`` or to be
+    ``update``-d up to ``total``; it shows only when stderr is a terminal (tqdm's
+    ``disable=None``) and is cleared when done: the log lines stay the record."""
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr, disable=None,
+                dynamic_ncols=True, leave=False, mininterval=0.5)
 
 
 WORK = {"done": 0}
@@ -168,7 +184,7 @@ class LiveResult:
 
 def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=None, twin: TwinOptions | None = None,
              historical: int = 0, quiet: bool = True, on_twin: Callable[[Any], None] | None = None,
-             checkpoint: bool = False) -> LiveResult:
+             checkpoint: bool = False, desc: str = "flights") -> LiveResult:
     """Fly ``flights`` flights of ``scenario`` through zenoh and the faulty links in lockstep.
 
     ``onboard``: a TorchScript policy path, a callable, or None (greedy).  ``twin``: run the
@@ -176,7 +192,8 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
     expert flights the DBS publishes before flying.  ``out_dir/physical`` and ``out_dir/twin`` are
     replaced.  ``on_twin(twin_process)`` runs once the twin is built, before it serves (the
     experiments use it to score the twin's policy during training).  ``checkpoint``: write the
-    twin's checkpoint (``out_dir/twin/ckpt``) at the end.  Returns the flight summaries."""
+    twin's checkpoint (``out_dir/twin/ckpt``) at the end.  ``desc`` names the progress bar of the
+    flights (the twin's training epochs get one too).  Returns the flight summaries."""
     import shutil
 
     from bridge.clock import ManualClock
@@ -196,6 +213,14 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     echo = (lambda s: None) if quiet else (lambda s: log(s))
+    flown = progress_bar(total=flights, desc=desc, unit="flight")
+
+    def phys_echo(s: str) -> None:  # the DBS reports every finished flight: one step of the bar
+        if s.startswith("physical: flight "):
+            flown.update()
+        echo(s)
+
+    trained = None
     t0 = time.monotonic()
     tp = ZenohTransport(zenoh_config(listen=[ep], mode="router"), name="physical")
     tt = None
@@ -223,17 +248,30 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
                              max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo)
             if on_twin is not None:
                 on_twin(tw)
+            if twin.warmup_epochs > 0 and twin.max_epochs:
+                trained = progress_bar(total=twin.max_epochs, desc="twin GAIL", unit="epoch")
+                train_epoch = tw.trainer.train_epoch
+
+                def counted_epoch():
+                    m = train_epoch()
+                    trained.update()
+                    return m
+
+                tw.trainer.train_epoch = counted_epoch
             th = threading.Thread(target=tw.run, args=(stop,), name="twin", daemon=True)
             th.start()
             if not alive.wait(30):
                 raise RuntimeError("the twin's liveliness token never arrived")
         phys = PhysicalProcess(sc_phys, tp, ManualClock(), out / "physical", onboard=onboard, lockstep=True,
-                               twin_present=alive.is_set, flights=flights, historical=historical, echo=echo)
+                               twin_present=alive.is_set, flights=flights, historical=historical, echo=phys_echo)
         res.summaries = phys.run()
     finally:
         stop.set()
         if th is not None:
             th.join(120)
+        flown.close()
+        if trained is not None:
+            trained.close()
         if tw is not None:
             res.twin_epochs, res.twin_demos = tw.trainer.epoch, len(tw.trainer.demos)
             res.actuations = tw.counters["actuations"]
@@ -260,7 +298,8 @@ def brute_force(scenario: str | Path, flights: int) -> tuple[np.ndarray, list[in
     base = sc.scenario.seed + sc.live.world_seed_offset
     seeds = [base + i for i in range(flights)]
     w = np.asarray(sc.intent.weights, float)
-    return np.array([solve(Batch.stack([View.truth(make_world(sc, s))]), w).utility for s in seeds]), seeds
+    return np.array([solve(Batch.stack([View.truth(make_world(sc, s))]), w).utility
+                     for s in progress_bar(seeds, desc="brute force", unit="world")]), seeds
 
 
 def brute_force_plans(scenario: str | Path, seeds: list[int]) -> list[list[int]]:
@@ -358,7 +397,7 @@ def _run_method(method, base_scenario, out_dir: Path, flights, ppo_policy, twin,
     if method == "proposed" and twin is None:
         raise UsageError("the proposed method needs twin options")
     r = run_live(path, out_dir, flights, onboard=ppo_policy, twin=twin if method == "proposed" else None,
-                 historical=historical if method == "proposed" else 0)
+                 historical=historical if method == "proposed" else 0, desc=method)
     return {"method": method, "utilities": r.utilities, "world_seeds": r.world_seeds, "wall_s": r.wall_s,
             "twin_decisions": sum(s["twin"] for s in r.summaries),
             "onboard_decisions": sum(s["onboard"] for s in r.summaries), "twin_epochs": r.twin_epochs,
@@ -406,13 +445,16 @@ def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec
         raise UsageError(f"unknown algorithm {algo!r}")
     pool = eval_pool(sc, spec.eval_seeds)
     curve = [(0, float(evaluate_act(tr.policy_act, pool).mean()))]
+    bar = progress_bar(total=spec.epochs, initial=tr.epoch, desc=f"{progress}{algo} seed {seed}", unit="epoch")
     while tr.epoch < spec.epochs:
         tr.train_epoch()
+        bar.update()
         if on_epoch is not None:
             on_epoch(tr, tr.epoch)
         if tr.epoch % spec.eval_every == 0 or tr.epoch == spec.epochs:
             curve.append((tr.epoch, float(evaluate_act(tr.policy_act, pool).mean())))
             log(f"{progress}{algo} seed {seed}: epoch {tr.epoch}/{spec.epochs} held-out utility {curve[-1][1]:.4f}")
+    bar.close()
     tr.save(out)
     tr.export_torchscript(out / "policy.pt")
     with open(out / "curve.csv", "w", newline="") as fh:

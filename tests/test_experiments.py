@@ -332,3 +332,13 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
     assert twin_meta["epochs"] >= 1 and 0.9 * twin_meta["historical"] <= twin_meta["demos_received"] <= \
         twin_meta["demos_sent"]
+
+
+def test_progress_bars_are_quiet_off_a_terminal_and_log_lines_unchanged(capsys):
+    from experiments.harness import log, progress_bar
+
+    bar = progress_bar(range(3), desc="units", unit="unit")
+    assert bar.disable and list(bar) == [0, 1, 2]
+    log("a line")
+    err = capsys.readouterr().err
+    assert err.endswith("] a line\n") and "units" not in err
