@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .harness import ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train
+from .harness import LABELS, ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 CLUSTERS10 = ROOT / "scenarios" / "clusters10.toml"
@@ -232,6 +232,56 @@ def write_flights_csv(path: Path, keys: list[str], results: dict) -> None:
                for ws, u in zip(r["world_seeds"], r["utilities"])])
 
 
+def read_csv(path: Path) -> list[dict]:
+    """The rows of a CSV this package wrote (strings: the caller converts)."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def kept_flights(path: Path, keys: list[str]) -> tuple[int, int] | None:
+    """(training seeds, live flights per point, seed and method) of a sweep's ``flights.csv``
+    (``keys``: its columns before ``method``, the seed's among them); None where the run kept
+    none (older runs)."""
+    if not Path(path).is_file():
+        return None
+    count: dict[tuple, int] = {}
+    for r in read_csv(path):
+        k = (*(r[c] for c in keys), r["method"])
+        count[k] = count.get(k, 0) + 1
+    return len({r["seed"] for r in read_csv(path)}), min(count.values())
+
+
+# ---------------------------------------------------------------------------- figures
+# Every figure is drawn by its module's ``draw`` function from the CSVs and numbers.json in
+# its directory (``python -m experiments.report --redraw DIR`` draws them again from there).
+@dataclass(frozen=True)
+class Style:
+    """How one method looks in every figure."""
+
+    color: str
+    marker: str
+    ls: object
+    label: str
+
+    def kw(self) -> dict:
+        return {"color": self.color, "marker": self.marker, "ls": self.ls}
+
+
+STYLE: dict[str, Style] = {
+    "brute_force": Style("#000000", "s", ":", LABELS["brute_force"]),
+    "ppo": Style("#0072B2", "o", "-", LABELS["ppo"]),
+    "ppo_erroneous": Style("#D55E00", "v", "-.", LABELS["ppo_erroneous"]),
+    "ppo_delayed": Style("#E69F00", "^", "--", LABELS["ppo_delayed"]),
+    "proposed": Style("#009E73", "D", "-", LABELS["proposed"]),
+    "proposed_window": Style("#CC79A7", "P", (0, (6, 2, 1, 2)), "proposed, recent demos only"),
+    "proposed_detect": Style("#56B4E9", "X", (0, (2, 1.5)), "proposed, finds the change itself"),
+}
+"""The one style table: a colour (the Okabe-Ito palette, which colour-blind readers can tell
+apart), a marker, a line style and a legend label per method, the same in every figure."""
+REFERENCE = "#7f7f7f"
+"""Reference lines that are no method (a threshold, the moment of a change)."""
+
+
 def plt():
     import matplotlib
 
@@ -241,12 +291,61 @@ def plt():
     return p
 
 
-def errorbar_ci(ax, xs, cis, **kw):
-    """Plot ``(mean, lo, hi)`` intervals at ``xs`` as points with error bars (no bar where
-    there is no interval: NaN bounds, ``harness.mean_ci`` of one value)."""
+def dodge(xs, n: int, frac: float = 0.5) -> list[float]:
+    """Horizontal offsets for ``n`` series drawn at the same ``xs``, spread over ``frac`` of the
+    smallest spacing of the xs (or of a sixth of their range, if that is less: two far-apart xs
+    do not get offsets that read as other xs), so that each series' intervals stay visible."""
+    u = np.unique(np.asarray(list(xs), float))
+    step = min(float(np.min(np.diff(u))), float(u[-1] - u[0]) / 6) if len(u) > 1 else 1.0
+    if n < 2:
+        return [0.0] * n
+    return [float(x) for x in np.linspace(-frac * step / 2, frac * step / 2, n)]
+
+
+def errorbar_ci(ax, xs, cis, method: str, dx: float = 0.0, label: str | None = None, **kw):
+    """Plot ``(mean, lo, hi)`` intervals at ``xs`` (shifted by ``dx``) as points with error bars
+    in ``method``'s style (no bar where there is no interval: NaN bounds, ``harness.mean_ci`` of
+    one value)."""
     m, lo, hi = np.array([tuple(c) for c in cis], float).reshape(-1, 3).T
     yerr = np.nan_to_num([m - lo, hi - m], nan=0.0)
-    return ax.errorbar(list(xs), m, yerr=yerr, marker="o", capsize=3, **kw)
+    s = STYLE[method]
+    return ax.errorbar(np.asarray(list(xs), float) + dx, m, yerr=yerr, capsize=2.5, lw=1.3, ms=5, elinewidth=1.1,
+                       label=s.label if label is None else label, **s.kw(), **kw)
+
+
+def ci_note(seeds: int, flights: int | None, what: str = "live flights") -> str:
+    """What a :func:`harness.seed_ci` interval is, for a figure's note."""
+    each = f" of its {flights} {what}" if flights else ""
+    if seeds >= 3:
+        return f"95% t-intervals across the {seeds} training seeds (each seed's mean{each})"
+    pooled = f"the {seeds * flights} pooled {what}" if flights else f"the pooled {what}"
+    return (f"95% t-intervals over {pooled} ({seeds} training seed{'s' if seeds != 1 else ''}: too few to take "
+            "them across seeds)")
+
+
+def legend_below(fig, axes, note: str | None = None, ncol: int | None = None) -> None:
+    """One legend for the figure, below its axes (outside the data), with ``note`` (what the
+    bars or bands are) as its heading; labels shared by several axes appear once."""
+    import textwrap
+
+    seen: dict[str, object] = {}
+    for ax in np.atleast_1d(axes):
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab, h)
+    order = [s.label for s in STYLE.values()]  # the methods in the table's order, then anything else
+    rank = {lab: max(((len(o), i) for i, o in enumerate(order) if lab.startswith(o)), default=(0, len(order)))[1]
+            for lab in seen}  # the longest label it starts with ("PPO erroneous perception", not "PPO")
+    seen = dict(sorted(seen.items(), key=lambda kv: rank[kv[0]]))
+    width = int(fig.get_figwidth() * 15)
+    title = "\n".join(textwrap.wrap(note, width)) if note else None
+    fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=ncol or min(len(seen), 3),
+               fontsize=8, frameon=False, title=title, title_fontsize=7.5)
+
+
+def save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=120)
+    plt().close(fig)
+    return path
 
 
 def require(cond: bool, msg: str) -> None:

@@ -1,5 +1,6 @@
 """Fig. 3 (paper Fig. "DBS utility CDF"): the CDF of utility per method over many live
-realisations; P(G > 0.8) and the mean per method.
+realisations, beside the CDF of G / G_bf (each flight over brute force's utility on the same
+world); P(G > 0.8) and the mean per method.
 
 Every training seed flies its own block of distinct worlds (``cdf_flights`` in total), the five
 methods on the same worlds.  Means get a t-interval across the training seeds; probabilities a
@@ -11,10 +12,11 @@ beside P(G > 0.8).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
-from .common import Context, evaluate_methods, plt, write_csv
+from .common import REFERENCE, STYLE, Context, evaluate_methods, legend_below, plt, read_csv, save, write_csv
 from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci, progress_bar
 
 NAME = "fig3_cdf"
@@ -50,19 +52,6 @@ def run(ctx: Context) -> dict:
             "twin_decisions": int(sum(res[s][m].get("twin_decisions", 0) for s in sz.seeds)),
             "onboard_decisions": int(sum(res[s][m].get("onboard_decisions", 0) for s in sz.seeds)),
         }
-    p = plt()
-    fig, ax = p.subplots(figsize=(6, 4.2))
-    for m in METHODS:
-        x = np.sort(pooled[m])
-        ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=LABELS[m])
-    ax.axvline(0.8, color="grey", ls=":", lw=1)
-    ax.set_xlabel("DBS utility G (normalised eq. 7)")
-    ax.set_ylabel("CDF")
-    ax.set_title(f"Utility CDF, {len(bfp)} live realisations per method")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(d / "fig3_cdf.png", dpi=120)
-    p.close(fig)
     lines = [f"## Fig. 3: utility CDF ({len(bfp)} live realisations per method, training seeds "
              f"{list(sz.seeds)})", "", f"![CDF]({NAME}/fig3_cdf.png)", "",
              "| method | mean utility (95% CI over seeds) | P(G > 0.8) | P(G / G_bf > 0.8) | mean / brute force |"
@@ -74,4 +63,43 @@ def run(ctx: Context) -> dict:
                      f"{q['twin_decisions']} / {q['onboard_decisions']} |")
     lines += ["", f"Data: `{NAME}/utilities.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
+    draw(d)
     return nums
+
+
+def draw(d: Path, size=None) -> Path:
+    """The CDF of G and the CDF of G / G_bf (each flight's utility over the brute-force
+    planner's on the same world; a world where that is 0 counts as 1, as in numbers.json), from
+    ``utilities.csv``."""
+    rows = read_csv(d / "utilities.csv")
+    u = {m: np.array([float(r["utility"]) for r in rows if r["method"] == m]) for m in METHODS}
+    bf = {m: np.array([float(r["brute_force"]) for r in rows if r["method"] == m]) for m in METHODS}
+    seeds = sorted({int(r["training_seed"]) for r in rows})
+    n = len(u["brute_force"])
+    p = plt()
+    fig, (ax, ax2) = p.subplots(1, 2, figsize=(11, 4.6), sharey=True, layout="constrained")
+    for i, m in enumerate(METHODS):
+        ratio = np.where(bf[m] > 0, u[m] / np.where(bf[m] > 0, bf[m], 1), 1.0)
+        for a, x in ((ax, u[m]), (ax2, ratio)):
+            if a is ax2 and m == "brute_force":
+                continue  # 1 on every world, by definition
+            x = np.sort(x)
+            every = max(1, len(x) // 8)
+            a.step(x, np.arange(1, len(x) + 1) / len(x), where="post", lw=1.4, ms=5, label=STYLE[m].label,
+                   markevery=(i * every // len(METHODS), every), **STYLE[m].kw())
+    for a, what in ((ax, "G = 0.8"), (ax2, "G / G_bf = 0.8")):
+        a.axvline(0.8, color=REFERENCE, ls=":", lw=1)
+        a.annotate(what, (0.8, 0.03), xycoords=("data", "axes fraction"), rotation=90, ha="right", va="bottom",
+                   fontsize=7.5, color=REFERENCE, xytext=(-2, 0), textcoords="offset points")
+    ax.set_xlabel("DBS utility G (normalised eq. 7)")
+    ax.set_ylabel("CDF (fraction of flights)")
+    ax.set_title("CDF of G", fontsize=10)
+    ax2.set_xlabel("G / G_bf (utility over the brute-force planner's on the same world)")
+    ax2.set_title("CDF of G / G_bf", fontsize=10)
+    fig.suptitle(f"Utility CDF, {n} live realisations per method (training seeds {seeds} pooled)", fontsize=11)
+    legend_below(fig, [ax], ncol=5, note=(
+        "Empirical CDFs of the pooled flights (no interval drawn); every method flew the same worlds. G_bf: the "
+        "brute-force planner's utility on that world (a world where it is 0 counts as G / G_bf = 1); brute force "
+        "itself is 1 everywhere on the right, so it is not drawn there. P(G > 0.8) and P(G / G_bf > 0.8), with "
+        "bootstrap intervals, are in the Fig. 3 table of the report."))
+    return save(fig, d / "fig3_cdf.png")

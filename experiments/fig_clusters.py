@@ -7,10 +7,15 @@ demonstrations over `air`, then all methods fly the same live worlds."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
-from .common import CLUSTERS10, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
-from .harness import LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci, write_scenario
+from .common import (CLUSTERS10, Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below,
+                     plt, read_csv, save, write_csv, write_flights_csv)
+from .harness import (LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci,
+                      write_scenario)
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
 
@@ -73,23 +78,6 @@ def run(ctx: Context, data: dict | None = None) -> dict:
         ratio[b]["paired"] = {str(n): paired("proposed", b, n) for n in sz.clusters}
     nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in METHODS}, "proposed_over": ratio,
              "over_brute_force": {m: {str(n): v for n, v in rel[m].items()} for m in rel}}
-    p = plt()
-    fig, (ax, ax2) = p.subplots(1, 2, figsize=(11, 4))
-    for i, m in enumerate(METHODS):
-        for a, src in ((ax, mean), (ax2, rel)):
-            if m in src:
-                errorbar_ci(a, sz.clusters, [src[m][n] for n in sz.clusters],
-                            label=LABELS[m], color=f"C{i}")  # a method's colour in both panels
-    ax.set_xlabel("number of clusters")
-    ax.set_ylabel(f"mean live utility ({sz.cluster_flights} flights x {len(sz.sweep_seeds)} seeds)")
-    ax.set_title("Sensitivity to the number of clusters")
-    ax.legend(fontsize=8)
-    ax2.set_xlabel("number of clusters")
-    ax2.set_ylabel("utility / brute force's on the same worlds")
-    ax2.set_title("Relative to brute force (per seed, t across seeds)")
-    fig.tight_layout()
-    fig.savefig(d5 / "fig5_clusters.png", dpi=120)
-    p.close(fig)
     lines = [f"## Fig. 5: utility vs number of clusters (seeds {list(sz.sweep_seeds)}, {sz.cluster_flights} live flights "
              f"per point and method)", "", f"![clusters]({NAME5}/fig5_clusters.png)", "",
              "| clusters | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
@@ -106,6 +94,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               + " | ".join(fmt_ci(ratio[b]["paired"][str(n)], 2) for b in ratio) + " |" for n in sz.clusters]
     lines += ["", f"Every flight: `{NAME5}/flights.csv`.", ""]
     ctx.record(NAME5, nums5, "\n".join(lines))
+    draw5(d5, sz)
     # Fig. 7
     conv = {a: {n: [epochs_to_converge(data[(n, s)][key]) for s in sz.sweep_seeds] for n in sz.clusters}
             for a, key in (("ppo", "ppo_curve"), ("proposed", "twin_curve"))}
@@ -120,16 +109,6 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     growth_ci = {a: mean_ci([x / max(y, 1.0) for x, y in zip(conv[a][hi], conv[a][lo])]) for a in conv}
     nums7 = {"epochs": {a: {str(n): mean_ci(v) for n, v in conv[a].items()} for a in conv}, "growth": growth,
              "growth_per_seed": growth_ci, "from": lo, "to": hi}
-    fig, ax = p.subplots(figsize=(6, 4))
-    for a, lab in (("ppo", "PPO"), ("proposed", "proposed (twin GAIL)")):
-        errorbar_ci(ax, sz.clusters, [nums7["epochs"][a][str(n)] for n in sz.clusters], label=lab)
-    ax.set_xlabel("number of clusters")
-    ax.set_ylabel(f"epochs to converge (95% of plateau; {len(sz.sweep_seeds)} seeds)")
-    ax.set_title(f"Scalability ({sz.sweep_epochs} epochs trained per point)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(d7 / "fig7_scalability.png", dpi=120)
-    p.close(fig)
     lines = [f"## Fig. 7: epochs to converge vs number of clusters (seeds {list(sz.sweep_seeds)}, "
              f"{sz.sweep_epochs} epochs per point, evaluated every {sz.sweep_eval_every})", "",
              f"![scalability]({NAME7}/fig7_scalability.png)", "", "| clusters | PPO | proposed |", "|---|---|---|"]
@@ -145,4 +124,64 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               f"so they can reach past the epochs trained. Every held-out curve: "
               f"`{NAME7}/learning_curves.csv`.", ""]
     ctx.record(NAME7, nums7, "\n".join(lines))
+    draw7(d7, sz)
     return {"fig5": nums5, "fig7": nums7}
+
+
+def draw5(d: Path, size) -> Path:
+    """Fig. 5 from ``numbers.json``: each method's mean utility per cluster count, and its
+    utility over brute force's on the same worlds (a run that kept no ``over_brute_force``:
+    the same ratio from each seed's means in ``utility_vs_clusters.csv``)."""
+    nums = json.loads((d / "numbers.json").read_text())
+    mean = {m: {int(n): v for n, v in nums["mean"][m].items()} for m in METHODS}
+    ns = sorted(mean["ppo"])
+    if "over_brute_force" in nums:
+        rel = {m: {int(n): v for n, v in nums["over_brute_force"][m].items()} for m in nums["over_brute_force"]}
+    else:
+        per = {(int(r["clusters"]), r["seed"], r["method"]): float(r["mean_utility"])
+               for r in read_csv(d / "utility_vs_clusters.csv")}
+        seeds = sorted({s for _, s, _ in per})
+        rel = {m: {n: mean_ci([per[(n, s, m)] / max(per[(n, s, "brute_force")], 1e-9) for s in seeds]) for n in ns}
+               for m in METHODS if m != "brute_force"}
+    n_seeds, flights = kept_flights(d / "flights.csv", ["clusters", "seed"]) or \
+        (len({r["seed"] for r in read_csv(d / "utility_vs_clusters.csv")}), size.cluster_flights)
+    p = plt()
+    fig, (ax, ax2) = p.subplots(1, 2, figsize=(11.5, 4.9), layout="constrained")
+    dx = dict(zip(METHODS, dodge(ns, len(METHODS))))  # a method sits at the same side in both panels
+    for a, src in ((ax, mean), (ax2, rel)):
+        for m in (m for m in METHODS if m in src):
+            errorbar_ci(a, ns, [src[m][n] for n in ns], m, dx=dx[m])
+        a.set_xlabel("number of clusters")
+        a.set_xticks(ns)
+    ax.set_ylabel(f"mean live utility ({flights} flights x {n_seeds} seeds)")
+    ax.set_title("Sensitivity to the number of clusters", fontsize=10)
+    ax2.set_ylabel("utility / brute force's on the same worlds")
+    ax2.set_title("Relative to brute force (per seed, t across seeds)", fontsize=10)
+    right = ("95% t-intervals across the training seeds of each seed's ratio on its own worlds"
+             if n_seeds >= 2 else "no interval from one seed")
+    legend_below(fig, [ax], ncol=5, note=(
+        f"Left: {ci_note(n_seeds, flights)}; each seed flies its own worlds, "
+        f"which widens these. Right: {right}. Points at one cluster count are spread sideways so that every "
+        "interval shows."))
+    return save(fig, d / "fig5_clusters.png")
+
+
+def draw7(d: Path, size) -> Path:
+    """Fig. 7 from ``numbers.json``: epochs to converge per cluster count (``epochs``)."""
+    nums = json.loads((d / "numbers.json").read_text())
+    ep = {a: {int(n): v for n, v in nums["epochs"][a].items()} for a in ("ppo", "proposed")}
+    ns = sorted(ep["ppo"])
+    n_seeds = len({r["seed"] for r in read_csv(d / "epochs_to_converge.csv")})
+    p = plt()
+    fig, ax = p.subplots(figsize=(6.4, 4.8), layout="constrained")
+    for a, dx in zip(ep, dodge(ns, 2, frac=0.25)):
+        errorbar_ci(ax, ns, [ep[a][n] for n in ns], a, dx=dx)
+    ax.set_xlabel("number of clusters")
+    ax.set_xticks(ns)
+    ax.set_ylabel(f"epochs to converge (95% of plateau; {n_seeds} seeds)")
+    ax.set_title(f"Scalability ({size.sweep_epochs} epochs trained per point)")
+    interval = (f"Bars: 95% t-intervals across the {n_seeds} training seeds (t over {n_seeds} values: they can "
+                "reach past the epochs trained)" if n_seeds >= 2 else "One training seed: no interval")
+    legend_below(fig, ax, ncol=2, note=interval + "; the two methods' points are moved slightly apart so that "
+                 "both intervals show.")
+    return save(fig, d / "fig7_scalability.png")

@@ -4,9 +4,11 @@ the `air` link); epochs to converge and the final utility, across training seeds
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from .common import Context, plt, write_csv
+from .common import STYLE, Context, legend_below, plt, read_csv, save, write_csv
 from .harness import epochs_to_converge, fmt_ci, mean_ci
 
 NAME = "fig4_convergence"
@@ -28,20 +30,6 @@ def run(ctx: Context) -> dict:
     ep_p = np.array([epochs_to_converge(curves["proposed"][s]) for s in sz.seeds], float)
     ep_q = np.array([epochs_to_converge(curves["ppo"][s]) for s in sz.seeds], float)
     nums["proposed_slower"] = mean_ci(ep_p / np.maximum(ep_q, 1) - 1)
-    p = plt()
-    fig, ax = p.subplots(figsize=(6, 4))
-    for m, lab in (("ppo", "PPO (intent, offline)"), ("proposed", "proposed: twin GAIL (demos over air)")):
-        ep = np.array([e for e, _ in next(iter(curves[m].values()))])
-        u = np.array([[x for _, x in c] for c in curves[m].values()])
-        ax.plot(ep, u.mean(0), label=lab)
-        ax.fill_between(ep, u.min(0), u.max(0), alpha=0.25)
-    ax.set_xlabel("training epoch")
-    ax.set_ylabel(f"held-out utility ({sz.eval_seeds} worlds)")
-    ax.set_title(f"Convergence (mean, min-max over seeds {list(sz.seeds)})")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(d / "fig4_convergence.png", dpi=120)
-    p.close(fig)
     lines = [f"## Fig. 4: convergence (seeds {list(sz.seeds)}, held-out utility on {sz.eval_seeds} worlds)", "",
              f"![convergence]({NAME}/fig4_convergence.png)", "",
              "| method | epochs to converge (95% of plateau) | final utility |", "|---|---|---|",
@@ -51,4 +39,29 @@ def run(ctx: Context) -> dict:
              f"Proposed below PPO (final): {fmt_ci(nums['proposed_below_ppo'])}; proposed slower to converge: "
              f"{fmt_ci(nums['proposed_slower'])} (fractions).", ""]
     ctx.record(NAME, nums, "\n".join(lines))
+    draw(d, sz)
     return nums
+
+
+def draw(d: Path, size) -> Path:
+    """Mean and min-max band over the seeds of each learner's held-out curve, from ``curves.csv``."""
+    rows = read_csv(d / "curves.csv")
+    seeds = sorted({int(r["seed"]) for r in rows})
+    p = plt()
+    fig, ax = p.subplots(figsize=(6.4, 4.8), layout="constrained")
+    for i, m in enumerate(("ppo", "proposed")):
+        by = {s: [(int(r["epoch"]), float(r["eval_utility"])) for r in rows if r["method"] == m and int(r["seed"]) == s]
+              for s in seeds}
+        ep = np.array([e for e, _ in by[seeds[0]]])
+        u = np.array([[x for _, x in sorted(c)] for c in by.values()])
+        every = max(1, len(ep) // 10)
+        ax.fill_between(ep, u.min(0), u.max(0), color=STYLE[m].color, alpha=0.2, lw=0)
+        ax.plot(ep, u.mean(0), lw=1.6, ms=5, markevery=(i * every // 2, every), label=STYLE[m].label, **STYLE[m].kw())
+    ax.set_xlabel("training epoch")
+    ax.set_ylabel(f"held-out utility ({size.eval_seeds} worlds)")
+    ax.set_title(f"Convergence (mean, min-max over seeds {seeds})")
+    legend_below(fig, ax, ncol=2, note=(
+        f"Lines: the mean over the {len(seeds)} training seeds of the held-out utility; bands: the lowest and "
+        "highest seed at each evaluation (min-max, not a confidence interval). PPO trains offline with the "
+        "intent; the twin's GAIL trains live on the demonstrations that crossed the air link."))
+    return save(fig, d / "fig4_convergence.png")

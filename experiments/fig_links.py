@@ -5,7 +5,11 @@ scenario's, training seed by seed."""
 
 from __future__ import annotations
 
-from .common import Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
+import json
+from pathlib import Path
+
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt, save,
+                     write_csv, write_flights_csv)
 from .harness import LABELS, METHODS, fmt_ci, progress_bar, seed_ci
 
 NAME = "fig8_links"
@@ -45,8 +49,6 @@ def run(ctx: Context) -> dict:
     sweeps = {"delay": sz.delays, "noise": sz.noises, "air_loss": sz.air_losses}
     d = ctx.fig_dir(NAME)
     nums, rows, flights = {}, [], {}
-    pl = plt()
-    fig, axes = pl.subplots(1, 3, figsize=(13, 4))
     lines = [f"## Beyond the paper: utility vs link faults (seeds {list(sz.live_seeds)}, {sz.flights} live flights per "
              "point and method)", "", f"![links]({NAME}/fig8_links.png)", "",
              "In the delay sweep the onboard PPO flies with that `sensing` delay (so 'PPO' and 'PPO delayed' are "
@@ -55,7 +57,7 @@ def run(ctx: Context) -> dict:
              "method uses `air` (the twin's actuations), so the onboard baselines do not change with it. Values: "
              "delay in s, noise in multiples of the scenario's sigmas (`perception.wind_noise_mps`, "
              "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
-    for ax, (kind, vals) in zip(axes, sweeps.items()):
+    for kind, vals in sweeps.items():
         res = _sweep(ctx, kind, vals)
         flights.update({(kind, v, s): {m: x for m, x in r.items() if not (kind == "delay" and m == "ppo_delayed")}
                         for (v, s), r in res.items()})  # the delay sweep's PPO is PPO delayed: one row each
@@ -67,21 +69,43 @@ def run(ctx: Context) -> dict:
             mc = {v: seed_ci([res[(v, s)][m]["utilities"] for s in sz.live_seeds]) for v in vals}
             nums[kind][m] = {str(v): x for v, x in mc.items()}
             rows += [(kind, v, m, mc[v][0], mc[v][1], mc[v][2]) for v in vals]
-            errorbar_ci(ax, vals, [mc[v] for v in vals],
-                        label=LABELS[m] if kind != "delay" or m != "ppo" else "PPO (onboard)")
-        ax.set_xlabel({"delay": "sensing delay (s)", "noise": "noise (x scenario sigmas)",
-                       "air_loss": "air loss rate"}[kind])
-        ax.set_ylabel("mean live utility")
-        ax.legend(fontsize=7)
         lines += [f"**{kind}**", "", "| value | " + " | ".join(LABELS[m] for m in shown) + " |",
                   "|---" * (len(shown) + 1) + "|"]
         lines += [f"| {v:g} | " + " | ".join(fmt_ci(tuple(nums[kind][m][str(v)])) for m in shown) + " |" for v in vals]
         lines.append("")
-    fig.tight_layout()
-    fig.savefig(d / "fig8_links.png", dpi=120)
-    pl.close(fig)
     write_csv(d / "utility_vs_faults.csv", ["sweep", "value", "method", "mean", "ci_lo", "ci_hi"], rows)
     write_flights_csv(d / "flights.csv", ["sweep", "value", "seed"], flights)
     lines += [f"Every flight: `{NAME}/flights.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
+    draw(d, sz)
     return nums
+
+
+TITLES = {"delay": "(a) sensing delay: PPO flies with it",
+          "noise": "(b) sensing noise: PPO erroneous flies with it",
+          "air_loss": "(c) air loss: only the proposed method uses air"}
+XLABELS = {"delay": "sensing delay (s)", "noise": "noise (x scenario sigmas)", "air_loss": "air loss rate"}
+
+
+def draw(d: Path, size) -> Path:
+    """The three sweeps, each method's mean live utility per value, from ``numbers.json``."""
+    nums = json.loads((d / "numbers.json").read_text())
+    seeds, flights = kept_flights(d / "flights.csv", ["sweep", "value", "seed"]) or (len(size.live_seeds), size.flights)
+    pl = plt()
+    fig, axes = pl.subplots(1, 3, figsize=(13.5, 4.9), layout="constrained")
+    for ax, kind in zip(axes, ("delay", "noise", "air_loss")):
+        shown = [m for m in METHODS if m in nums[kind]]
+        vals = sorted(float(v) for v in nums[kind][shown[0]])
+        dx = dict(zip(METHODS, dodge(vals, len(METHODS))))  # a method sits at the same side in every panel
+        for m in shown:
+            by = {float(v): x for v, x in nums[kind][m].items()}
+            errorbar_ci(ax, vals, [by[v] for v in vals], m, dx=dx[m])
+        ax.set_xticks(vals)
+        ax.set_xlabel(XLABELS[kind])
+        ax.set_ylabel("mean live utility")
+        ax.set_title(TITLES[kind], fontsize=9.5)
+    legend_below(fig, axes, ncol=5, note=(
+        f"Bars: {ci_note(seeds, flights)}. Points at one value are spread sideways so that every interval "
+        "shows. In (a) the PPO curve is PPO delayed by that value (at 0 s: PPO); the onboard baselines do not "
+        "use air, so in (c) they are flat by construction."))
+    return save(fig, d / "fig8_links.png")

@@ -6,9 +6,13 @@ onboard controller perceives through `sensing` and the twin through `backhaul`."
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
-from .common import PAPER, Context, errorbar_ci, evaluate_methods, plt, write_csv, write_flights_csv
+from .common import (PAPER, Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt,
+                     read_csv, save, write_csv, write_flights_csv)
 from .harness import LABELS, METHODS, fmt_ci, fmt_pct, progress_bar, seed_ci
 
 NAME = "fig6_reliability"
@@ -38,17 +42,6 @@ def run(ctx: Context) -> dict:
     nums = {"mean": {m: {str(p): v for p, v in mean[m].items()} for m in METHODS}, "degradation": deg,
             "delayed_below_proposed": float(np.mean([1 - mean["ppo_delayed"][p][0] / max(mean["proposed"][p][0], 1e-9)
                                                      for p in sz.portions]))}
-    pl = plt()
-    fig, ax = pl.subplots(figsize=(6, 4))
-    for m in METHODS:
-        errorbar_ci(ax, [100 * p for p in sz.portions], [mean[m][p] for p in sz.portions], label=LABELS[m])
-    ax.set_xlabel("clusters with changed request times (%)")
-    ax.set_ylabel("mean live utility")
-    ax.set_title("Reliability under changed PNO properties")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(d / "fig6_reliability.png", dpi=120)
-    pl.close(fig)
     lines = [f"## Fig. 6: reliability vs portion of changed clusters (seeds {list(sz.live_seeds)}, {sz.flights} live "
              f"flights per point and method; peaks moved {PEAK_SHIFT_S:g} s from t = {SHIFT_T_S:g} s)", "",
              f"![reliability]({NAME}/fig6_reliability.png)", "",
@@ -57,4 +50,26 @@ def run(ctx: Context) -> dict:
     lines += ["", "Degradation from 0% to 100%: " + ", ".join(f"{LABELS[m]} {fmt_pct(deg[m])}" for m in METHODS) + ".",
               "", f"Every flight: `{NAME}/flights.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
+    draw(d, sz)
     return nums
+
+
+def draw(d: Path, size) -> Path:
+    """Each method's mean live utility per portion of changed clusters, from ``numbers.json``."""
+    nums = json.loads((d / "numbers.json").read_text())
+    mean = {m: {float(p): v for p, v in nums["mean"][m].items()} for m in METHODS}
+    portions = sorted(mean["ppo"])
+    seeds, flights = kept_flights(d / "flights.csv", ["portion", "seed"]) or \
+        (len({r["seed"] for r in read_csv(d / "utility_vs_portion.csv")}), size.flights)
+    xs = [100 * p for p in portions]
+    pl = plt()
+    fig, ax = pl.subplots(figsize=(6.8, 5.0), layout="constrained")
+    for m, dx in zip(METHODS, dodge(xs, len(METHODS))):
+        errorbar_ci(ax, xs, [mean[m][p] for p in portions], m, dx=dx)
+    ax.set_xticks(xs)
+    ax.set_xlabel("clusters with changed request times (%)")
+    ax.set_ylabel("mean live utility")
+    ax.set_title("Reliability under changed PNO properties")
+    legend_below(fig, ax, ncol=3, note=f"Bars: {ci_note(seeds, flights)}. Points at one portion are spread "
+                 "sideways so that every interval shows.")
+    return save(fig, d / "fig6_reliability.png")

@@ -29,11 +29,13 @@ recovered to 95% of that plateau.
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 
-from .common import PAPER, SHIFT, Context, _request, plt, write_csv
+from .common import PAPER, REFERENCE, SHIFT, STYLE, Context, _request, legend_below, plt, read_csv, save, write_csv
 from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, progress_bar, write_json
 
 NAME = "fig2_shift"
@@ -245,28 +247,9 @@ def run_kind(ctx: Context, kind: str) -> dict:
     nums["planner"] = levels
     nums["post_points"] = len(cs["ppo"][sz.seeds[0]]) - sz.shift_pre  # evaluations from the change on
     nums["per_seed"] = per
-    p = plt()
-    fig, ax = p.subplots(figsize=(6, 4))
     labels = {"ppo": "PPO", "proposed": "proposed (GAIL twin)",
               "proposed_window": f"proposed, last {sz.shift_demos} demos only",
               "proposed_detect": "proposed, finds the change itself"}
-    for a in algos:
-        lab = labels[a]
-        ep = np.array([e for e, _ in cs[a][sz.seeds[0]]])
-        u = np.array([[x for _, x in cs[a][s]] for s in sz.seeds])
-        ax.plot(ep, u.mean(0), label=lab, ls="--" if a == "proposed_detect" else "-")  # dashed: it may lie on the window's
-        ax.fill_between(ep, u.min(0), u.max(0), alpha=0.2)
-    ax.step([0, sz.shift_pre, sz.shift_pre + sz.shift_post], [levels["before"], levels["after"], levels["after"]],
-            where="post", color="k", ls=":", lw=1, label="exact planner")
-    ax.axvline(sz.shift_pre, color="grey", ls="--", lw=1)
-    ax.set_xlabel("training epoch (environment change at the dashed line)")
-    ax.set_ylabel(f"held-out utility ({sz.eval_seeds} worlds)")
-    ax.set_title("Training across an environment shift (requests)" if kind == "requests" else
-                 "Training across an intent change (weights rolled by one cluster)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(d / f"{name}.png", dpi=120)
-    p.close(fig)
     rows = [("drop", "drop of R = U / U_planner (fraction of R_pre)"), ("recover_epochs", "epochs to recover (R)"),
             ("area_loss", "area of loss (R x epochs)"), ("r_pre", "R before the change"),
             ("plateau_post", "R plateau after the change"), ("u_pre", "U before the change"),
@@ -296,4 +279,50 @@ def run_kind(ctx: Context, kind: str) -> dict:
               + ("; ".join(f"{s}: " + (", ".join(f"epoch {c['epoch']}, from {c['regime_start']}, p {c['p']:.4f}"
                                                   for c in found[s]) or "none") for s in sz.seeds)) + ".", ""]
     ctx.record(name, nums, "\n".join(lines))
+    draw(d, sz, kind)
     return nums
+
+
+def draw(d: Path, size, kind: str = "requests") -> Path:
+    """Each curve's mean over the seeds with its min-max band, and the exact planner's level
+    before and after the change, from ``curves.csv`` and ``numbers.json`` (its ``planner``)."""
+    rows = read_csv(d / "curves.csv")
+    levels = json.loads((d / "numbers.json").read_text())["planner"]
+    algos = list(dict.fromkeys(r["method"] for r in rows))
+    seeds = sorted({int(r["seed"]) for r in rows})
+    pre, n_ep = size.shift_pre, size.shift_pre + size.shift_post
+    p = plt()
+    fig, ax = p.subplots(figsize=(6.8, 5.2), layout="constrained")
+    means = {}
+    for i, a in enumerate(algos):
+        by = {s: sorted((int(r["epoch"]), float(r["eval_utility"])) for r in rows
+                        if r["method"] == a and int(r["seed"]) == s) for s in seeds}
+        ep = np.array([e for e, _ in by[seeds[0]]])
+        if ep[-1] != n_ep:
+            raise ValueError(f"{d}: curves end at epoch {ep[-1]}, the {size.name} size's at {n_ep}")
+        u = np.array([[x for _, x in c] for c in by.values()])
+        means[a] = u.mean(0)
+        every = max(1, len(ep) // 10)
+        lab = STYLE[a].label + (f" (the last {size.shift_demos})" if a == "proposed_window" else "")
+        ax.fill_between(ep, u.min(0), u.max(0), color=STYLE[a].color, alpha=0.15, lw=0)
+        ax.plot(ep, means[a], lw=1.6, ms=5, markevery=(i * every // len(algos), every), label=lab, **STYLE[a].kw())
+    ax.step([0, pre, n_ep], [levels["before"], levels["after"], levels["after"]], where="post", lw=1.3, ms=5,
+            label=f"{STYLE['brute_force'].label} (exact planner), its mean", **STYLE["brute_force"].kw())
+    ax.axvline(pre, color=REFERENCE, ls="-", lw=0.8)
+    ax.annotate("change", (pre, 0.02), xycoords=("data", "axes fraction"), xytext=(3, 0), textcoords="offset points",
+                fontsize=7.5, color=REFERENCE)
+    ax.set_xlabel(f"training epoch (the change after epoch {pre})")
+    ax.set_ylabel(f"held-out utility ({size.eval_seeds} worlds)")
+    ax.set_title("Training across an environment shift (requests)" if kind == "requests" else
+                 "Training across an intent change (weights rolled by one cluster)")
+    same = [(a, b) for i, a in enumerate(algos) for b in algos[i + 1:] if np.array_equal(means[a], means[b])]
+    before = [a for a in algos if a != "ppo" and np.array_equal(means[a][:pre], means["proposed"][:pre])]
+    note = (f"Lines: the mean over the {len(seeds)} training seeds of the held-out utility on the current "
+            "environment's worlds; bands: the lowest and highest seed at each epoch (min-max, not a confidence "
+            "interval)."
+            + (f" Before the change the {len(before)} proposed curves are one (they go on from one checkpoint)."
+               if any(not np.array_equal(means[a], means["proposed"]) for a in before) else "")
+            + "".join(f' "{STYLE[a].label}" and "{STYLE[b].label}" coincide at every epoch (the second is drawn '
+                      "over the first)." for a, b in same))
+    legend_below(fig, ax, note=note, ncol=2)
+    return save(fig, d / f"{d.name}.png")

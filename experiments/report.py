@@ -1,9 +1,16 @@
 """``results/<run>/report.md``: the paper's numeric claims beside ours, then every figure's
-section.  Every number comes from the run's ``*/numbers.json`` (measured in that run)."""
+section.  Every number comes from the run's ``*/numbers.json`` (measured in that run).
+
+``python -m experiments.report --redraw DIR [DIR ...]`` draws every figure of a run directory
+again from the CSVs and ``numbers.json`` beside each PNG (no training, no flight; nothing but
+the PNGs is written, and Fig. 1's map for a run that kept none: ``fig_trajectory.flown_map``).
+"""
 
 from __future__ import annotations
 
 import json
+import re
+import sys
 from pathlib import Path
 
 from .fig_shift import less_loss_text
@@ -247,3 +254,87 @@ def write(out: Path, header: str) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def drawers() -> dict:
+    """Each figure directory's drawing function (``draw(d, size)``, see the figure modules)."""
+    from . import fig_cdf, fig_clusters, fig_convergence, fig_links, fig_reliability, fig_shift, fig_trajectory
+
+    return {"fig1_trajectory": fig_trajectory.draw,
+            "fig2_shift": lambda d, size: fig_shift.draw(d, size, "requests"),
+            "fig2b_intent_shift": lambda d, size: fig_shift.draw(d, size, "intent"),
+            "fig3_cdf": fig_cdf.draw, "fig4_convergence": fig_convergence.draw, "fig5_clusters": fig_clusters.draw5,
+            "fig6_reliability": fig_reliability.draw, "fig7_scalability": fig_clusters.draw7,
+            "fig8_links": fig_links.draw}
+
+
+def size_of(out: Path) -> str | None:
+    """The size a run directory was made at, as its ``report.md`` names it (``Size **S**``)."""
+    try:
+        m = re.search(r"^Size \*\*(\w+)\*\*", (out / "report.md").read_text(), re.M)
+    except OSError:
+        return None
+    return m.group(1) if m else None
+
+
+def redraw(out: Path, size: str | None = None) -> tuple[list[Path], dict[str, str]]:
+    """Draw every figure of the run directory ``out`` again from its own CSVs and numbers.json
+    (the size, for the few labels the data do not hold, from ``report.md`` unless given).
+    Returns the PNGs written and, per figure the kept data cannot draw, why (its PNG is left as
+    it was)."""
+    from .common import SIZES
+    from .fig_trajectory import Undrawable
+    from .harness import UsageError
+
+    out = Path(out)
+    if not out.is_dir():
+        raise UsageError(f"{out}: no such directory")
+    name = size or size_of(out)
+    if name is None:
+        raise UsageError(f"{out}: no report.md naming its size: give --size")
+    if name not in SIZES:
+        raise UsageError(f"--size: unknown size {name!r} (one of {', '.join(SIZES)})")
+    todo = [n for n in ORDER if (out / n / "numbers.json").is_file()]
+    if not todo:
+        raise UsageError(f"{out}: no figure's output (*/numbers.json) to draw")
+    draw = drawers()
+    written, not_drawn = [], {}
+    for n in todo:
+        try:
+            written.append(draw[n](out / n, SIZES[name]))
+        except Undrawable as e:
+            not_drawn[n] = str(e)
+    return written, not_drawn
+
+
+def main(argv=None) -> int:
+    import time
+
+    from bridge.cliargs import Parser
+
+    from .harness import UsageError, log
+
+    ap = Parser(prog="python -m experiments.report",
+                description="Draw every figure of run directories again from the CSVs and numbers.json beside "
+                            "each PNG (no training, no flight). Exit 1 if a figure's kept data cannot draw it "
+                            "(named, with why; its PNG is left as it was), 2 on bad input.")
+    ap.add_argument("--redraw", nargs="+", required=True, metavar="DIR", help="run directories (e.g. docs/results/full)")
+    ap.add_argument("--size", default=None, help="the size the runs were made at (default: the one report.md names)")
+    args = ap.parse_args(argv)
+    missing = 0
+    try:
+        for out in args.redraw:
+            t0 = time.monotonic()
+            pngs, not_drawn = redraw(Path(out), args.size)
+            log(f"{out}: {len(pngs)} figures drawn in {time.monotonic() - t0:.1f} s")
+            for name, why in not_drawn.items():
+                log(f"{out}: {name} not drawn (its PNG left as it was): {why}")
+            missing += len(not_drawn)
+    except (UsageError, OSError, ValueError) as e:
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+    return 1 if missing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -334,6 +334,112 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
         twin_meta["demos_sent"]
 
 
+COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium"}
+
+
+def _png_of(d: Path) -> Path:
+    return d / f"{d.name}.png"
+
+
+def test_redraw_makes_every_committed_figure_from_its_own_data_and_changes_nothing_else(tmp_path):
+    """``python -m experiments.report --redraw`` on copies of the committed run directories, their
+    PNGs deleted: every PNG is drawn again (and readable) and every other file is left byte for
+    byte."""
+    import shutil
+
+    import matplotlib.image
+
+    dirs = [shutil.copytree(src, tmp_path / size) for size, src in COMMITTED.items()]
+    before = {p: p.read_bytes() for d in dirs for p in d.rglob("*") if p.is_file()}
+    for png in (p for p in before if p.suffix == ".png"):
+        png.unlink()
+    p = subprocess.run([sys.executable, "-m", "experiments.report", "--redraw", *map(str, dirs)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert p.returncode == 0, p.stderr
+    for d in dirs:
+        for f in FIGS:
+            png = _png_of(d / f)
+            img = matplotlib.image.imread(png)
+            assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 500, png
+    after = {p: p.read_bytes() for d in dirs for p in d.rglob("*") if p.is_file()}
+    assert after.keys() == before.keys()
+    assert all(after[p] == b for p, b in before.items() if p.suffix != ".png")
+
+
+def test_fig3_ratio_cdf_data_is_keyed_by_world():
+    """utilities.csv holds, per flight, brute force's utility on the same world: the column matches
+    the brute-force rows of the same (training seed, world), and the share of flights with
+    G / G_bf > 0.8 from it is numbers.json's P(G / G_bf > 0.8) (but for ratios at 0.8 itself)."""
+    for d in COMMITTED.values():
+        rows = _rows(d / "fig3_cdf" / "utilities.csv")
+        bf = {(r["training_seed"], r["world_seed"]): float(r["utility"]) for r in rows if r["method"] == "brute_force"}
+        assert all(float(r["brute_force"]) == bf[(r["training_seed"], r["world_seed"])] for r in rows)
+        nums = json.loads((d / "fig3_cdf" / "numbers.json").read_text())["methods"]
+        for m, q in nums.items():
+            u = np.array([float(r["utility"]) for r in rows if r["method"] == m])
+            b = np.array([float(r["brute_force"]) for r in rows if r["method"] == m])
+            ratio = np.where(b > 0, u / np.where(b > 0, b, 1), 1.0)
+            near = np.sum(np.abs(ratio - 0.8) < 1e-5)  # the CSV keeps 6 digits: a ratio of exactly 0.8 may round above
+            assert abs(np.sum(ratio > 0.8) - q["p_ratio_gt_0.8"][0] * len(u)) <= near + 1e-9, m
+
+
+def test_every_figure_takes_each_method_s_look_from_the_one_style_table(tmp_path, monkeypatch):
+    """Drawn from the committed data, every legend entry of every figure that names a method has
+    that method's colour, marker and line style from ``common.STYLE``; every line and band has a
+    table colour (or the reference grey); and no figure module names a colour of its own."""
+    import re
+    import shutil
+
+    import matplotlib.colors as mc
+    from matplotlib.collections import PolyCollection
+    from matplotlib.container import ErrorbarContainer
+    from matplotlib.figure import Figure
+
+    from experiments import common, report
+
+    allowed = {mc.to_hex(s.color) for s in common.STYLE.values()} | {mc.to_hex(common.REFERENCE)}
+    seen, lines = {}, []
+    real = Figure.savefig
+
+    def inspect(fig, path, *a, **kw):
+        assert fig.legends, path  # one legend, below the axes
+        for ax in fig.axes:
+            assert ax.get_legend() is None, path  # none over the data
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                match = [m for m, s in common.STYLE.items() if lab.startswith(s.label)]
+                if not match:
+                    continue
+                m = max(match, key=lambda k: len(common.STYLE[k].label))
+                line = h.lines[0] if isinstance(h, ErrorbarContainer) else h
+                seen.setdefault(m, set()).add((Path(path).name, mc.to_hex(line.get_color()), line.get_marker()))
+            lines.extend((Path(path).name, mc.to_hex(x.get_color())) for x in ax.get_lines())
+            for c in ax.collections:  # error bars (their lines) and bands (their faces)
+                lines.extend((Path(path).name, mc.to_hex(col)) for col in
+                             (c.get_facecolor() if isinstance(c, PolyCollection) else c.get_edgecolor()))
+        return real(fig, path, *a, **kw)
+
+    monkeypatch.setattr(Figure, "savefig", inspect)
+    for size, src in COMMITTED.items():
+        written, not_drawn = report.redraw(shutil.copytree(src, tmp_path / size))
+        assert len(written) == len(FIGS) and not not_drawn
+    assert set(seen) == set(common.STYLE)
+    for m, looks in seen.items():
+        assert {(c, mk) for _, c, mk in looks} == {(mc.to_hex(common.STYLE[m].color), common.STYLE[m].marker)}, m
+    assert {c for _, c in lines} <= allowed, sorted({x for x in lines if x[1] not in allowed})
+    for f in sorted((ROOT / "experiments").glob("fig_*.py")):
+        src = f.read_text()
+        assert not re.search(r"color\s*=\s*['\"]|['\"]C\d['\"]|#[0-9a-fA-F]{6}\b|tab:", src), f.name
+
+
+def test_dodge_spreads_series_symmetrically_within_the_spacing():
+    from experiments.common import dodge
+
+    off = dodge(range(2, 11), 5)
+    assert off == pytest.approx([-0.25, -0.125, 0.0, 0.125, 0.25])
+    assert dodge([0.0, 1.0], 2) == pytest.approx([-1 / 24, 1 / 24])  # two far-apart xs: a sixth of the range
+    assert dodge([5], 1) == [0.0]
+
+
 def test_progress_bars_are_quiet_off_a_terminal_and_log_lines_unchanged(capsys):
     from experiments.harness import log, progress_bar
 
@@ -342,3 +448,53 @@ def test_progress_bars_are_quiet_off_a_terminal_and_log_lines_unchanged(capsys):
     log("a line")
     err = capsys.readouterr().err
     assert err.endswith("] a line\n") and "units" not in err
+
+
+@pytest.mark.parametrize("args", [["--redraw", "/nonexistent/run"], ["--redraw", str(ROOT / "docs")],
+                                  ["--redraw", str(ROOT / "docs" / "results" / "full"), "--size", "huge"], []])
+def test_redraw_bad_input_is_one_line_and_exit_2(args):
+    p = subprocess.run([sys.executable, "-m", "experiments.report", *args], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stderr.startswith("python -m experiments.report: error:")
+
+
+def test_fig1_map_of_an_older_run_is_kept_only_if_it_is_the_flown_world(tmp_path):
+    """A Fig. 1 directory without clusters.csv gets the world of its seed made again, but only if
+    brute force's plan and utility there are the run's; otherwise the figure is not drawn."""
+    import shutil
+
+    from experiments import common, fig_trajectory
+    from experiments.harness import brute_force_plans
+    from physical.scenario import load
+    from physical.world import make_world
+
+    d = shutil.copytree(COMMITTED["full"] / "fig1_trajectory", tmp_path / "fig1_trajectory")
+    (d / "clusters.csv").unlink()
+    nums = json.loads((d / "numbers.json").read_text())
+    ws = nums["world_seed"]  # the run as this code would have flown it: brute force's plan and utility on its world
+    nums["paths"]["brute_force"] = brute_force_plans(common.PAPER, [ws])[0]
+    nums["utility"]["brute_force"] = float(_planner_utility(ws))
+    wrong = {**nums, "utility": {**nums["utility"], "brute_force": nums["utility"]["brute_force"] + 1e-6}}
+    (d / "numbers.json").write_text(json.dumps(wrong))
+    png = d / "fig1_trajectory.png"
+    old = png.read_bytes()
+    with pytest.raises(fig_trajectory.Undrawable, match="not the one flown"):
+        fig_trajectory.draw(d, common.SIZES["full"])
+    assert png.read_bytes() == old and not (d / "clusters.csv").exists()
+    (d / "numbers.json").write_text(json.dumps(nums))
+    fig_trajectory.draw(d, common.SIZES["full"])
+    made = fig_trajectory.write_map(tmp_path, make_world(load(common.PAPER, role="physical"), ws))
+    assert (d / "clusters.csv").read_text() == made.read_text()
+
+
+def _planner_utility(world_seed: int) -> float:
+    """Brute force's utility on one world of the paper scenario."""
+    from physical.core import Batch
+    from physical.planner import solve
+    from physical.scenario import load
+    from physical.world import View, make_world
+
+    from experiments.common import PAPER
+
+    sc = load(PAPER, role="physical")
+    return solve(Batch.stack([View.truth(make_world(sc, world_seed))]), np.asarray(sc.intent.weights, float)).utility
