@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -81,12 +82,25 @@ SIZES = {
 }
 
 
+def allow_scenarios_under(directory: Path) -> None:
+    """Put ``directory`` on the scenario search path (``$DRONETWIN_SCENARIO_PATH``, read by
+    bridge.tomlfile and inherited by the processes a run starts), so the scenario files a run
+    writes in it may extend one another across its subdirectories."""
+    from bridge.tomlfile import SEARCH_PATH_ENV
+
+    d = str(Path(directory).resolve())
+    parts = [p for p in os.environ.get(SEARCH_PATH_ENV, "").split(os.pathsep) if p]
+    if d not in parts:
+        os.environ[SEARCH_PATH_ENV] = os.pathsep.join([d, *parts])
+
+
 class Context:
     """One run: ``results/<run>/``, the size, and a cache of trained models."""
 
     def __init__(self, size: Size, out: Path, reuse: Path | None = None):
         self.size, self.out = size, Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
+        allow_scenarios_under(self.out)  # the run's own scenario files extend one another
         self.models = self.out / "models"
         self.reuse = reuse
         self.t0 = time.monotonic()
