@@ -9,10 +9,13 @@ layers over :class:`VecEnv`, not second implementations.
   (perfect knowledge, or a :class:`Perception` snapshot: reports ``delay_s`` old at launch,
   with value noise).  The view of a world is fixed for the episode.
 * A :class:`VecEnv` runs N episodes on worlds drawn from the pool (uniformly, from its own
-  seeded generator).  Observations and masks are computed on the view
-  (:func:`physical.observation.observe`, :func:`physical.core.action_mask`); actions are
-  flown in the truth (:func:`physical.core.step`; an action infeasible in the truth is
-  overridden to home).  With ``autoreset`` a finished episode's slot starts a new episode
+  seeded generator).  Observations and masks are computed on the view by the pool's
+  :class:`physical.observation.Encoder` (the encoding of :func:`physical.observation.observe`,
+  with leg tables and the launch and first-hop observations of each world remembered:
+  the same numbers), :func:`physical.core.action_mask`; actions are flown in the truth
+  (:func:`physical.core.step`, legs from the truth's table; an action infeasible in the
+  truth is overridden to home).  :meth:`VecEnv.advance` is :meth:`VecEnv.step` without the
+  info dict, for the training loops.  With ``autoreset`` a finished episode's slot starts a new episode
   in the same call; the returned observation is then the new episode's first.
 * Reward is ``w[a-1] * served_now / sum_k w_k n_k`` (the per-step share of the normalised
   eq. 7 utility; it sums to the episode's utility) when weights are given, else 0.
@@ -29,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from physical.core import Batch, State, action_mask, evaluate_targets, step, utility_of
-from physical.observation import obs_dim, observe
+from physical.observation import Encoder, obs_dim
 from physical.world import View, make_world
 
 #: offsets of the seed ranges, added to the scenario's ``scenario.seed``
@@ -124,9 +127,24 @@ class WorldPool:
             self.den = np.where(den > 0, den, 1.0)
         else:
             self.den = None
+        self._encoder = None
 
     def __len__(self) -> int:
         return len(self.seeds)
+
+    @property
+    def encoder(self) -> Encoder:
+        """The view's :class:`physical.observation.Encoder` (its tables and remembered launch
+        observations serve every env and evaluation on this pool)."""
+        if self._encoder is None:
+            self._encoder = Encoder(self.view, tables=True)
+        return self._encoder
+
+    def truth_targets(self, state: State):
+        """The targets of ``state`` in the truth (what an action does), from its leg table."""
+        if self.view is self.truth:
+            return self.encoder.targets(state)
+        return evaluate_targets(self.truth, state, legs=self.truth.legs)
 
 
 class VecEnv:
@@ -170,9 +188,10 @@ class VecEnv:
         return self.obs, self.mask
 
     def _observe(self):
-        self._targets = evaluate_targets(self.pool.view, self.state)
+        enc = self.pool.encoder
+        self._targets = enc.targets(self.state)
         self.mask = action_mask(self._targets)
-        self.obs = observe(self.pool.view, self.state, self._targets)
+        self.obs = enc.observe(self.state, self._targets)
 
     def step(self, actions):
         """Fly one action per episode -> (obs, mask, reward, done, info).
@@ -182,28 +201,35 @@ class VecEnv:
         episodes (0 elsewhere), ``overridden`` (N,) and ``world`` (N,) pool indices the
         actions were flown in.  Finished episodes do not move until reset (or autoreset).
         """
+        world = None if self.state is None else self.state.b.copy()
+        reward, done, util, length, over = self.advance(actions)
+        info = {"utility": util, "length": length, "overridden": over, "world": world}
+        return self.obs, self.mask, reward, done, info
+
+    def advance(self, actions):
+        """:meth:`step` without the info dict (the training loop's form): -> (reward, done,
+        utility, length, overridden), the new observations and masks in ``obs`` and ``mask``."""
         if self.state is None:
             raise RuntimeError("call reset() first")
         a = np.asarray(actions, dtype=np.int64).reshape(self.n_envs)
         st = self.state
-        tg = self._targets if self.pool.view is self.pool.truth else evaluate_targets(self.pool.truth, st)
+        tg = self._targets if self.pool.view is self.pool.truth else self.pool.truth_targets(st)
         live = ~st.done
-        new, served, over = step(self.pool.truth, st, a, tg)
+        new, served, over = step(self.pool.truth, st, a, tg, legs=self.pool.truth.legs)
         done = new.done & live
         n = self.n_envs
+        util = np.full(n, np.nan)
         if self.has_reward:
             w = self.pool.weights[np.clip(a - 1, 0, self.n_clusters - 1)]
             reward = np.where(a > 0, w * served, 0.0) / self.pool.den[st.b]
-            util = np.full(n, np.nan)
             if done.any():
                 util[done] = utility_of(self.pool.truth, self.pool.weights, new.take(done))
         else:
             reward = np.zeros(n)
-            util = np.full(n, np.nan)
-        info = {"utility": util, "length": np.where(done, new.steps, 0), "overridden": over, "world": st.b.copy()}
+        length = np.where(done, new.steps, 0)
         if self.autoreset and done.any():
             idx = np.flatnonzero(done)
             new.put(idx, State.start(self._draw(len(idx)), self.n_clusters))
         self.state = new
         self._observe()
-        return self.obs, self.mask, reward.astype(np.float64), done, info
+        return reward.astype(np.float64), done, util, length, over

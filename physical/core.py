@@ -21,7 +21,11 @@ from the wind at the leg's midpoint at departure time, eq. 4 energy including th
 * served: every pending user (eq. 6's numerator).
 
 Everything takes a :class:`Batch` (B views of worlds, stacked) and an index ``b`` per
-episode, so one call steps episodes of many worlds.
+episode, so one call steps episodes of many worlds.  :func:`hop` is the one visit (flat
+arrays of evaluations); :func:`evaluate_targets` evaluates every cluster with it.  A leg's
+time is fixed and its energy depends on the departure time only through the wind's time
+step, so a batch flown again and again can take its legs from a :class:`LegTable` (filled
+as legs are first asked for): the same numbers, to the bit.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from functools import cached_property
 import numpy as np
 
 from . import model
-from .world import Params, View, wind_at
+from .world import Params, View
 
 HOME = 0
 
@@ -100,29 +104,65 @@ class Batch:
     def n_clusters(self) -> int:
         return self.centers.shape[1]
 
+    def time_index(self, b, t) -> np.ndarray:
+        """Index of the wind time step that holds at times ``t`` (N,) in worlds ``b`` (N,)
+        (clamped to the field's ends; the wind depends on time only through it)."""
+        n_t = self.wind_values.shape[1]
+        return np.clip(np.floor((t - self.wind_t0[b]) / self.wind_dt).astype(np.int64), 0, n_t - 1)
+
     def wind(self, b, xy, t):
         """Wind at positions ``xy`` (N, 2), times ``t`` (N,) of worlds ``b`` (N,): the same
         numbers as :func:`physical.world.wind_at`, computed with flat gathers (faster)."""
+        return self.wind_in_step(b, xy, self.time_index(b, t))
+
+    def wind_in_step(self, b, xy, step):
+        """Wind at positions ``xy`` (N, 2) of worlds ``b`` (N,) in time steps ``step`` (N,)
+        (:meth:`time_index`): ``wind(b, xy, t)`` for any ``t`` of that step."""
         g = self.wind_values.shape[2]
         if g == 1:
-            return wind_at(self.wind_values, self.wind_t0, self.wind_dt, self.params.area_m, b, xy, t)
-        n_t = self.wind_values.shape[1]
-        ti = np.clip(np.floor((t - self.wind_t0[b]) / self.wind_dt).astype(np.int64), 0, n_t - 1)
+            return self.wind_values[b, step, 0, 0]
+        weights, cell = self._bilinear(xy)
+        return self._interpolate(weights, (b * self.wind_values.shape[1] + step) * (g * g) + cell)
+
+    def _bilinear(self, xy):
+        """Bilinear weights (w00, w10, w01, w11) and the flat (i, j) cell of the lower-left
+        station for positions ``xy`` (N, 2) on a grid of g >= 2 stations a side."""
+        g = self.wind_values.shape[2]
         s = np.clip(xy / self.params.area_m * g - 0.5, 0.0, g - 1.0)
         i0 = np.minimum(np.floor(s).astype(np.int64), g - 2)
         f = s - i0
         fx, fy = f[:, 0], f[:, 1]
-        w00, w10, w01, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
-        base = ((b * n_t + ti) * g + i0[:, 0]) * g + i0[:, 1]
-        out = np.empty((len(base), 2))
+        return ((1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy), i0[:, 0] * g + i0[:, 1]
+
+    def _interpolate(self, weights, base):
+        g = self.wind_values.shape[2]
+        w00, w10, w01, w11 = weights
+        out = np.empty(base.shape + (2,))
         for c, v in enumerate(self._wind_flat):
-            out[:, c] = w00 * v.take(base) + w10 * v.take(base + g) + w01 * v.take(base + 1) + w11 * v.take(base + g + 1)
+            out[..., c] = w00 * v.take(base) + w10 * v.take(base + g) + w01 * v.take(base + 1) + w11 * v.take(base + g + 1)
         return out
 
     @cached_property
     def _wind_flat(self) -> tuple:
         flat = self.wind_values.reshape(-1, 2)
         return np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
+
+    @cached_property
+    def _requests(self) -> tuple:
+        """Request tables for counting: times with +inf where unknown (so no ``known`` test
+        is needed), their expiry, and per (world, cluster) whether any known transfer is long
+        enough for eq. (2)'s hover to bind (else the hover is 0 whoever is served)."""
+        p = self.params
+        M = self.req_t.shape[2]
+        rt = np.where(self.known, self.req_t, np.inf).reshape(-1, M)
+        binds = (self.known & (self.transfer_s > 2.0 * p.cluster_radius / p.ground_speed)).any(axis=2).reshape(-1)
+        return rt, rt + p.lifetime_s, self.transfer_s.reshape(-1, M), binds
+
+    @cached_property
+    def legs(self) -> "LegTable":
+        """The :class:`LegTable` of this batch (filled as legs are asked for; a batch never
+        changes)."""
+        return LegTable(self)
 
 
 @dataclass
@@ -161,14 +201,114 @@ class State:
 
 def leg(batch: Batch, b, src_xy, dst_xy, t, cross_radius):
     """One straight-and-level leg: (flight time, energy) by eqs. (3) and (4)."""
-    p = batch.params
-    delta = dst_xy - src_xy
+    return leg_in_wind(batch.params, dst_xy - src_xy, batch.wind(b, 0.5 * (src_xy + dst_xy), t), cross_radius)
+
+
+def leg_in_wind(p: Params, delta, w, cross_radius):
+    """A leg of displacement ``delta`` (..., 2) flown in wind ``w`` (..., 2) (the wind at its
+    midpoint at departure; the two broadcast): (flight time, energy) by eqs. (3) and (4)."""
     d = np.linalg.norm(delta, axis=-1)
-    w = batch.wind(b, 0.5 * (src_xy + dst_xy), t)
     rho, ws = model.wind_angle(delta, w)
     va = model.airspeed(p.ground_speed, ws, rho)
     energy = model.slf_energy(cross_radius, d, p.ground_speed, va, p.c1, p.c2)
     return (d + 2.0 * cross_radius) / p.ground_speed, energy
+
+
+class LazyRows:
+    """A table of ``n_rows`` rows of ``width`` floats, each computed the first time it is read.
+
+    :meth:`get` returns entries, :meth:`rows` whole rows; ``fill(new_rows)`` computes the rows
+    not yet there (each once) as ``(len(new_rows), width)``.  Only the rows read take memory."""
+
+    def __init__(self, n_rows: int, width: int):
+        self.width = width
+        self.slot = np.full(n_rows, -1, np.int64)
+        self.store = np.empty((64, width))
+        self.used = 0
+
+    def slots(self, rows, fill) -> np.ndarray:
+        """The store rows of table rows ``rows``, computing the missing ones with ``fill``."""
+        slot = self.slot.take(rows)
+        miss = slot < 0
+        if miss.any():
+            new = np.unique(rows[miss])
+            n = len(new)
+            if self.used + n > len(self.store):
+                grown = np.empty((max(2 * len(self.store), self.used + n), self.width))
+                grown[: self.used] = self.store[: self.used]
+                self.store = grown
+            self.store[self.used:self.used + n] = fill(new)
+            self.slot[new] = np.arange(self.used, self.used + n)
+            self.used += n
+            slot = self.slot.take(rows)
+        return slot
+
+    def get(self, rows, cols, fill) -> np.ndarray:
+        """Entries ``(rows[i], cols[i])`` -> (n,)."""
+        slot = self.slots(rows, fill)  # first: it may grow the store
+        return self.store.reshape(-1).take(slot * self.width + cols)
+
+    def rows(self, rows, fill) -> np.ndarray:
+        """Whole rows -> (n, width)."""
+        slot = self.slots(rows, fill)
+        return self.store.take(slot, axis=0)
+
+
+class LegTable:
+    """Every leg between two nodes of each world of a batch, computed once.
+
+    A leg's time is fixed (``(d + 2 d_r) / V``: the DBS holds its ground speed) and its energy
+    depends on the departure time only through the wind's time step (:meth:`Batch.time_index`),
+    so a (world, node, step) row holds the legs from that node to every cluster (and a
+    (world, step) row those from every node home), each computed by :func:`leg_in_wind` the
+    first time it is asked for (:class:`LazyRows`).  :meth:`to` and :meth:`home` give the
+    numbers :func:`leg` gives, to the bit.  Nodes are ``0`` (origin) and ``k + 1`` (cluster k)."""
+
+    def __init__(self, batch: Batch):
+        self.batch = batch
+        B, C = batch.size, batch.n_clusters
+        self.steps = batch.wind_values.shape[1]
+        self._to = LazyRows(B * (C + 1) * self.steps, 2 * C)  # row (b, node, step): times, energies
+        self._home = LazyRows(B * self.steps, 2 * (C + 1))  # row (b, step): times, energies
+
+    def _fill_to(self, rows):
+        bt = self.batch
+        C = bt.n_clusters
+        b, rest = np.divmod(rows, (C + 1) * self.steps)
+        node, step = np.divmod(rest, self.steps)
+        src = np.repeat(bt.nodes_xy[b, node], C, axis=0)
+        dst = bt.centers[b].reshape(-1, 2)
+        bb = np.repeat(b, C)
+        t, e = leg_in_wind(bt.params, dst - src, bt.wind_in_step(bb, 0.5 * (src + dst), np.repeat(step, C)),
+                           bt.params.cluster_radius)
+        return np.concatenate([t.reshape(-1, C), e.reshape(-1, C)], axis=1)
+
+    def _fill_home(self, rows):
+        bt = self.batch
+        C1 = bt.n_clusters + 1
+        b, step = np.divmod(rows, self.steps)
+        src = bt.nodes_xy[b].reshape(-1, 2)
+        dst = np.repeat(bt.origin[b], C1, axis=0)
+        bb = np.repeat(b, C1)
+        t, e = leg_in_wind(bt.params, dst - src, bt.wind_in_step(bb, 0.5 * (src + dst), np.repeat(step, C1)), 0.0)
+        return np.concatenate([t.reshape(-1, C1), e.reshape(-1, C1)], axis=1)
+
+    def to(self, b, node, k, t):
+        """(time, energy) of the legs from nodes ``node`` to clusters ``k`` of worlds ``b``
+        departing at ``t`` (all (n,)), with the cluster crossing: :func:`leg`'s numbers."""
+        C = self.batch.n_clusters
+        rows = (b * (C + 1) + node) * self.steps + self.batch.time_index(b, t)
+        at = self._to.slots(rows, self._fill_to) * (2 * C) + k
+        flat = self._to.store.reshape(-1)
+        return flat.take(at), flat.take(at + C)
+
+    def home(self, b, node, t):
+        """(time, energy) of the legs home from nodes ``node`` of worlds ``b`` departing at ``t``."""
+        C1 = self.batch.n_clusters + 1
+        rows = b * self.steps + self.batch.time_index(b, t)
+        at = self._home.slots(rows, self._fill_home) * (2 * C1) + node
+        flat = self._home.store.reshape(-1)
+        return flat.take(at), flat.take(at + C1)
 
 
 @dataclass(frozen=True)
@@ -190,50 +330,82 @@ class Targets:
         return Targets(*(getattr(self, f.name)[idx] for f in fields(self)))
 
 
-def evaluate_targets(batch: Batch, state: State, clusters=None) -> Targets:
-    """Evaluate flying from each episode's node to clusters (all, or (N, J) indices)."""
+@dataclass(frozen=True)
+class Hop:
+    """What flying from a node to a cluster and serving it gives, for n (episode, cluster)
+    evaluations (flat arrays); ``later`` and ``expired`` only when asked for."""
+
+    arrive: np.ndarray
+    depart: np.ndarray
+    energy: np.ndarray
+    energy_home: np.ndarray
+    served: np.ndarray
+    later: np.ndarray | None
+    expired: np.ndarray | None
+    hover: np.ndarray
+    fits: np.ndarray  # home within E and T afterwards (visits and ended episodes not looked at)
+
+
+def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bool = True) -> Hop:
+    """Fly from nodes ``node`` at times ``t`` with energies ``e`` used to clusters ``k`` of
+    worlds ``b`` (all (n,)), serve them and look at the way home: the one visit of the flight
+    model (see the module docstring).  ``legs``: take the legs from that table (the same
+    numbers) instead of computing them."""
     p = batch.params
+    if legs is None:
+        dst = batch.centers[b, k]
+        t_leg, e_leg = leg(batch, b, batch.nodes_xy[b, node], dst, t, p.cluster_radius)
+    else:
+        t_leg, e_leg = legs.to(b, node, k, t)
+    t_a = t + (t_leg - 2.0 * p.cluster_radius / p.ground_speed)
+    t_cross_end = t + t_leg
+    rt_all, end_all, transfer, binds = batch._requests
+    flat = b * batch.n_clusters + k  # row of (world, cluster) in the (B*C, M) request tables
+    rt = rt_all.take(flat, axis=0)  # (n, M), +inf where not known
+    pending = (rt <= t_cross_end[:, None]) & (end_all.take(flat, axis=0) >= t_a[:, None])
+    later = expired = None
+    if counts:
+        later = np.count_nonzero((rt > t_cross_end[:, None]) & (rt <= p.horizon_s), axis=1).astype(float)
+        expired = np.count_nonzero((end_all.take(flat, axis=0) < t_a[:, None]) & (rt >= 0), axis=1).astype(float)
+    bind = binds.take(flat)
+    max_d = np.zeros(len(flat))
+    if bind.any():  # elsewhere no known transfer outlasts the crossing: the hover is 0 anyway
+        rows = np.flatnonzero(bind)
+        max_d[rows] = np.where(pending[rows], transfer.take(flat[rows], axis=0), 0.0).max(axis=1)
+    hover = model.hover_time(max_d, p.cluster_radius, p.ground_speed)
+    e_cir = model.circular_energy(hover, p.ground_speed, p.circle_radius, p.c1, p.c2)
+    depart = t_cross_end + hover
+    e_after = e + e_leg + e_cir
+    if legs is None:
+        t_home, e_home = leg(batch, b, dst, batch.origin[b], depart, 0.0)
+    else:
+        t_home, e_home = legs.home(b, k + 1, depart)
+    fits = model.energy_feasible(e_after, e_home, p.energy_j) & (depart + t_home <= p.horizon_s)
+    return Hop(t_a, depart, e_after, e_home, np.count_nonzero(pending, axis=1).astype(float), later, expired, hover,
+               fits)
+
+
+def evaluate_targets(batch: Batch, state: State, clusters=None, legs: LegTable | None = None) -> Targets:
+    """Evaluate flying from each episode's node to clusters (all, or (N, J) indices);
+    ``legs``: a :class:`LegTable` of ``batch`` to take the legs from (the same numbers)."""
     N, C = len(state.b), batch.n_clusters
     if clusters is None:
         clusters = np.broadcast_to(np.arange(C), (N, C))
     J = clusters.shape[1]
-    bb = np.repeat(state.b, J)
-    kk = clusters.reshape(-1)
-    src = batch.nodes_xy[state.b, state.node]  # (N, 2)
-    src = np.repeat(src, J, axis=0)
-    dst = batch.centers[bb, kk]
-    t0 = np.repeat(state.t, J)
-    e0 = np.repeat(state.e, J)
-    t_leg, e_leg = leg(batch, bb, src, dst, t0, p.cluster_radius)
-    t_a = t0 + (t_leg - 2.0 * p.cluster_radius / p.ground_speed)
-    t_cross_end = t0 + t_leg
-    M = batch.req_t.shape[2]
-    flat = bb * batch.n_clusters + kk  # row of (world, cluster) in the (B*C, M) request tables
-    rt = batch.req_t.reshape(-1, M).take(flat, axis=0)  # (N*J, M)
-    kn = batch.known.reshape(-1, M).take(flat, axis=0)
-    rt_end = rt + p.lifetime_s
-    pending = kn & (rt <= t_cross_end[:, None]) & (rt_end >= t_a[:, None])
-    later = kn & (rt > t_cross_end[:, None]) & (rt <= p.horizon_s)
-    expired = kn & (rt_end < t_a[:, None]) & (rt >= 0)
-    max_d = np.where(pending, batch.transfer_s.reshape(-1, M).take(flat, axis=0), 0.0).max(axis=1)
-    hover = model.hover_time(max_d, p.cluster_radius, p.ground_speed)
-    e_cir = model.circular_energy(hover, p.ground_speed, p.circle_radius, p.c1, p.c2)
-    depart = t_cross_end + hover
-    e_after = e0 + e_leg + e_cir
-    home_xy = batch.origin[bb]
-    t_home, e_home = leg(batch, bb, dst, home_xy, depart, 0.0)
+    h = hop(batch, np.repeat(state.b, J), np.repeat(state.node, J), clusters.reshape(-1), np.repeat(state.t, J),
+            np.repeat(state.e, J), legs)
     visited = np.take_along_axis(state.visited, clusters, axis=1).reshape(-1)
-    ok = (~visited & model.energy_feasible(e_after, e_home, p.energy_j) & (depart + t_home <= p.horizon_s)
-          & ~np.repeat(state.done, J))
+    ok = ~visited & h.fits & ~np.repeat(state.done, J)
     shape = (N, J)
-    return Targets(t_a.reshape(shape), depart.reshape(shape), e_after.reshape(shape), e_home.reshape(shape),
-                   np.count_nonzero(pending, axis=1).reshape(shape).astype(float),
-                   np.count_nonzero(later, axis=1).reshape(shape).astype(float),
-                   np.count_nonzero(expired, axis=1).reshape(shape).astype(float), hover.reshape(shape), ok.reshape(shape))
+    return Targets(h.arrive.reshape(shape), h.depart.reshape(shape), h.energy.reshape(shape),
+                   h.energy_home.reshape(shape), h.served.reshape(shape), h.later.reshape(shape),
+                   h.expired.reshape(shape), h.hover.reshape(shape), ok.reshape(shape))
 
 
-def home_leg(batch: Batch, state: State):
-    """(time, energy) to fly home from each episode's node now."""
+def home_leg(batch: Batch, state: State, legs: LegTable | None = None):
+    """(time, energy) to fly home from each episode's node now (``legs``: from that table)."""
+    if legs is not None:
+        return legs.home(state.b, state.node, state.t)
     src = batch.nodes_xy[state.b, state.node]
     return leg(batch, state.b, src, batch.origin[state.b], state.t, 0.0)
 
@@ -243,17 +415,18 @@ def action_mask(targets: Targets) -> np.ndarray:
     return np.concatenate([np.ones((targets.feasible.shape[0], 1), bool), targets.feasible], axis=1)
 
 
-def step(truth: Batch, state: State, action, targets: Targets | None = None):
+def step(truth: Batch, state: State, action, targets: Targets | None = None, legs: LegTable | None = None):
     """Fly each live episode's action in the true world; returns (new state, served now, overridden).
 
     A cluster action that is not feasible in the truth (it may have looked feasible to a
     decision maker with a stale or noisy view) is overridden by the DBS's own energy
     guard: it flies home instead.  ``served now`` is (N,) users served at this step and the
-    cluster index they belong to is ``action - 1``.
+    cluster index they belong to is ``action - 1``.  ``legs``: the truth's :class:`LegTable`
+    to take the legs from (the same numbers).
     """
     action = np.asarray(action, dtype=np.int64)
     if targets is None:
-        targets = evaluate_targets(truth, state)
+        targets = evaluate_targets(truth, state, legs=legs)
     n = len(action)
     live = ~state.done
     cl = np.clip(action - 1, 0, truth.n_clusters - 1)
@@ -269,7 +442,7 @@ def step(truth: Batch, state: State, action, targets: Targets | None = None):
     new.node = np.where(ok, action, state.node)
     going_home = live & ~ok
     if going_home.any():
-        t_h, e_h = home_leg(truth, state)
+        t_h, e_h = home_leg(truth, state, legs)
         new.t = np.where(going_home, state.t + t_h, new.t)
         new.e = np.where(going_home, state.e + e_h, new.e)
         new.node = np.where(going_home, HOME, new.node)
