@@ -46,7 +46,7 @@ import torch.nn.functional as F
 
 from .experts import Demo, stack_demos
 from .nets import ActorCritic, Discriminator, export_torchscript, masked_logits
-from .ppo import PPOConfig, collect_rollout, entropy_coef, ppo_update, read_checkpoint, save_atomic
+from .ppo import PPOConfig, adam, collect_rollout, entropy_coef, ppo_update, read_checkpoint, save_atomic
 from .vec_env import Perception, VecEnv, WorldPool, train_seeds
 
 
@@ -104,14 +104,23 @@ class GAILConfig:
         return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
 
 
-def discriminator_loss(logits_expert, logits_policy):
-    """BCE with expert = 1, policy = 0 on ``logits_expert_is_high`` -> (loss, accuracy dict)."""
+def _disc_terms(logits_expert, logits_policy):
+    """-> (BCE loss, tensor of [expert accuracy, policy accuracy, mean accuracy])."""
     loss = (F.binary_cross_entropy_with_logits(logits_expert, torch.ones_like(logits_expert))
             + F.binary_cross_entropy_with_logits(logits_policy, torch.zeros_like(logits_policy)))
     with torch.no_grad():
-        acc_e = (logits_expert > 0).float().mean().item()
-        acc_p = (logits_policy < 0).float().mean().item()
-    return loss, {"disc_acc_expert": acc_e, "disc_acc_policy": acc_p, "disc_acc": 0.5 * (acc_e + acc_p)}
+        acc_e = (logits_expert > 0).float().mean()
+        acc_p = (logits_policy < 0).float().mean()
+    return loss, torch.stack([acc_e, acc_p, 0.5 * (acc_e + acc_p)])
+
+
+DISC_STATS = ("disc_loss", "disc_acc_expert", "disc_acc_policy", "disc_acc")
+
+
+def discriminator_loss(logits_expert, logits_policy):
+    """BCE with expert = 1, policy = 0 on ``logits_expert_is_high`` -> (loss, accuracy dict)."""
+    loss, acc = _disc_terms(logits_expert, logits_policy)
+    return loss, dict(zip(DISC_STATS[1:], acc.tolist()))
 
 
 def reward_from_logits_expert_is_high(logits, clip: float | None = None, kind: str = "logit"):
@@ -152,10 +161,10 @@ class GailTrainer:
         self.env.reset()
         self.n_steps = -(-cfg.steps_per_epoch // cfg.n_envs)
         D, A = self.env.obs_dim, self.env.n_actions
-        self.model = ActorCritic(D, A, cfg.hidden)
+        self.model = ActorCritic(D, A, cfg.hidden, cfg.policy)
         self.disc = Discriminator(D, A, config.disc_hidden, config.disc_dropout)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, eps=1e-5)
-        self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=config.disc_lr)
+        self.opt = adam(self.model.parameters(), lr=cfg.lr, eps=1e-5)
+        self.disc_opt = adam(self.disc.parameters(), lr=config.disc_lr)
         self.replay_obs = np.zeros((config.replay_size, D), np.float32)
         self.replay_act = np.zeros(config.replay_size, np.int64)
         self.replay_n = 0
@@ -293,22 +302,24 @@ class GailTrainer:
         T, N = ro.actions.shape
         flat_o, flat_a = ro.obs.reshape(T * N, -1), ro.actions.reshape(-1)
         self._add_replay(flat_o, flat_a)
-        # discriminator
+        # discriminator: each update scores an expert and a generator minibatch in one pass
         self.disc.train()
-        stats: dict[str, float] = {}
         bs = c.expert_batch_size
+        batch_obs = torch.empty((2 * bs, self.env.obs_dim))
+        sums = torch.zeros(len(DISC_STATS))
         for _ in range(c.disc_updates):
             ie = torch.randint(len(ea), (bs,), generator=self.torch_gen)
-            ip = torch.from_numpy(self.rng.integers(0, self.replay_n, size=bs))
-            le = self.disc.logits_expert_is_high(eo[ie], ea[ie])
-            lp = self.disc.logits_expert_is_high(torch.from_numpy(self.replay_obs[ip.numpy()]),
-                                                 torch.from_numpy(self.replay_act[ip.numpy()]))
-            loss, acc = discriminator_loss(le, lp)
+            ip = self.rng.integers(0, self.replay_n, size=bs)
+            torch.index_select(eo, 0, ie, out=batch_obs[:bs])
+            np.take(self.replay_obs, ip, axis=0, out=batch_obs[bs:].numpy())
+            actions = torch.cat([ea[ie], torch.from_numpy(self.replay_act[ip])])
+            logits = self.disc.logits_expert_is_high(batch_obs, actions)
+            loss, acc = _disc_terms(logits[:bs], logits[bs:])
             self.disc_opt.zero_grad()
             loss.backward()
             self.disc_opt.step()
-            for k, v in {"disc_loss": loss.item(), **acc}.items():
-                stats[k] = stats.get(k, 0.0) + v / c.disc_updates
+            sums += torch.cat([loss.detach()[None], acc])
+        stats = dict(zip(DISC_STATS, (sums / c.disc_updates).tolist()))
         # generator reward from the discriminator (eval mode: no dropout)
         self.disc.eval()
         with torch.no_grad():

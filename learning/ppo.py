@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .nets import ActorCritic
+from .nets import MASKED_LOGIT, ActorCritic, tanh_linears
 from .vec_env import Perception, VecEnv, WorldPool, train_seeds
 
 
@@ -60,7 +60,10 @@ class PPOConfig:
     ent_coef_final: float | None = None
     """If set, the entropy coefficient decays linearly to this over the epochs (not in the paper)."""
     torch_threads: int = 1
-    """torch intra-op threads."""
+    """torch intra-op threads (measured: 1 is faster than 2 on this 2-core machine, docs/learning.md)."""
+    policy: str = "mlp"
+    """Network: ``mlp`` (the paper's) or ``sets`` (:class:`learning.nets.ClusterSets`, permutation-
+    equivariant over clusters, width ``hidden[-1]``; measured, not adopted: docs/learning.md)."""
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -96,6 +99,23 @@ def compute_gae(rewards, values, dones, last_values, gamma: float, lam: float):
     return adv, adv + values
 
 
+def _ppo_terms(new_logp, old_logp, advantages, new_values, returns, entropy, clip: float, vf_coef: float,
+               ent_coef: float):
+    """-> (total loss, tensor of [pg, v, entropy, clipfrac, approx_kl]) (see :func:`ppo_loss`)."""
+    ratio = torch.exp(new_logp - old_logp)
+    pg = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+    v = 0.5 * ((new_values - returns) ** 2).mean()
+    ent = entropy.mean()
+    total = pg - ent_coef * ent + vf_coef * v
+    with torch.no_grad():
+        parts = torch.stack([pg, v, ent, ((ratio - 1).abs() > clip).float().mean(),
+                             ((ratio - 1) - torch.log(ratio)).mean()])
+    return total, parts
+
+
+PARTS = ("pg_loss", "v_loss", "entropy", "clipfrac", "approx_kl")
+
+
 def ppo_loss(new_logp, old_logp, advantages, new_values, returns, entropy, clip: float, vf_coef: float,
              ent_coef: float):
     """Clipped-surrogate PPO loss -> (total, parts dict).
@@ -103,16 +123,8 @@ def ppo_loss(new_logp, old_logp, advantages, new_values, returns, entropy, clip:
     ``total = pg - ent_coef * mean(entropy) + vf_coef * 0.5 * mean((V - R)^2)`` with
     ``pg = mean(max(-A r, -A clip(r, 1 - eps, 1 + eps)))``, ``r = exp(new_logp - old_logp)``.
     """
-    ratio = torch.exp(new_logp - old_logp)
-    pg = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
-    v = 0.5 * ((new_values - returns) ** 2).mean()
-    ent = entropy.mean()
-    total = pg - ent_coef * ent + vf_coef * v
-    with torch.no_grad():
-        clipfrac = ((ratio - 1).abs() > clip).float().mean()
-        approx_kl = ((ratio - 1) - torch.log(ratio)).mean()
-    return total, {"pg_loss": pg.item(), "v_loss": v.item(), "entropy": ent.item(), "clipfrac": clipfrac.item(),
-                   "approx_kl": approx_kl.item()}
+    total, parts = _ppo_terms(new_logp, old_logp, advantages, new_values, returns, entropy, clip, vf_coef, ent_coef)
+    return total, dict(zip(PARTS, parts.tolist()))
 
 
 @dataclass
@@ -135,62 +147,129 @@ class Rollout:
 def collect_rollout(env: VecEnv, model: ActorCritic, n_steps: int, generator: torch.Generator) -> Rollout:
     """Step ``env`` ``n_steps`` times with the sampling policy (env must have been reset)."""
     N, D, A = env.n_envs, env.obs_dim, env.n_actions
-    obs = np.zeros((n_steps, N, D), np.float32)
-    mask = np.zeros((n_steps, N, A), bool)
-    act = np.zeros((n_steps, N), np.int64)
-    logp = np.zeros((n_steps, N), np.float32)
-    val = np.zeros((n_steps, N), np.float32)
-    rew = np.zeros((n_steps, N))
-    done = np.zeros((n_steps, N), bool)
-    utils, lengths = [], []
-    o, m = env.obs, env.mask
+    obs = np.empty((n_steps, N, D), np.float32)
+    mask = np.empty((n_steps, N, A), bool)
+    act = np.empty((n_steps, N), np.int64)
+    logp = np.empty((n_steps, N), np.float32)
+    val = np.empty((n_steps, N), np.float32)
+    rew = np.empty((n_steps, N))
+    done = np.empty((n_steps, N), bool)
+    util = np.empty((n_steps, N))
+    length = np.empty((n_steps, N), np.int64)
     for t in range(n_steps):
-        obs[t], mask[t] = o, m
-        a, lp, v = model.act(torch.from_numpy(o), torch.from_numpy(m), generator=generator)
+        obs[t], mask[t] = env.obs, env.mask
+        a, lp, v = model.act(torch.from_numpy(obs[t]), torch.from_numpy(mask[t]), generator=generator)
         act[t], logp[t], val[t] = a.numpy(), lp.numpy(), v.numpy()
-        o, m, r, d, info = env.step(act[t])
-        rew[t], done[t] = r, d
-        if d.any():
-            utils.append(info["utility"][d])
-            lengths.append(info["length"][d])
+        rew[t], done[t], util[t], length[t], _ = env.advance(act[t])
     with torch.no_grad():
-        last = model.value(torch.from_numpy(o)).numpy()
-    cat = (lambda x: np.concatenate(x) if x else np.zeros(0))
-    return Rollout(obs, mask, act, logp, val, rew, done, last, cat(utils), cat(lengths))
+        last = model.value(torch.from_numpy(env.obs)).numpy()
+    return Rollout(obs, mask, act, logp, val, rew, done, last, util[done], length[done])
+
+
+def _forward(linears, x):
+    """A tanh MLP's output and the input of each of its layers."""
+    inputs = [x]
+    for lin in linears[:-1]:
+        x = torch.tanh(torch.addmm(lin.bias, x, lin.weight.t()))
+        inputs.append(x)
+    return torch.addmm(linears[-1].bias, x, linears[-1].weight.t()), inputs
+
+
+def _backward(linears, inputs, grad_out) -> None:
+    """Set the layers' gradients from the gradient of the loss w.r.t. the MLP's output."""
+    for i in range(len(linears) - 1, -1, -1):
+        lin = linears[i]
+        lin.weight.grad = grad_out.t() @ inputs[i]
+        lin.bias.grad = grad_out.sum(0)
+        if i:
+            grad_out = (grad_out @ lin.weight) * (1.0 - inputs[i] * inputs[i])
+
+
+@torch.no_grad()
+def ppo_gradients(model: ActorCritic, obs, mask, actions, old_logp, advantages, returns, clip: float,
+                  vf_coef: float, ent_coef: float):
+    """The gradients of :func:`ppo_loss` for an :class:`ActorCritic` of tanh MLPs, set on its
+    parameters by hand (the chain rule written out: one forward and one backward pass of
+    plain matrix products, without autograd's graph); -> the parts tensor of ``_ppo_terms``.
+
+    With ``r = exp(logp - old)``: d pg / d logp = -A r / B where the unclipped term is the
+    max (0 where the clipped one is), d logp / d logits = onehot - p, d H / d logits =
+    -p (log p + H), d v / d V = (V - R) / B; masked logits get none."""
+    actor, critic = tanh_linears(model.actor), tanh_linears(model.critic)
+    B = obs.shape[0]
+    z, a_in = _forward(actor, obs)
+    v, c_in = _forward(critic, obs)
+    v = v.squeeze(-1)
+    logp_all = torch.log_softmax(z.masked_fill(~mask, MASKED_LOGIT), dim=-1)
+    p = logp_all.exp()
+    entropy = -(p * logp_all).sum(-1)
+    logp = logp_all.gather(-1, actions[:, None]).squeeze(-1)
+    ratio = torch.exp(logp - old_logp)
+    unclipped = -advantages * ratio
+    clipped = -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)
+    g = torch.where(unclipped >= clipped, unclipped, 0.0) / B  # d loss / d logp
+    grad_z = p * ((ent_coef / B) * (logp_all + entropy[:, None]) - g[:, None])
+    grad_z.scatter_add_(1, actions[:, None], g[:, None])
+    grad_z.masked_fill_(~mask, 0.0)
+    _backward(actor, a_in, grad_z)
+    _backward(critic, c_in, ((vf_coef / B) * (v - returns))[:, None])
+    pg = torch.maximum(unclipped, clipped).mean()
+    return torch.stack([pg, 0.5 * ((v - returns) ** 2).mean(), entropy.mean(),
+                        ((ratio - 1).abs() > clip).float().mean(), ((ratio - 1) - torch.log(ratio)).mean()])
+
+
+def clip_grad_norm(params: list, max_norm: float) -> None:
+    """``torch.nn.utils.clip_grad_norm_`` (the norm over every gradient there is)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (norm + 1e-6), max=1.0))
 
 
 def ppo_update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, rewards, cfg, ent_coef: float,
                generator: torch.Generator) -> dict:
-    """GAE on ``rewards`` (T, N) then ``cfg.update_epochs`` passes of minibatch PPO."""
+    """GAE on ``rewards`` (T, N) then ``cfg.update_epochs`` passes of minibatch PPO.
+
+    Each pass gathers the rollout once in the order of a fresh permutation, so every
+    minibatch is a contiguous slice of it (a view, no copy); the gradients of an actor-critic
+    of tanh MLPs are computed by :func:`ppo_gradients` (any other model: autograd on
+    :func:`ppo_loss`); the loss parts are summed as tensors and read once at the end."""
     adv, ret = compute_gae(rewards, ro.values, ro.dones, ro.last_values, cfg.gamma, cfg.gae_lambda)
     n = adv.size
-    b_obs = torch.from_numpy(ro.obs.reshape(n, -1))
-    b_mask = torch.from_numpy(ro.mask.reshape(n, -1))
-    b_act = torch.from_numpy(ro.actions.reshape(n))
-    b_logp = torch.from_numpy(ro.logp.reshape(n))
-    b_adv = torch.from_numpy(adv.reshape(n).astype(np.float32))
-    b_ret = torch.from_numpy(ret.reshape(n).astype(np.float32))
-    parts_sum: dict[str, float] = {}
+    data = (torch.from_numpy(ro.obs.reshape(n, -1)), torch.from_numpy(ro.mask.reshape(n, -1)),
+            torch.from_numpy(ro.actions.reshape(n)), torch.from_numpy(ro.logp.reshape(n)),
+            torch.from_numpy(adv.reshape(n).astype(np.float32)), torch.from_numpy(ret.reshape(n).astype(np.float32)))
+    params = [p for p in model.parameters() if p.requires_grad]
+    by_hand = isinstance(model, ActorCritic) and None not in (tanh_linears(model.actor), tanh_linears(model.critic))
+    parts_sum = torch.zeros(len(PARTS))
     count = 0
+    mb = cfg.minibatch_size
     for _ in range(cfg.update_epochs):
         perm = torch.randperm(n, generator=generator)
-        for s in range(0, n, cfg.minibatch_size):
-            idx = perm[s:s + cfg.minibatch_size]
-            dist = model.dist(b_obs[idx], b_mask[idx])
-            new_logp = dist.log_prob(b_act[idx])
-            a = b_adv[idx]
-            if cfg.norm_adv and len(idx) > 1:
+        obs, mask, act, old_logp, advs, rets = (x[perm] for x in data)
+        for s in range(0, n, mb):
+            a = advs[s:s + mb]
+            if cfg.norm_adv and len(a) > 1:
                 a = (a - a.mean()) / (a.std() + 1e-8)
-            loss, parts = ppo_loss(new_logp, b_logp[idx], a, model.value(b_obs[idx]), b_ret[idx], dist.entropy(),
-                                   cfg.clip, cfg.vf_coef, ent_coef)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            if by_hand:
+                parts = ppo_gradients(model, obs[s:s + mb], mask[s:s + mb], act[s:s + mb], old_logp[s:s + mb], a,
+                                      rets[s:s + mb], cfg.clip, cfg.vf_coef, ent_coef)
+            else:
+                new_logp, entropy, value = model.evaluate(obs[s:s + mb], mask[s:s + mb], act[s:s + mb])
+                loss, parts = _ppo_terms(new_logp, old_logp[s:s + mb], a, value, rets[s:s + mb], entropy,
+                                         cfg.clip, cfg.vf_coef, ent_coef)
+                for p in params:
+                    p.grad = None
+                loss.backward()
+            clip_grad_norm(params, cfg.max_grad_norm)
             opt.step()
-            for k, v in parts.items():
-                parts_sum[k] = parts_sum.get(k, 0.0) + v
+            parts_sum += parts
             count += 1
-    return {k: v / max(count, 1) for k, v in parts_sum.items()}
+    return dict(zip(PARTS, (parts_sum / max(count, 1)).tolist()))
+
+
+def adam(params, **kw) -> torch.optim.Adam:
+    """Adam with its fused kernel (one call updates every parameter; the same algorithm)."""
+    return torch.optim.Adam(params, fused=True, **kw)
 
 
 def entropy_coef(cfg, epoch: int) -> float:
@@ -250,8 +329,8 @@ class PPOTrainer:
         self.env = VecEnv(pool, config.n_envs, seed=seed)
         self.env.reset()
         self.n_steps = -(-config.steps_per_epoch // config.n_envs)
-        self.model = ActorCritic(self.env.obs_dim, self.env.n_actions, config.hidden)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=config.lr, eps=1e-5)
+        self.model = ActorCritic(self.env.obs_dim, self.env.n_actions, config.hidden, config.policy)
+        self.opt = adam(self.model.parameters(), lr=config.lr, eps=1e-5)
         self.epoch = 0
 
     def train_epoch(self) -> dict:
