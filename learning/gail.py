@@ -157,9 +157,9 @@ class GailTrainer:
         self.rng = np.random.default_rng(seed)
         pool = WorldPool(scenario, train_seeds(scenario, cfg.train_worlds), perception, weights=None)
         assert pool.weights is None
-        self.env = VecEnv(pool, cfg.n_envs, seed=seed)
+        self.env = VecEnv(pool, cfg.rollout_envs(), seed=seed)
         self.env.reset()
-        self.n_steps = -(-cfg.steps_per_epoch // cfg.n_envs)
+        self.n_steps = -(-cfg.steps_per_epoch // self.env.n_envs)
         D, A = self.env.obs_dim, self.env.n_actions
         self.model = ActorCritic(D, A, cfg.hidden, cfg.policy)
         self.disc = Discriminator(D, A, config.disc_hidden, config.disc_dropout)

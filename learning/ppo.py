@@ -49,8 +49,10 @@ class PPOConfig:
     """Training epochs."""
     steps_per_epoch: int = 4000
     """Environment steps per epoch (n_envs x rollout length, rounded up)."""
-    n_envs: int = 80
-    """Parallel episodes in the vectorized core (not in the paper)."""
+    n_envs: int = 400
+    """Parallel episodes in the vectorized core (not in the paper; 400 rather than 80 pays: fewer,
+    larger env steps per epoch, held-out utility at least as good, docs/learning.md), at most
+    ``steps_per_epoch / MIN_ROLLOUT`` (:meth:`rollout_envs`)."""
     hidden: tuple = (128, 64)
     """Policy and critic hidden layers."""
     train_worlds: int = 4096
@@ -64,6 +66,14 @@ class PPOConfig:
     policy: str = "mlp"
     """Network: ``mlp`` (the paper's) or ``sets`` (:class:`learning.nets.ClusterSets`, permutation-
     equivariant over clusters, width ``hidden[-1]``; measured, not adopted: docs/learning.md)."""
+
+    MIN_ROLLOUT = 10
+    """Steps every env runs per epoch at least (two flights or more): short epochs get fewer envs."""
+
+    def rollout_envs(self) -> int:
+        """The envs an epoch runs: ``n_envs``, fewer if the epoch is too short for each to run
+        ``MIN_ROLLOUT`` steps."""
+        return max(1, min(self.n_envs, self.steps_per_epoch // self.MIN_ROLLOUT))
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -326,9 +336,9 @@ class PPOTrainer:
         self.torch_gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
         pool = WorldPool(scenario, train_seeds(scenario, config.train_worlds), perception, weights)
-        self.env = VecEnv(pool, config.n_envs, seed=seed)
+        self.env = VecEnv(pool, config.rollout_envs(), seed=seed)
         self.env.reset()
-        self.n_steps = -(-config.steps_per_epoch // config.n_envs)
+        self.n_steps = -(-config.steps_per_epoch // self.env.n_envs)
         self.model = ActorCritic(self.env.obs_dim, self.env.n_actions, config.hidden, config.policy)
         self.opt = adam(self.model.parameters(), lr=config.lr, eps=1e-5)
         self.epoch = 0
