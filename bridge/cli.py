@@ -46,6 +46,10 @@ def _common() -> argparse.ArgumentParser:
                    help="the run's scenario file: its fleet (and nothing else) is used")
     g.add_argument("--fleet", default=None,
                    help=f"fleet namespace (default: the --scenario file's, else {DEFAULT_FLEET!r}, the demo's)")
+    g.add_argument("--keys", metavar="DIR",
+                   help="keys directory holding operator.key, which fault set / clear are signed with (default: "
+                        "$DRONETWIN_KEYS, else the demo's runs/live/keys if it is there, else the single secret "
+                        "$DRONETWIN_KEY)")
     g.add_argument("--wait", type=positive_float, default=0.5, metavar="S",
                    help="seconds to collect endpoint replies (default 0.5)")
     g.add_argument("--expect", type=positive_int, metavar="N", help="stop waiting once N endpoints replied")
@@ -119,9 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     kp = sub.add_parser("keys", help="make the fleet's key files", description="Make the fleet's key files.")
     ksub = kp.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
-    knew = ksub.add_parser("new", help="a new keys directory with a fresh random key (mode 0600)",
-                           description="Create DIR (mode 0700) with a fresh random 32-byte key (mode 0600) for "
-                                       "--keys DIR of physical and twin.")
+    knew = ksub.add_parser("new", help="a new keys directory with a fresh random key per role (mode 0600)",
+                           description="Create DIR (mode 0700) with a fresh random 32-byte key per role (physical, "
+                                       "sensing, twin, operator; mode 0600) for --keys DIR of physical, twin and "
+                                       "the bridge tools.")
     knew.add_argument("dir", metavar="DIR", help="the keys directory to create")
     knew.add_argument("--force", action="store_true", help="replace a key already there")
 
@@ -192,6 +197,32 @@ def _fleet(args: argparse.Namespace) -> str:
     return DEFAULT_FLEET
 
 
+DEMO_KEYS = "runs/live/keys"
+KEYS_ENV = "DRONETWIN_KEYS"
+
+
+SECRET_ENV = "DRONETWIN_KEY"
+
+
+def operator_keys(args: argparse.Namespace) -> Any:
+    """The operator's KeyRing for fault set / clear: --keys DIR, else $DRONETWIN_KEYS, else the
+    demo's runs/live/keys, else the single secret $DRONETWIN_KEY (every role's key derived from it)."""
+    import os
+
+    from .auth import KeyRing, load_key
+
+    where = args.keys or os.environ.get(KEYS_ENV, "").strip() or (DEMO_KEYS if os.path.isdir(DEMO_KEYS) else "")
+    if not where and os.environ.get(SECRET_ENV):
+        return KeyRing.from_secret(load_key(env=SECRET_ENV), f"${SECRET_ENV}")
+    if not where:
+        raise ConfigError("fault set / clear are signed with the operator's key: pass --keys DIR (the demo's is "
+                          f"{DEMO_KEYS}; `bridge keys new DIR` makes one)")
+    try:
+        return KeyRing.from_dir(where).require(("operator",))
+    except ConfigError as exc:
+        raise ConfigError(f"--keys {where}: {exc}") from None
+
+
 def _open(args: argparse.Namespace, default_mode: str = "client") -> Any:
     from .transport import ZenohTransport, default_endpoint, parse_cfg, zenoh_config
 
@@ -251,7 +282,7 @@ def _check_all_answered(args: argparse.Namespace, tr: Any, got: set[str]) -> int
 def cmd_fault(args: argparse.Namespace, tr: Any, out: Any) -> int:
     from .control import ControlClient
 
-    client = ControlClient(tr, args.fleet_name)
+    client = ControlClient(tr, args.fleet_name, keyring=args.keyring)
     if args.fault_command == "show":
         rows = []
         for link in args.links or LINKS:
@@ -366,8 +397,9 @@ def cmd_watch(args: argparse.Namespace, tr: Any, out: Any) -> int:
 def cmd_keys(args: argparse.Namespace, out: Any) -> int:
     from .auth import new_keys
 
-    path = new_keys(args.dir, overwrite=args.force)
-    out.write(f"{path}: a new key (mode 0600); give both processes --keys {args.dir}\n")
+    d = new_keys(args.dir, overwrite=args.force)
+    out.write(f"{d}: a new key per role (physical, sensing, twin, operator; mode 0600); give each process "
+              f"--keys {args.dir} (docs/protocol.md: which files each host needs)\n")
     return 0
 
 
@@ -403,6 +435,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_router(args, out)
         if args.command == "fault" and args.fault_command == "set":
             spec_from_args(args)  # validate before connecting
+        args.keyring = operator_keys(args) if args.command == "fault" and args.fault_command != "show" else None
         args.fleet_name = _fleet(args)
         tr = _open(args)
     except ConfigError as exc:

@@ -19,7 +19,13 @@ naming one of its links, applies it at once (inside the transport's callback, so
 * ``show``: acks with the spec in force.
 * ``stats``: publishes :class:`LinkStats` (``FaultyLink.stats()``) on ``.../link/<link>/stats``.
 
-The control plane bypasses the faults (a partition can always be healed).
+The control plane bypasses the faults (a partition can always be healed).  With a
+:class:`~bridge.auth.KeyRing`, a ``set`` or ``clear`` is applied only when signed with the
+``operator`` key; ``show`` and ``stats`` only read, and are answered unsigned or signed; the
+agent signs its replies with its own role's key.  Every payload passes the agent's
+:class:`~bridge.auth.Gate` (refusals counted by cause in :meth:`ControlAgent.plane_stats`,
+which also carries the gates the process registers with :meth:`ControlAgent.add_gate`: the
+lockstep barrier's and presence's).
 
 Client side -- :class:`ControlClient` (used by the ``bridge`` CLI) publishes a request and
 collects the replies carrying its ``request_id`` for a short wait.
@@ -34,20 +40,29 @@ import uuid
 from typing import Any, Iterable, Mapping
 
 from . import keys
-from .errors import ConfigError, DecodeError
+from .auth import Gate, KeyRing
+from .errors import ConfigError
 from .faults import LinkSpec
 from .keys import DIRECTIONS
 from .link import FaultyLink
-from .messages import LinkAck, LinkControl, LinkStats, decode, encode
+from .messages import LinkAck, LinkControl, LinkStats, encode
+
+#: the pseudo-link whose stats are the process's non-link gates (control, clock, presence)
+PLANE = "control"
 
 ACTIONS = ("set", "clear", "show", "stats")
+
+
+def _read_only(msg: Any) -> bool:
+    """show / stats requests only read: they may come unsigned."""
+    return isinstance(msg, LinkControl) and msg.action in ("show", "stats")
 
 
 class ControlAgent:
     """Applies link-control messages to this process's links and acknowledges them."""
 
     def __init__(self, transport: Any, fleet: str, links: Iterable[FaultyLink], endpoint: str,
-                 clock: Any = None, alive: bool = True) -> None:
+                 clock: Any = None, alive: bool = True, keyring: KeyRing | None = None) -> None:
         self.transport = transport
         self.fleet = keys.chunk(fleet, "fleet", wildcard=False)
         self.endpoint = keys.chunk(endpoint, "endpoint", wildcard=False)
@@ -56,6 +71,10 @@ class ControlAgent:
         self.counters: collections.Counter = collections.Counter()
         self._lock = threading.Lock()
         self._seq = 0
+        self.keyring = keyring
+        self._signer = keyring.signer(self.endpoint) if keyring is not None and self.endpoint in keyring else None
+        self.gate = Gate(keyring, None, counters=self.counters)
+        self._gates: dict[str, Gate] = {"control": self.gate}
         self._sub = transport.subscribe(keys.link_control(fleet, "*"), self._on_control)
         if alive and hasattr(transport, "declare_token"):
             transport.declare_token(keys.liveliness(fleet, endpoint))
@@ -71,16 +90,28 @@ class ControlAgent:
             self._seq += 1
             return self._seq
 
+    def add_gate(self, name: str, gate: Gate) -> None:
+        """Report another gate of this process (e.g. ``clock``, ``hello``) in :meth:`plane_stats`."""
+        self._gates[name] = gate
+
+    def plane_stats(self) -> dict:
+        """Accepted and refused payloads (by cause) of each non-link gate of the process."""
+        return {name: {"accepted": int(g.counters.get("accepted", 0)), "rejected": g.rejected()}
+                for name, g in self._gates.items()}
+
     def _on_control(self, key: str, payload: bytes) -> None:
-        self.counters["received"] += 1
-        try:
-            msg = decode(payload)
-        except DecodeError:
-            self.counters["decode_errors"] += 1
+        msg = self.gate.open(payload, ("operator",), unsigned_ok=_read_only)
+        if msg is None:
             return
         if not isinstance(msg, LinkControl) or key != keys.link_control(self.fleet, msg.link) \
                 or msg.action not in ACTIONS:
             self.counters["rejected"] += 1
+            return
+        if msg.link == PLANE:
+            if msg.action == "stats":
+                self._publish(keys.link_stats(self.fleet, PLANE),
+                              LinkStats(link=PLANE, endpoint=f"{self.endpoint}/{PLANE}",
+                                        counters={"gates": self.plane_stats()}, request_id=msg.request_id))
             return
         for link in self.links:
             if link.name == msg.link:
@@ -130,7 +161,7 @@ class ControlAgent:
         import dataclasses
 
         msg = dataclasses.replace(msg, seq=self._next_seq(), t=self._now(), src=self.endpoint)
-        self.transport.publish(key, encode(msg))
+        self.transport.publish(key, encode(msg, self._signer))
 
     def publish_stats(self) -> None:
         """Publish every link's counters on its stats key (for periodic reporting)."""
@@ -146,11 +177,16 @@ class ControlAgent:
 class ControlClient:
     """Publishes link-control requests and collects the endpoints' replies."""
 
-    def __init__(self, transport: Any, fleet: str, src: str = "cli") -> None:
+    def __init__(self, transport: Any, fleet: str, src: str = "operator", keyring: KeyRing | None = None) -> None:
+        """``keyring``: sign requests with its ``operator`` key (needed for ``set`` and
+        ``clear``); replies are shown as they come (they only inform)."""
         self.transport = transport
         self.fleet = keys.chunk(fleet, "fleet", wildcard=False)
         self.src = src
-        self._seq = 0
+        self._signer = keyring.signer("operator") if keyring is not None and "operator" in keyring else None
+        import time as _time
+
+        self._seq = _time.time_ns() // 1000  # a new client's numbers are above any earlier one's
 
     def request(self, link: str, action: str, spec: Mapping[str, Any] | None = None, wait: float = 0.5,
                 expect: int | None = None) -> list[Any]:
@@ -163,10 +199,11 @@ class ControlClient:
         replies: dict[str, Any] = {}
         cond = threading.Condition()
 
+        gate = Gate(None, None, replay=False)
+
         def on_reply(key: str, payload: bytes) -> None:
-            try:
-                msg = decode(payload)
-            except DecodeError:
+            msg = gate.open(payload)
+            if msg is None:
                 return
             if getattr(msg, "request_id", None) == rid:
                 with cond:
@@ -177,7 +214,7 @@ class ControlClient:
         try:
             self._seq += 1
             payload = encode(LinkControl(link=link, spec=dict(spec or {}), action=action, request_id=rid,
-                                         seq=self._seq, t=0.0, src=self.src))
+                                         seq=self._seq, t=0.0, src=self.src), self._signer)
             control_key = keys.link_control(self.fleet, link)
             deadline = time.monotonic() + wait
             has_subs = getattr(self.transport, "has_subscribers", None)

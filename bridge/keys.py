@@ -11,6 +11,7 @@ All keys live under ``dronetwin/<fleet>/``::
     dronetwin/<fleet>/link/<link>/ack           endpoints' acknowledgements of control messages
     dronetwin/<fleet>/link/<link>/stats         endpoints' link counters
     dronetwin/<fleet>/alive/<role>              liveliness tokens, one per process role
+    dronetwin/<fleet>/hello/<role>              a process's signed presence (bridge.presence)
     dronetwin/<fleet>/clock/tick|ack            lockstep barrier (bridge.lockstep), never faulted
 
 Sensor report kinds used: ``wind`` (WindReport) and ``requests`` (RequestReport).
@@ -106,6 +107,11 @@ def liveliness(fleet: str, role: str) -> str:
     return f"{fleet_root(fleet)}/alive/{chunk(role, 'role')}"
 
 
+def hello(fleet: str, role: str) -> str:
+    """A process's signed presence announcements (bridge.presence)."""
+    return f"{fleet_root(fleet)}/hello/{chunk(role, 'role')}"
+
+
 def clock(fleet: str, what: str) -> str:
     """Lockstep barrier keys: ``what`` is ``tick`` (master -> follower) or ``ack``."""
     return f"{fleet_root(fleet)}/clock/{chunk(what, 'clock key')}"
@@ -126,7 +132,7 @@ def parse(key: str) -> dict[str, str]:
         return {"fleet": fleet, "dbs": rest[0], "topic": rest[1]}
     if area == "link" and len(rest) == 2:
         return {"fleet": fleet, "link": rest[0], "topic": rest[1]}
-    if area == "alive" and len(rest) == 1:
+    if area in ("alive", "hello") and len(rest) == 1:
         return {"fleet": fleet, "role": rest[0]}
     if area == "clock" and len(rest) == 1:
         return {"fleet": fleet, "topic": rest[0]}

@@ -20,15 +20,27 @@ Randomness: one ``numpy.random.SeedSequence(rng_seed)`` spawns an independent ge
 fault (loss, bursts, noise, corruption, delay, duplication), so the same seed gives the same
 fault pattern, and switching one fault on does not change the pattern of another.
 
+Authentication: a link built with ``keys`` (a :class:`~bridge.auth.KeyRing`) and ``sign``
+(a key id) signs what it sends with that key, after the value noise (a noisy reading is
+still the sender's) and before the byte corruption (a corrupted payload fails its CRC).  Its
+receiving side passes every payload through one :class:`~bridge.auth.Gate`: size, CRC,
+schema, the tag of a key id the subscription accepts, ``src`` against the key,
+:meth:`~bridge.messages.Message.validate` with the link's ``limits``, and a replay window per
+source.  Only then does the callback see the message.
+
 ``stats()`` counters (sender side): ``sent`` (send calls), ``transmitted`` (copies published),
 ``transmitted_distinct`` (messages published at least once: a duplicate copy is not counted),
-``dropped`` by cause (``partition``, ``loss``, ``burst``, ``queue``), ``corrupted``, ``noised``,
-``duplicated``, ``delay_p50``/``delay_p99`` (scheduled one-way delay, s), ``queued`` (in flight).
-Receiver side: ``received`` (payloads off the wire), ``delivered`` (decoded, handed to the
-callback), ``decode_errors`` (all undecodable payloads; ``checksum_errors`` is the CRC part of
-them), ``duplicates`` (same source and seq seen again), ``reordered`` (seq lower than the
-highest seen from that source), ``callback_errors``, ``age_p50``/``age_p99`` (receiver clock
-minus the message's ``t``, s).
+``transmitted_intact`` (of those, the ones not corrupted: what a receiver can attribute to
+this sender), ``dropped`` by cause (``partition``, ``loss``, ``burst``, ``queue``),
+``corrupted``, ``noised``, ``duplicated``, ``delay_p50``/``delay_p99`` (scheduled one-way delay,
+s), ``queued`` (in flight).  Receiver side: ``received`` (payloads off the wire),
+``delivered`` (accepted, handed to the callback), ``rejected`` by cause (the gate's:
+``oversize``, ``checksum``, ``schema``, ``unsigned``, ``unknown_key``, ``bad_tag``,
+``wrong_source``, ``invalid``, ``replay``), ``decode_errors`` (oversize + checksum + schema;
+``checksum_errors`` is the CRC part), ``auth_errors`` (unsigned + unknown_key + bad_tag +
+wrong_source), ``duplicates`` (a source's seq seen again: a network duplicate or a replay,
+dropped), ``reordered`` (seq lower than the highest seen from that source, delivered),
+``callback_errors``, ``age_p50``/``age_p99`` (receiver clock minus the message's ``t``, s).
 """
 
 from __future__ import annotations
@@ -38,18 +50,17 @@ import dataclasses
 import heapq
 import itertools
 import threading
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from .auth import Gate
 from .clock import ManualClock
-from .errors import ChecksumError, DecodeError
 from .faults import LinkSpec
 from .keys import DIRECTIONS, chunk
-from .messages import Message, decode, encode
+from .messages import Limits, Message, encode
 
 _SAMPLES = 200_000
-_SEEN_WINDOW = 4096
 
 
 def _quantiles(samples: collections.deque) -> tuple[float | None, float | None]:
@@ -61,35 +72,21 @@ def _quantiles(samples: collections.deque) -> tuple[float | None, float | None]:
 
 
 class _SourceTrack:
-    """Per-source receive bookkeeping: highest seq and a window of seen seqs."""
+    """Per-source receive bookkeeping: highest seq (for ``reordered``) and handled count."""
 
-    __slots__ = ("max_seq", "seen", "order", "count")
+    __slots__ = ("max_seq", "count")
 
     def __init__(self) -> None:
         self.count = 0
         self.max_seq: int | None = None
-        self.seen: set[int] = set()
-        self.order: collections.deque = collections.deque()
-
-    def observe(self, seq: int) -> tuple[bool, bool]:
-        """Return (duplicate, reordered)."""
-        if seq in self.seen:
-            return True, False
-        self.seen.add(seq)
-        self.order.append(seq)
-        if len(self.order) > _SEEN_WINDOW:
-            self.seen.discard(self.order.popleft())
-        reordered = self.max_seq is not None and seq < self.max_seq
-        if self.max_seq is None or seq > self.max_seq:
-            self.max_seq = seq
-        return False, reordered
 
 
 class FaultyLink:
     """One direction of a named link, applying a :class:`LinkSpec` in scenario time."""
 
     def __init__(self, name: str, direction: str, spec: LinkSpec | None, clock: Any, rng_seed: int = 0,
-                 transport: Any = None, endpoint: str = "") -> None:
+                 transport: Any = None, endpoint: str = "", keys: Any = None, sign: str | None = None,
+                 limits: Limits | None = None) -> None:
         self.name = chunk(name, "link name", wildcard=False)
         if direction not in DIRECTIONS:
             raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
@@ -105,7 +102,7 @@ class FaultyLink:
         self._ge_bad = False
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
-        self._heap: list[tuple[float, int, str, bytes, bool]] = []
+        self._heap: list[tuple[float, int, str, bytes, bool, bool]] = []
         self._order = itertools.count()
         self._last_due = -float("inf")
         self._busy_until = -float("inf")
@@ -116,6 +113,8 @@ class FaultyLink:
         self._delays: collections.deque = collections.deque(maxlen=_SAMPLES)
         self._ages: collections.deque = collections.deque(maxlen=_SAMPLES)
         self._c = collections.Counter()
+        self._signer = keys.signer(sign) if sign else None
+        self.gate = Gate(keys, limits, counters=self._c, lock=self._lock)
         self._manual = isinstance(clock, ManualClock)
         if self._manual:
             clock.add_listener(self.pump, self.next_due)
@@ -151,8 +150,9 @@ class FaultyLink:
                 return self._drop("burst")
             if spec.noise:
                 msg = self._add_noise(msg, spec)
-            payload = encode(msg)
-            if spec.corrupt > 0 and self._rng_corrupt.random() < spec.corrupt:
+            payload = encode(msg, self._signer)
+            corrupted = spec.corrupt > 0 and self._rng_corrupt.random() < spec.corrupt
+            if corrupted:
                 payload = self._corrupt(payload)
             copies = 2 if spec.duplicate > 0 and self._rng_dup.random() < spec.duplicate else 1
             if copies == 2:
@@ -160,15 +160,18 @@ class FaultyLink:
             if spec.is_clean or (not spec.has_timing and not self._heap):
                 self._c["transmitted"] += copies
                 self._c["transmitted_distinct"] += 1
+                self._c["transmitted_intact"] += not corrupted
                 inline = True
             else:
                 inline = False
                 now = self.clock.now()
-                for copy in range(copies):
+                first = True
+                for _ in range(copies):
                     if spec.queue_limit and len(self._heap) >= spec.queue_limit:
                         self._drop("queue")
                         continue
-                    self._schedule(key, payload, now, spec, first=copy == 0)
+                    self._schedule(key, payload, now, spec, first=first, intact=not corrupted)
+                    first = False
         if inline:
             for _ in range(copies):
                 self._delays.append(0.0)
@@ -230,7 +233,8 @@ class FaultyLink:
             d = spec.delay + spec.jitter * rng.pareto(spec.pareto_alpha)
         return max(0.0, float(d))
 
-    def _schedule(self, key: str, payload: bytes, now: float, spec: LinkSpec, first: bool = True) -> None:
+    def _schedule(self, key: str, payload: bytes, now: float, spec: LinkSpec, first: bool = True,
+                  intact: bool = True) -> None:
         depart = now
         if spec.rate_msgs > 0 or spec.rate_bytes > 0:
             tx = (1.0 / spec.rate_msgs if spec.rate_msgs > 0 else 0.0) + \
@@ -242,7 +246,7 @@ class FaultyLink:
             due = max(due, self._last_due)
         self._last_due = max(self._last_due, due)
         self._delays.append(due - now)
-        heapq.heappush(self._heap, (due, next(self._order), key, payload, first))
+        heapq.heappush(self._heap, (due, next(self._order), key, payload, first, intact))
 
     # ------------------------------------------------------------------ delivery
     def next_due(self) -> float | None:
@@ -259,9 +263,10 @@ class FaultyLink:
         out = []
         with self._lock:
             while self._heap and self._heap[0][0] <= now:
-                _, _, key, payload, first = heapq.heappop(self._heap)
+                _, _, key, payload, first, intact = heapq.heappop(self._heap)
                 out.append((key, payload))
                 self._c["transmitted_distinct"] += first
+                self._c["transmitted_intact"] += first and intact
             self._c["transmitted"] += len(out)
         for key, payload in out:
             self.transport.publish(key, payload)
@@ -300,35 +305,31 @@ class FaultyLink:
                 del exc
 
     # ------------------------------------------------------------------ receiving
-    def subscribe(self, keyexpr: str, callback: Callable[[str, Message], object]) -> Any:
-        """Decode what arrives on ``keyexpr`` and call ``callback(key, msg)``.
+    def subscribe(self, keyexpr: str, callback: Callable[[str, Message], object],
+                  accept: Iterable[str] | None = None) -> Any:
+        """Check what arrives on ``keyexpr`` (the link's :class:`~bridge.auth.Gate`, for the key
+        ids ``accept``: None means any the link's ring holds) and call ``callback(key, msg)``
+        with what passes.
 
-        Nothing escapes: undecodable payloads are counted (``decode_errors``,
-        ``checksum_errors``), callback exceptions are counted (``callback_errors``).
+        Nothing escapes: refusals are counted by cause, callback exceptions are counted
+        (``callback_errors``).
         """
         if self.transport is None:
             raise RuntimeError("this link has no transport")
+        accept = None if accept is None else tuple(accept)
 
         def on_payload(key: str, payload: bytes) -> None:
-            try:
-                msg = decode(payload)
-            except DecodeError as exc:
-                with self._lock:
-                    self._c["received"] += 1
-                    self._c["decode_errors"] += 1
-                    if isinstance(exc, ChecksumError):
-                        self._c["checksum_errors"] += 1
+            msg = self.gate.open(payload, accept)
+            if msg is None:
                 return
             with self._lock:
-                self._c["received"] += 1
                 track = self._sources.get(msg.src)
                 if track is None:
                     track = self._sources[msg.src] = _SourceTrack()
-                duplicate, reordered = track.observe(msg.seq)
-                if duplicate:
-                    self._c["duplicates"] += 1
-                if reordered:
+                if track.max_seq is not None and msg.seq < track.max_seq:
                     self._c["reordered"] += 1
+                if track.max_seq is None or msg.seq > track.max_seq:
+                    track.max_seq = msg.seq
                 self._ages.append(self.clock.now() - msg.t)
                 self._c["delivered"] += 1
             try:
@@ -336,27 +337,29 @@ class FaultyLink:
             except Exception:  # the application's problem, counted, never escapes
                 with self._lock:
                     self._c["callback_errors"] += 1
-            if not duplicate:  # counted once the application has handled it (see received_from)
-                with self._lock:
-                    track.count += 1
+            with self._lock:  # counted once the application has handled it (see received_from)
+                track.count += 1
 
         sub = self.transport.subscribe(keyexpr, on_payload)
         self._subs.append(sub)
         return sub
 
     def received_from(self, src: str) -> int:
-        """Distinct payloads (duplicates of a seen ``seq`` excluded: a replay does not count)
-        from header ``src`` whose callback has returned, plus the undecodable ones (which cannot
-        be attributed): what a lockstep barrier compares with ``src``'s transmitted count, so a
-        step starts only after the application has handled everything sent before it."""
+        """Payloads from header ``src`` that passed the gate (so authenticated, valid and not a
+        replay) and whose callback has returned: what a lockstep barrier compares with
+        ``src``'s ``transmitted_intact`` count, so a step starts only after the application has
+        handled everything sent before it.  A third party's payloads never count."""
         with self._lock:
             track = self._sources.get(src)
-            return (track.count if track is not None else 0) + self._c["decode_errors"]
+            return track.count if track is not None else 0
 
     # ------------------------------------------------------------------ stats
-    COUNTERS = ("sent", "transmitted", "transmitted_distinct", "dropped_partition", "dropped_loss", "dropped_burst", "dropped_queue",
-                "corrupted", "noised", "duplicated", "publish_errors", "received", "delivered", "decode_errors",
-                "checksum_errors", "duplicates", "reordered", "callback_errors")
+    COUNTERS = ("sent", "transmitted", "transmitted_distinct", "transmitted_intact", "dropped_partition",
+                "dropped_loss", "dropped_burst", "dropped_queue", "corrupted", "noised", "duplicated", "publish_errors",
+                "received", "delivered", "decode_errors", "checksum_errors", "auth_errors", "duplicates", "reordered",
+                "callback_errors")
+    _DERIVED = {"decode_errors": ("oversize", "checksum", "schema"), "checksum_errors": ("checksum",),
+                "auth_errors": ("unsigned", "unknown_key", "bad_tag", "wrong_source"), "duplicates": ("replay",)}
 
     def count(self, name: str) -> int:
         """One counter of :meth:`stats` (e.g. ``transmitted_distinct``), without the delay and
@@ -364,6 +367,8 @@ class FaultyLink:
         if name not in self.COUNTERS:
             raise KeyError(f"no link counter {name!r} (one of {', '.join(self.COUNTERS)})")
         with self._lock:
+            if name in self._DERIVED:
+                return sum(int(self._c.get("rejected_" + c, 0)) for c in self._DERIVED[name])
             return int(self._c.get(name, 0))
 
     def stats(self) -> dict[str, Any]:
@@ -375,7 +380,9 @@ class FaultyLink:
             queued = len(self._heap)
         out: dict[str, Any] = {"link": self.name, "direction": self.direction, "endpoint": self.endpoint}
         for name in self.COUNTERS:
-            out[name] = int(c.get(name, 0))
+            derived = self._DERIVED.get(name)
+            out[name] = sum(int(c.get("rejected_" + x, 0)) for x in derived) if derived else int(c.get(name, 0))
+        out["rejected"] = {cause: int(c.get("rejected_" + cause, 0)) for cause in Gate.CAUSES}
         out["dropped"] = {cause: out[f"dropped_{cause}"] for cause in ("partition", "loss", "burst", "queue")}
         out["queued"] = queued
         out["delay_p50"], out["delay_p99"] = _quantiles(delays)
@@ -399,6 +406,7 @@ class FaultyLink:
             self._delays.clear()
             self._ages.clear()
             self._sources.clear()
+        self.gate.reset()
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:

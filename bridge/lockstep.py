@@ -15,25 +15,33 @@ step, on ``dronetwin/<fleet>/clock/tick`` and ``.../clock/ack``::
     received that many payloads per link
     next t = min(own next event, links' next due, follower's next due, t + max_step)
 
-Counting payloads *transmitted* (after loss, before corruption is detected) against payloads
-*received from that sender* (:meth:`~bridge.link.FaultyLink.received_from`; a third party's
-payloads do not count) makes the message set of every step exact, so the same seeds give the same run.
+Counting payloads *transmitted intact* (after loss, not corrupted: the receiver can attribute
+them) against payloads *accepted from that sender* (:meth:`~bridge.link.FaultyLink.received_from`:
+authenticated, valid, not a replay; a third party's payloads never count) makes the message
+set of every step exact, so the same seeds give the same run.  Ticks and acks themselves pass
+a :class:`~bridge.auth.Gate` (signed with the master's / follower's role key when a KeyRing is
+given; a forged tick or ack is refused and counted, never waited for).
+
 While it waits, the master resends the tick every half second (a follower ignores a tick it
 has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
 A follower that joins mid-run (or restarts) takes what was sent before its first tick as never
-coming; the master re-bases its counts when an ack carries a new follower ``instance``.
+coming; the master re-bases its counts when an ack carries a new follower ``instance``, and a
+follower re-joins when a tick carries a new master ``instance`` (a restarted physical
+process: its steps start again at 1).  A tick older than the last one of the same master, or
+an ack for a step not yet announced, is refused as invalid.
 Realtime mode has no barrier: the master announces its clock on the same tick key
-(:func:`publish_time`) and a follower aligns its RealtimeClock to it (:func:`follow_time`),
-so both stamp messages in one scenario time.
-The master waits only while the follower is present (its liveliness token, or a caller's
-``present`` function); a follower that dies mid-run (``kill -9``) stops the waiting, and one
-that comes back joins at the next tick.  Waits have a wall-time limit (the master's ``wait_s``, 10 min by default: a follower may train
-inside a step; one that dies is noticed at once through its liveliness), after which the
+(:func:`publish_time`, ``n = 0``) and a follower aligns its RealtimeClock to it
+(:func:`follow_time`), so both stamp messages in one scenario time.
+The master waits only while the follower is present (a caller's ``present`` function: the
+authenticated presence of :mod:`bridge.presence`); a follower that dies mid-run stops the
+waiting, and one that comes back joins at the next tick.  Waits have a wall-time limit (the
+master's ``wait_s``, 10 min by default: a follower may train inside a step), after which the
 master logs and goes on (no deadlock on a lost payload).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -42,8 +50,8 @@ import uuid
 from typing import Any, Callable, Mapping
 
 from . import keys
-from .errors import DecodeError
-from .messages import ClockAck, ClockTick, decode, encode
+from .auth import Gate, KeyRing
+from .messages import ClockAck, ClockTick, Limits, encode
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +61,12 @@ def link_id(link: Any) -> str:
 
 
 def transmitted(links: Mapping[str, Any]) -> dict:
-    return {k: l.count("transmitted_distinct") for k, l in links.items()}
+    """What a barrier message announces per link: the payloads sent intact so far."""
+    return {k: l.count("transmitted_intact") for k, l in links.items()}
 
 
 def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, deadline: float) -> bool:
-    """Wait until each link has received ``sent[link]`` payloads from ``src`` (payloads of
+    """Wait until each link has accepted ``sent[link]`` payloads from ``src`` (payloads of
     other sources, e.g. a forger's, do not count)."""
     while True:
         short = [k for k, n in sent.items() if k in links and links[k].received_from(src) < n]
@@ -69,12 +78,18 @@ def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, 
         time.sleep(0.0002)
 
 
+def _signer(keyring: KeyRing | None, role: str) -> Any:
+    return keyring.signer(role) if keyring is not None else None
+
+
 class LockstepMaster:
-    """The clock owner's side of the barrier."""
+    """The clock owner's side of the barrier.  ``keyring``: sign ticks with ``role``'s key and
+    accept acks signed with ``peer``'s only."""
 
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
                  in_links: Mapping[str, Any], present: Callable[[], bool], wait_s: float = 600.0,
-                 endpoint: str = "master", on_slow: Callable[[str], None] | None = None, slow_s: float = 20.0) -> None:
+                 endpoint: str = "master", on_slow: Callable[[str], None] | None = None, slow_s: float = 20.0,
+                 keyring: KeyRing | None = None, role: str = "physical", peer: str = "twin") -> None:
         self.transport, self.fleet, self.clock = transport, fleet, clock
         self.out_links, self.in_links = dict(out_links), dict(in_links)
         self.present = present
@@ -83,30 +98,38 @@ class LockstepMaster:
         self.resend_s = 0.5
         self.on_slow, self.slow_s = on_slow, slow_s
         self.n = 0
+        self.instance = uuid.uuid4().hex[:12]
         self.follower_next_due: float | None = None
         self.missed = 0
+        self._signer = _signer(keyring, role)
+        self._peer = (peer,)
+        self.gate = Gate(keyring, Limits())
+        self._seq = time.time_ns() // 1000  # above any earlier master's
         self._acks: dict[int, ClockAck] = {}
-        self._instance = ""
+        self._follower = ""
         self._base: dict[str, int] = {}
         self._cond = threading.Condition()
         self._sub = transport.subscribe(keys.clock(fleet, "ack"), self._on_ack)
 
     def _on_ack(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload)
-        except DecodeError:
+        msg = self.gate.open(payload, self._peer)
+        if not isinstance(msg, ClockAck):
             return
-        if isinstance(msg, ClockAck):
-            with self._cond:
-                self._acks[msg.n] = msg
-                self._cond.notify_all()
+        with self._cond:
+            if msg.n > self.n:  # an ack of a step not announced yet: nobody honest sends it
+                self.gate.count_refusal("invalid")
+                return
+            self._acks[msg.n] = msg
+            self._cond.notify_all()
 
     def sync(self) -> bool:
         """Publish this step's tick and wait for the follower (if present). True if it acked."""
-        self.n += 1
-        n = self.n
-        tick = ClockTick(n=n, sent=transmitted(self.out_links), t=self.clock.now(), src=self.endpoint, seq=n)
-        self.transport.publish(keys.clock(self.fleet, "tick"), encode(tick))
+        with self._cond:
+            self.n += 1
+            n = self.n
+        tick = ClockTick(n=n, sent=transmitted(self.out_links), instance=self.instance, t=self.clock.now(),
+                         src=self.endpoint)
+        self._publish(tick)
         if not self.present():
             self.follower_next_due = None
             return False
@@ -118,8 +141,7 @@ class LockstepMaster:
                 now = time.monotonic()
                 if self.on_slow is not None and now >= slow:
                     self.on_slow(f"step {n}: no clock acknowledgement from the follower for {self.slow_s:g} s (it "
-                                 f"may be training; one run with --clock realtime never acknowledges: both "
-                                 f"processes need the same --clock)")
+                                 f"may be training)")
                     slow = float("inf")
                 left = deadline - now
                 if left <= 0 or not self.present():
@@ -129,14 +151,14 @@ class LockstepMaster:
                     self.follower_next_due = None
                     return False
                 if now >= resend:  # a follower that (re)joined after the tick missed it
-                    self.transport.publish(keys.clock(self.fleet, "tick"), encode(tick))
+                    self._publish(tick)
                     resend = now + self.resend_s
                 self._cond.wait(min(left, 0.05))
             ack = self._acks.pop(n)
             for old in [k for k in self._acks if k < n]:
                 del self._acks[old]
-        if ack.instance != self._instance:  # a (re)started follower: its counts start at 0
-            self._instance = ack.instance
+        if ack.instance != self._follower:  # a (re)started follower: its counts start at 0
+            self._follower = ack.instance
             self._base = {k: self.in_links[k].received_from(ack.src) - int(v) for k, v in ack.sent.items()
                           if k in self.in_links}
         want = {k: int(v) + self._base.get(k, 0) for k, v in ack.sent.items()}
@@ -144,48 +166,59 @@ class LockstepMaster:
         self.follower_next_due = ack.next_due if ack.next_due >= 0 else None
         return True
 
+    def _publish(self, tick: ClockTick) -> None:
+        """Every copy is a new message (its own seq): a receiver refuses a replayed one."""
+        self._seq += 1
+        self.transport.publish(keys.clock(self.fleet, "tick"),
+                               encode(dataclasses.replace(tick, seq=self._seq), self._signer))
+
     def close(self) -> None:
         self._sub.close()
 
 
 class LockstepFollower:
     """The follower's side: ``on_step(t)`` runs for each tick, after the clock moved to ``t``
-    and every payload the master sent before the tick has arrived."""
+    and every payload the master sent before the tick has arrived.  ``keyring``: sign acks
+    with ``role``'s key and accept ticks signed with ``peer``'s only."""
 
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
                  in_links: Mapping[str, Any], on_step: Callable[[float], None], wait_s: float = 30.0,
-                 endpoint: str = "follower", on_mismatch: Callable[[str], None] | None = None) -> None:
+                 endpoint: str = "follower", keyring: KeyRing | None = None, role: str = "twin",
+                 peer: str = "physical", on_rejoin: Callable[[str], None] | None = None) -> None:
         self.transport, self.fleet, self.clock = transport, fleet, clock
         self.out_links, self.in_links = dict(out_links), dict(in_links)
         self.on_step = on_step
         self.wait_s = wait_s
         self.endpoint = endpoint
+        self.on_rejoin = on_rejoin
         self.steps = 0
         self.last_n = 0
+        self.last_t = -math.inf
+        self.master = ""
         self._last_ack: ClockAck | None = None
         self._base: dict[str, int] | None = None
         self._joined_mid_run = False
         self.instance = uuid.uuid4().hex[:12]
         self.last_tick_wall = None
+        self._signer = _signer(keyring, role)
+        self._peer = (peer,)
+        self.gate = Gate(keyring, Limits())
+        self._seq = time.time_ns() // 1000
         self._ticks: list[ClockTick] = []
         self._cond = threading.Condition()
         self._closed = False
-        self.on_mismatch = on_mismatch
         self._sub = transport.subscribe(keys.clock(fleet, "tick"), self._on_tick)
 
     def _on_tick(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload)
-        except DecodeError:
+        msg = self.gate.open(payload, self._peer)
+        if not isinstance(msg, ClockTick) or msg.n == 0:  # n = 0: a realtime master's time announcement
             return
-        if isinstance(msg, ClockTick):
-            if msg.n == 0:  # a realtime master's time announcement: nobody here will ever get a step
-                if self.on_mismatch is not None:
-                    self.on_mismatch(MISMATCH_REALTIME_MASTER)
+        with self._cond:
+            if msg.instance == self.master and msg.t < self.last_t - 1e-9:
+                self.gate.count_refusal("invalid")  # the same master never goes back in time
                 return
-            with self._cond:
-                self._ticks.append(msg)
-                self._cond.notify_all()
+            self._ticks.append(msg)
+            self._cond.notify_all()
 
     def run_once(self, timeout: float = 0.1) -> bool:
         """Handle the next tick if one comes within ``timeout`` wall seconds."""
@@ -194,16 +227,20 @@ class LockstepFollower:
                 self._cond.wait(timeout)
             if not self._ticks:
                 return False
-            if self._base is None and self._ticks[-1].n > 1:
-                # joining a run under way: only the newest tick matters (the master, not yet
-                # waiting for us, may have flown on; older ticks are history)
-                tick = self._ticks[-1]
+            newest = self._ticks[-1]
+            if newest.instance != self.master:
+                # a master we have not followed yet (the first, or a restarted one): only its
+                # newest tick matters (it may have flown on before waiting for us)
+                if self.master and self.on_rejoin is not None:
+                    self.on_rejoin(newest.instance)
+                self.master, self.last_n, self._last_ack, self._base = newest.instance, 0, None, None
+                tick = newest
                 self._ticks.clear()
             else:
                 tick = self._ticks.pop(0)
         if tick.n <= self.last_n:  # a resent tick: repeat the ack if it was the last one
             if tick.n == self.last_n and self._last_ack is not None:
-                self.transport.publish(keys.clock(self.fleet, "ack"), encode(self._last_ack))
+                self._publish(self._last_ack)
             return True
         if self._base is None:  # joined mid-run: what was sent before we listened never comes
             self._rebase(tick)
@@ -217,16 +254,22 @@ class LockstepFollower:
             log.warning("lockstep: receive counts re-based at step %d (joined a run under way)", tick.n)
         if tick.t > self.clock.now():
             self.clock.set(tick.t)
+        self.last_t = max(self.last_t, tick.t)
         self.on_step(tick.t)
         nd = self.clock.next_due() if hasattr(self.clock, "next_due") else None
         ack = ClockAck(n=tick.n, endpoint=self.endpoint, sent=transmitted(self.out_links),
-                       next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd), instance=self.instance,
-                       t=self.clock.now(), src=self.endpoint, seq=tick.n)
-        self.transport.publish(keys.clock(self.fleet, "ack"), encode(ack))
+                       next_due=-1.0 if nd is None or not math.isfinite(nd) else float(nd),
+                       instance=self.instance, t=self.clock.now(), src=self.endpoint)
+        self._publish(ack)
         self.last_n, self._last_ack = tick.n, ack
         self.steps += 1
         self.last_tick_wall = time.monotonic()
         return True
+
+    def _publish(self, ack: ClockAck) -> None:
+        self._seq += 1
+        self.transport.publish(keys.clock(self.fleet, "ack"), encode(dataclasses.replace(ack, seq=self._seq),
+                                                                      self._signer))
 
     def _rebase(self, tick: ClockTick) -> None:
         self._base = {k: max(0, int(v) - self.in_links[k].received_from(tick.src)) for k, v in tick.sent.items()
@@ -236,43 +279,42 @@ class LockstepFollower:
         self._sub.close()
 
 
-MISMATCH_REALTIME_MASTER = ("the physical process runs --clock realtime and this process --clock lockstep: "
-                            "restart this one with --clock realtime (both processes need the same --clock)")
-MISMATCH_LOCKSTEP_MASTER = ("the physical process runs --clock lockstep and waits for this process, which runs "
-                            "--clock realtime: restart this one with --clock lockstep (both processes need the "
-                            "same --clock)")
+class TimeAnnouncer:
+    """Realtime mode: the master announces its clock (a tick ``n = 0`` nobody acks, signed)."""
+
+    def __init__(self, transport: Any, fleet: str, clock: Any, src: str, keyring: KeyRing | None = None) -> None:
+        self.transport, self.fleet, self.clock, self.src = transport, fleet, clock, src
+        self._signer = _signer(keyring, src)
+        self._seq = time.time_ns() // 1000
+
+    def publish(self) -> None:
+        self._seq += 1
+        self.transport.publish(keys.clock(self.fleet, "tick"),
+                               encode(ClockTick(n=0, sent={}, t=self.clock.now(), src=self.src, seq=self._seq),
+                                      self._signer))
 
 
-def publish_time(transport: Any, fleet: str, clock: Any, src: str, n: int = 0) -> None:
-    """Realtime mode: announce the clock (a tick nobody acks) so followers can align to it."""
-    transport.publish(keys.clock(fleet, "tick"), encode(ClockTick(n=n, sent={}, t=clock.now(), src=src, seq=n)))
-
-
-def follow_time(transport: Any, fleet: str, clock: Any, on_mismatch: Callable[[str], None] | None = None) -> Any:
-    """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time.  A tick
-    of a lockstep master (``n >= 1``) calls ``on_mismatch`` instead: it waits for an ack that a
-    realtime follower never sends."""
+def follow_time(transport: Any, fleet: str, clock: Any, keyring: KeyRing | None = None,
+                peer: str = "physical") -> Gate:
+    """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time (ticks
+    ``n = 0`` signed with ``peer``'s key).  Returns the gate (its counts)."""
+    gate = Gate(keyring, Limits())
 
     def on_tick(key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload)
-        except DecodeError:
-            return
-        if isinstance(msg, ClockTick):
-            if msg.n >= 1:
-                if on_mismatch is not None:
-                    on_mismatch(MISMATCH_LOCKSTEP_MASTER)
-                return
+        msg = gate.open(payload, (peer,))
+        if isinstance(msg, ClockTick) and msg.n == 0:
             clock.align(msg.t)
 
-    return transport.subscribe(keys.clock(fleet, "tick"), on_tick)
+    transport.subscribe(keys.clock(fleet, "tick"), on_tick)
+    return gate
 
 
 def watch_liveliness(transport: Any, keyexpr: str, on_change: Callable[[str, bool], None]) -> Any:
     """Call ``on_change(key, alive)`` as liveliness tokens matching ``keyexpr`` appear and go.
 
     Needs a zenoh transport (``transport.session``); returns the subscriber (undeclare it, or
-    close the transport, before exit)."""
+    close the transport, before exit).  A token is only a hint: anyone may hold one (the
+    authenticated presence is :mod:`bridge.presence`)."""
     import zenoh
 
     def cb(sample: Any) -> None:
@@ -310,6 +352,5 @@ def alive_roles(transport: Any, fleet: str = "*", timeout: float = 0.5) -> dict[
     return out
 
 
-__all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "watch_liveliness", "alive_roles", "link_id",
-           "publish_time", "follow_time",
-           "transmitted"]
+__all__ = ["ClockTick", "ClockAck", "LockstepMaster", "LockstepFollower", "TimeAnnouncer", "follow_time",
+           "watch_liveliness", "alive_roles", "link_id", "transmitted"]

@@ -111,12 +111,14 @@ def main(argv=None) -> int:
     env["OMP_NUM_THREADS"] = "1"
     py = sys.executable
     br = bridge_command()
+    # the tools find the operator's key of a run in runs/live/keys (the default) by themselves
+    kd = "" if out.resolve() == (Path.cwd() / "runs" / "live").resolve() else f" --keys {out / 'keys'}"
     print(f"live: {sc.scenario.name}: {args.flights} flights after {args.historical} historical demonstrations; "
           f"zenoh on {ep}, fleet {sc.scenario.fleet}, key {out / 'keys'}")
     print(f"live: in another terminal, while it runs:\n"
           f"live:   {br} watch 'dronetwin/**/actuation' --connect {ep}\n"
-          f"live:   {br} fault set air --loss 1 --connect {ep}    # partition: the DBS falls back\n"
-          f"live:   {br} fault clear air --connect {ep}\n"
+          f"live:   {br} fault set air --loss 1 --connect {ep}{kd}    # partition: the DBS falls back\n"
+          f"live:   {br} fault clear air --connect {ep}{kd}\n"
           f"live:   {br} stats --connect {ep}", flush=True)
     t0 = time.time()
     twin_lines, phys_lines = [], []

@@ -11,7 +11,6 @@ import argparse
 import json
 import signal
 import sys
-import threading
 import time
 
 from bridge.cliargs import Parser, nonneg_float, nonneg_int, positive_float, zenoh_options
@@ -54,7 +53,7 @@ def _check(sc, seed, keys_dir) -> int:
     print(sc.summary())
     from bridge.errors import ConfigError
 
-    from .process import auth_key, key_source
+    from .process import key_source, keyring
     from .world import make_world
 
     seed = sc.scenario.seed if seed is None else seed
@@ -65,13 +64,13 @@ def _check(sc, seed, keys_dir) -> int:
           f"hover-binding users {int((w.transfer_s > 2 * sc.clusters.radius_m / sc.dbs.ground_speed_mps).sum())}")
     src = key_source(sc, keys_dir)
     try:
-        auth_key(sc, keys_dir)
-        print(f"  authentication key: ok ({src})")
+        ring = keyring(sc, keys_dir, "physical")
+        print(f"  authentication keys: ok ({src}: {', '.join(ring.kids())})")
     except ConfigError as e:
         if keys_dir or sc.live.auth_key_file or "is not set" not in str(e):
             print(f"physical: error: {src}: {e}", file=sys.stderr)
             return 2
-        print(f"  authentication key: none given yet ({src} is not set; a run needs it, or --keys DIR from "
+        print(f"  authentication keys: none given yet ({src} is not set; a run needs them: --keys DIR from "
               f"`bridge keys new DIR`)")
     print("ok")
     return 0
@@ -90,13 +89,10 @@ def main(argv=None) -> int:
         except (FileNotFoundError, PolicyFileError) as e:
             print(f"physical: error: --onboard {e}", file=sys.stderr)
             return 2
-    from bridge.keys import liveliness
-    from bridge.lockstep import watch_liveliness
-
     from .process import PeerError, PhysicalProcess, StartError, open_endpoint
 
     try:
-        sc, transport, endpoints, clock, key = open_endpoint(
+        sc, transport, endpoints, clock, ring = open_endpoint(
             "physical", args.scenario, "physical", args.listen, args.connect, mode=args.mode, default_mode="router",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, echo=lambda s: print(s, flush=True))
@@ -106,32 +102,24 @@ def main(argv=None) -> int:
     except PeerError as e:
         print(e, file=sys.stderr)
         return 1
-    twin_alive = threading.Event()
 
-    def on_live(key_expr, alive):
-        if alive and not twin_alive.is_set():
-            print("physical: twin appeared", flush=True)
-            twin_alive.set()
-        elif not alive and twin_alive.is_set():
-            print("physical: twin disappeared", flush=True)
-            twin_alive.clear()
+    def on_twin(alive, instance):
+        print(f"physical: twin {'appeared' if alive else 'disappeared'}", flush=True)
 
     proc = None
     try:
-        watch_liveliness(transport, liveliness(sc.scenario.fleet, "twin"), on_live)
+        signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+        proc = PhysicalProcess(sc, transport, clock, args.out, onboard=args.onboard,
+                               lockstep=args.clock == "lockstep", flights=args.flights, historical=args.historical,
+                               echo=lambda s: print(s, flush=True), keys_=ring, on_twin=on_twin)
+        proc.presence.start()
         if args.wait_twin > 0:
             print(f"physical: listening on {', '.join(endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
                   f"{args.clock}); waiting up to {args.wait_twin:g} s for the twin", flush=True)
-            twin_alive.wait(args.wait_twin)
-            if not twin_alive.is_set():
+            if not proc.presence.wait(args.wait_twin):
                 print(f"physical: no twin appeared within {args.wait_twin:g} s: flying on the onboard controller "
                       f"(start `twin --scenario {args.scenario} --connect {(endpoints or ['ENDPOINT'])[0]}` to "
                       f"join)", flush=True)
-        signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
-        proc = PhysicalProcess(sc, transport, clock, args.out, onboard=args.onboard,
-                               lockstep=args.clock == "lockstep", twin_present=twin_alive.is_set,
-                               flights=args.flights, historical=args.historical,
-                               echo=lambda s: print(s, flush=True), key=key)
         t0 = time.time()
         summaries = proc.run()
         tw = sum(s["twin"] for s in summaries)

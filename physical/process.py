@@ -25,6 +25,7 @@ import logging
 import math
 import os
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
@@ -32,11 +33,12 @@ from typing import Any, Callable
 import numpy as np
 
 from bridge import keys
-from bridge.auth import Verifier, load_key
+from bridge.auth import ActuationRules, KeyRing, load_key
 from bridge.control import ControlAgent
 from bridge.link import FaultyLink
-from bridge.lockstep import LockstepMaster, link_id, publish_time
-from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport
+from bridge.lockstep import LockstepMaster, TimeAnnouncer, link_id
+from bridge.messages import Demonstration, Limits, RequestReport, Stamper, Telemetry, WindReport
+from bridge.presence import Presence
 
 from .dbs import Flight, OnboardController, expert_flight
 from .perception import Perception
@@ -69,7 +71,7 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
     connects to it, and waits up to
     ``connect_wait_s`` wall seconds for it).
 
-    Returns (scenario, transport, endpoints, clock, key); raises :class:`StartError` with a
+    Returns (scenario, transport, endpoints, clock, keyring); raises :class:`StartError` with a
     one-line message naming the file and key (bad input), or :class:`PeerError` when the
     endpoint to connect to never answers."""
     from bridge.errors import BridgeError, ConfigError
@@ -84,7 +86,7 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
     except ScenarioError as e:
         raise StartError(f"{prog}: error: {e}") from None
     try:
-        key = auth_key(sc, keys_dir)
+        key = keyring(sc, keys_dir, role)
     except ConfigError as e:
         raise StartError(f"{prog}: error: {key_source(sc, keys_dir)}: {e}") from None
     try:
@@ -126,7 +128,7 @@ class PeerError(Exception):
 
 
 def key_source(sc: Scenario, keys_dir: str | None = None) -> str:
-    """Where the authentication key comes from, for messages."""
+    """Where the authentication keys come from, for messages."""
     if keys_dir:
         return f"--keys {keys_dir}"
     if sc.live.auth_key_file:
@@ -134,18 +136,32 @@ def key_source(sc: Scenario, keys_dir: str | None = None) -> str:
     return f"{sc.path}: live.auth_key_env ({sc.live.auth_key_env})"
 
 
-def auth_key(sc: Scenario, keys_dir: str | None = None) -> bytes:
-    """The fleet's authentication key: ``--keys DIR`` (its key file, made by ``bridge keys new``),
-    else the scenario's ``live.auth_key_file`` (relative to the scenario), else the environment
-    variable ``live.auth_key_env``."""
-    from bridge.auth import key_file_in
+#: the key ids each process needs: its own to sign, and those of the roles it hears from
+ROLE_KEYS = {"physical": ("physical", "sensing", "twin", "operator"), "twin": ("twin", "physical", "operator")}
 
+
+def keyring(sc: Scenario, keys_dir: str | None = None, role: str = "physical") -> KeyRing:
+    """The process's keys: ``--keys DIR`` (one file per role, made by ``bridge keys new``), else
+    every role's key derived from the scenario's single secret (``live.auth_key_file``,
+    relative to the scenario, else the variable ``live.auth_key_env``).  Raises ConfigError
+    naming what is missing."""
     lv = sc.live
     if keys_dir:
-        return load_key(path=str(key_file_in(keys_dir)))
-    if lv.auth_key_file:
-        return load_key(path=str(Path(sc.path).parent / lv.auth_key_file))
-    return load_key(env=lv.auth_key_env)
+        ring = KeyRing.from_dir(keys_dir)
+    elif lv.auth_key_file:
+        ring = KeyRing.from_secret(load_key(path=str(Path(sc.path).parent / lv.auth_key_file)))
+    else:
+        ring = KeyRing.from_secret(load_key(env=lv.auth_key_env))
+    return ring.require(ROLE_KEYS[role])
+
+
+def limits_of(sc: Scenario) -> Limits:
+    """The ranges received messages are held to, from the scenario."""
+    from .observation import obs_dim
+
+    C = sc.clusters.count
+    return Limits(n_clusters=C, n_users=sc.users.count, obs_dim=obs_dim(C), n_stations=sc.wind.grid ** 2,
+                  area_m=sc.area.size_m)
 
 
 class PhysicalProcess:
@@ -154,7 +170,10 @@ class PhysicalProcess:
     def __init__(self, sc: Scenario, transport: Any, clock: Any, out_dir: str | Path, onboard=None,
                  lockstep: bool = True, twin_present: Callable[[], bool] | None = None, dbs: int = 0,
                  flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print,
-                 key: bytes | None = None):
+                 keys_: KeyRing | None = None, on_twin: Callable[[bool, str], None] | None = None):
+        """``keys_``: the process's KeyRing (default: :func:`keyring` of the scenario).  The twin
+        counts as present through :attr:`presence` (authenticated hellos), unless a
+        ``twin_present`` function is given.  ``on_twin(alive, instance)``: the twin came or went."""
         if sc.intent is None:
             raise ValueError("the physical process needs the physical-role scenario (the intent)")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -165,32 +184,45 @@ class PhysicalProcess:
         self.echo = echo
         self.n_flights = sc.live.flights if flights is None else flights
         self.n_hist = sc.live.historical_flights if historical is None else historical
+        ring = keys_ if keys_ is not None else keyring(sc)
+        limits = limits_of(sc)
         s = sc.scenario.seed
-        mk = lambda name, d, i: FaultyLink(name, d, link_spec(sc, name, d), clock, rng_seed=s * 16 + i,  # noqa: E731
-                                           transport=transport, endpoint="physical")
-        self.sense = mk("sensing", "up", 1)
-        self.back = mk("backhaul", "up", 2)
-        self.air_up = mk("air", "up", 3)
-        self.air_down = mk("air", "down", 4)  # receiving side of the twin's actuations
+        mk = lambda name, d, i, sign: FaultyLink(name, d, link_spec(sc, name, d), clock,  # noqa: E731
+                                                 rng_seed=s * 16 + i, transport=transport, endpoint="physical",
+                                                 keys=ring, sign=sign, limits=limits)
+        self.sense = mk("sensing", "up", 1, "sensing")  # the sensors to the DBS's own perception
+        self.back = mk("backhaul", "up", 2, "physical")
+        self.air_up = mk("air", "up", 3, "physical")
+        self.air_down = mk("air", "down", 4, None)  # receiving side of the twin's actuations
         self.links = [self.sense, self.back, self.air_up, self.air_down]
-        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock)
-        self.stamp = Stamper("physical", clock)
+        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock, alive=False,
+                                    keyring=ring)
+        self.stamp = Stamper("physical", clock, start=time.time_ns() // 1000)  # above a previous run's numbers
         self.perception = Perception(sc)
         self.onboard = OnboardController(onboard, sc.clusters.count)
-        self.verifier = Verifier(auth_key(sc) if key is None else key, clock, max_age=sc.live.actuation_max_age_s)
+        self.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=self.air_down.gate)
         self._inbox: dict[tuple[int, int], Any] = {}
         self._lock = threading.Lock()
         self.counters = Counter()
-        self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing)
-        self.air_down.subscribe(keys.actuation(self.fleet, dbs), self.verifier.guard(self._on_actuation))
-        self._twin_present = twin_present
-        self.lockstep = None
+        self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing, accept=("sensing",))
+        self.air_down.subscribe(keys.actuation(self.fleet, dbs), self.verifier.guard(self._on_actuation),
+                                accept=("twin",))
+        self.presence = Presence(transport, self.fleet, "physical", "twin", clock,
+                                 "lockstep" if lockstep else "realtime", ring, on_change=on_twin,
+                                 on_mismatch=lambda text: echo(f"physical: {text}"))
+        self.control.add_gate("hello", self.presence.gate)
+        self._twin_present = twin_present or self.presence.present
+        self.lockstep = self.announcer = None
         if lockstep:
             self.lockstep = LockstepMaster(transport, self.fleet, clock,
                                            out_links={link_id(l): l for l in (self.back, self.air_up)},
                                            in_links={link_id(self.air_down): self.air_down},
-                                           present=twin_present or (lambda: False), endpoint="physical",
-                                           on_slow=lambda text: echo(f"physical: {text}"))
+                                           present=self._twin_present, endpoint="physical",
+                                           on_slow=lambda text: echo(f"physical: {text}"), keyring=ring,
+                                           role="physical", peer="twin")
+            self.control.add_gate("clock", self.lockstep.gate)
+        else:
+            self.announcer = TimeAnnouncer(transport, self.fleet, clock, "physical", ring)
         self.summaries: list[dict] = []
 
     # ------------------------------------------------------------------ receiving
@@ -261,9 +293,7 @@ class PhysicalProcess:
         if self.lockstep is not None:
             self.lockstep.sync()
         else:  # realtime: announce the clock, wait for the wall clock
-            import time
-
-            publish_time(self.transport, self.fleet, self.clock, "physical")
+            self.announcer.publish()
             while self.clock.now() < t_next:
                 time.sleep(min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9))))
 
@@ -294,6 +324,7 @@ class PhysicalProcess:
         interval = lv.report_interval_s
         launch = self.clock.now() + history
         for fi in range(self.n_flights):
+            launch = self._catch_up(launch, history)
             world = make_world(sc, base + fi)
             f = Flight(fi, world, self.weights)
             self.perception.forget_before(fi)
@@ -330,13 +361,24 @@ class PhysicalProcess:
         self._advance(self.clock.now() + 5.0)  # let the last messages go out
         return self.summaries
 
+    def _catch_up(self, launch: float, history: float) -> float:
+        """Lockstep, between flights: a twin whose clock is ahead (it outlived an earlier
+        physical process) would find every actuation stale; start the next flight from its
+        time instead (time never goes back for the twin)."""
+        if self.lockstep is None or not self._twin_present():
+            return launch
+        ahead = self.presence.peer_t - (launch - history)
+        if ahead > 0:
+            self.clock.set(self.clock.now() + ahead)
+            self.echo(f"physical: the twin's clock is {ahead:.0f} s ahead (an earlier run): flying from its time")
+            return launch + ahead
+        return launch
+
     def _settle_sensing(self, wait_s: float = 10.0) -> None:
         """Wait until every `sensing` report this process has put on the wire has reached its
         own onboard perception (the loop goes through zenoh: without this, whether a zero-delay
         report is seen before a decision at the same instant would be a race)."""
-        import time
-
-        want = self.sense.count("transmitted_distinct")
+        want = self.sense.count("transmitted_intact")
         deadline = time.monotonic() + wait_s
         while self.sense.received_from("physical") < want and time.monotonic() < deadline:
             time.sleep(0.0002)
@@ -361,8 +403,9 @@ class PhysicalProcess:
 
     def _finish(self, f: Flight) -> dict:
         s = f.summary()
-        s["links"] = {link_id(l): {k: v for k, v in l.stats().items() if isinstance(v, (int, float))}
+        s["links"] = {link_id(l): {k: v for k, v in l.stats().items() if isinstance(v, (int, float)) or k == "rejected"}
                       for l in self.links}
+        s["plane"] = self.control.plane_stats()  # link control, clock and hello: accepted and refused
         s["auth"] = self.verifier.stats()
         self.summaries.append(s)
         with open(self.out / "flights.jsonl", "a") as fh:
@@ -376,6 +419,7 @@ class PhysicalProcess:
         return s
 
     def close(self) -> None:
+        self.presence.close()
         if self.lockstep is not None:
             self.lockstep.close()
         self.control.close()

@@ -81,8 +81,10 @@ class ZenohHarness:
 
     def settle(self, timeout: float = 10.0) -> None:
         target = self.send._c["transmitted"]
-        with self.cond:
-            ok = self.cond.wait_for(lambda: self.received() >= target, timeout)
+        deadline = time.monotonic() + timeout
+        with self.cond:  # a refused copy (a duplicate) notifies nobody: poll as well
+            while not (ok := self.received() >= target) and time.monotonic() < deadline:
+                self.cond.wait(0.005)
         assert ok, f"receiver saw {self.received()} of {target}"
 
     def drain(self) -> None:

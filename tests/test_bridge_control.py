@@ -56,7 +56,31 @@ def test_agent_set_clear_show_stats_in_memory():
     # garbage and wrong-key control messages are counted, never raised
     MemoryTransport(bus).publish(keys.link_control(FLEET, "air"), b"\x00garbage")
     MemoryTransport(bus).publish(keys.link_control(FLEET, "sensing"), encode(LinkControl(link="air", spec={})))
-    assert agent.counters["decode_errors"] == 1 and agent.counters["rejected"] >= 1
+    rej = agent.gate.rejected()
+    assert rej["checksum"] + rej["schema"] == 1 and agent.counters["rejected"] >= 1
+    agent.close()
+
+
+def test_agent_with_keys_applies_only_the_operators_commands():
+    """With a KeyRing, set / clear must carry the operator's tag (the twin's key, or none, is
+    refused and counted); show / stats may come unsigned (they only read)."""
+    from bridge.auth import KeyRing
+
+    ring = KeyRing.from_secret(b"s" * 32)
+    bus = MemoryBus()
+    clock = ManualClock()
+    up = FaultyLink("air", "up", None, clock, transport=MemoryTransport(bus))
+    agent = ControlAgent(MemoryTransport(bus), FLEET, [up], endpoint="physical", clock=clock, keyring=ring)
+    anyone = ControlClient(MemoryTransport(bus), FLEET)
+    assert anyone.set("air", {"up": LinkSpec(loss=1.0)}, wait=0.2) == [] and up.spec == LinkSpec()
+    assert [a.endpoint for a in anyone.show("air", wait=0.2)] == ["physical/air/up"]
+    op = ControlClient(MemoryTransport(bus), FLEET, keyring=ring)
+    assert [a.endpoint for a in op.set("air", {"up": LinkSpec(loss=1.0)}, wait=0.2)] == ["physical/air/up"]
+    assert up.spec == LinkSpec(loss=1.0)
+    twin_key = LinkControl(link="air", spec={"up": {}}, action="clear", src="twin", seq=10**15)
+    MemoryTransport(bus).publish(keys.link_control(FLEET, "air"), encode(twin_key, ring.signer("twin")))
+    assert up.spec == LinkSpec(loss=1.0)  # the twin's key is not the operator's
+    assert agent.gate.rejected()["unsigned"] >= 1 and agent.gate.rejected()["unknown_key"] == 1
     agent.close()
 
 
@@ -76,6 +100,17 @@ def test_control_applies_within_100ms_over_zenoh():
         assert worst < 0.1, worst
         agent.close()
         link.close()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def operator_keys(tmp_path_factory):
+    """The CLI signs fault set / clear with the operator's key, found through $DRONETWIN_KEYS."""
+    from bridge.auth import new_keys
+
+    d = new_keys(tmp_path_factory.mktemp("keys") / "k")
+    os.environ["DRONETWIN_KEYS"] = str(d)
+    yield d
+    os.environ.pop("DRONETWIN_KEYS", None)
 
 
 def _run(args, endpoint, timeout=30):

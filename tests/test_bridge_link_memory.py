@@ -112,7 +112,8 @@ def test_corruption_is_caught_by_checksum_and_counted():
 def test_duplication_counted_both_sides():
     send, recv, got = run(LinkSpec(duplicate=0.1), n=2000)
     s, r = send.stats(), recv.stats()
-    assert 150 < s["duplicated"] < 250 and r["duplicates"] == s["duplicated"] and len(got) == 2000 + s["duplicated"]
+    # each copy is counted and dropped: the application sees every message once
+    assert 150 < s["duplicated"] < 250 and r["duplicates"] == s["duplicated"] and len(got) == 2000
     # the lockstep barrier's one-counter read agrees with the full stats, duplicates not counted
     assert send.count("transmitted_distinct") == s["transmitted_distinct"] == 2000 < s["transmitted"]
     assert all(send.count(k) == s[k] for k in FaultyLink.COUNTERS) and recv.count("duplicates") == r["duplicates"]

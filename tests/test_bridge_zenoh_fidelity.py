@@ -95,7 +95,7 @@ def test_duplicates_and_reorders_at_configured_rates():
         r, s = h.recv.stats(), h.send.stats()
     lo, hi = stats.binom.interval(0.99, N, dup)
     assert lo <= s["duplicated"] <= hi and r["duplicates"] == s["duplicated"]
-    assert r["delivered"] == N + s["duplicated"]
+    assert r["delivered"] == N  # every copy counted as a duplicate and dropped
     # reorders: the count among first copies must lie in the central 99% of the model's replicas
     sim = _simulated_reorders(N, dt, spec)
     lo, hi = np.quantile(sim, [0.005, 0.995])

@@ -11,7 +11,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from bridge import keys
-from bridge.auth import Signer
+from bridge.auth import KeyRing, derive
 from bridge.clock import ManualClock
 from bridge.control import ControlAgent
 from bridge.faults import LinkSpec
@@ -28,7 +28,7 @@ EVERY_KEY = [keys.sensing(FLEET, "wind"), keys.backhaul(FLEET, "requests"), keys
 VALID = [encode(WindReport(1, 0.0, 1.0, 2.0, 3.0, seq=1)),
          encode(Demonstration(dbs=0, flight=1, world_seed=2, nodes=[0, 1], observations=[[0.5, 0.5]], actions=[1],
                               seq=2)),
-         encode(Actuation(dbs=0, flight=1, step=2, next_node=3, perception_t=1.0, tag=b"\x07" * 32, seq=3))]
+         encode(Actuation(dbs=0, flight=1, step=2, next_node=3, perception_t=1.0, seq=3))]
 
 
 @st.composite
@@ -75,30 +75,30 @@ def served():
         link.close()
 
 
+SEQ = iter(range(1000, 10**9))
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(payloads=st.lists(garbage(), min_size=1, max_size=3))
 def test_random_and_mutated_bytes_on_every_key_are_counted_and_service_continues(served, payloads):
+    """Every payload off the wire is accounted for (delivered, or refused by a counted cause),
+    nothing raises into zenoh, and the service goes on: a fresh valid message still passes."""
     a, b, link, agent, got = served
     before = link.stats()
-    agent_before = agent.counters["decode_errors"]
-    valid_before = before["delivered"]
-    bad = valid = 0
+    agent_before = agent.counters["received"]
     for payload in payloads:
-        # a body mutated under a recomputed CRC may still be a valid message: then it is delivered
-        try:
-            decode(payload)
-            valid += 1
-        except DecodeError:
-            bad += 1
         for key in EVERY_KEY:
             a.publish(key, payload)
-    # still serving: a valid message goes through
-    a.publish(keys.telemetry(FLEET, 0), encode(Telemetry(0, 0, 0, 0, 1.0, 2.0, 3.0, 4.0, seq=99)))
+    a.publish(keys.telemetry(FLEET, 0), encode(Telemetry(0, 0, 0, 0, 1.0, 2.0, 3.0, 4.0, seq=next(SEQ))))
     n = len(EVERY_KEY)
-    assert wait_for(lambda: link.stats()["delivered"] == valid_before + 1 + valid * n, timeout=10)
-    assert wait_for(lambda: link.stats()["decode_errors"] == before["decode_errors"] + bad * n, timeout=10)
-    assert wait_for(lambda: agent.counters["decode_errors"] == agent_before + bad, timeout=10)
-    assert b.callback_errors == 0 and link.stats()["callback_errors"] == 0
+    sent = len(payloads) * n + 1  # the link hears the whole fleet (a put on the liveliness key too)
+    assert wait_for(lambda: link.stats()["received"] == before["received"] + sent, timeout=10)
+    after = link.stats()
+    refused = sum(after["rejected"].values()) - sum(before["rejected"].values())
+    assert after["delivered"] - before["delivered"] + refused == sent
+    assert after["delivered"] > before["delivered"]  # the fresh telemetry
+    assert wait_for(lambda: agent.counters["received"] == agent_before + len(payloads), timeout=10)
+    assert b.callback_errors == 0 and after["callback_errors"] == 0
 
 
 def test_actuation_decodes_with_raw_zenoh_and_plain_msgpack():
@@ -112,9 +112,9 @@ def test_actuation_decodes_with_raw_zenoh_and_plain_msgpack():
             try:
                 wait_routed(a, keys.actuation(FLEET, 7))
                 clock = ManualClock(12.5)
-                link = FaultyLink("air", "down", LinkSpec(), clock, transport=a, endpoint="twin")
-                msg = Signer(key).sign(Stamper("twin", clock)(Actuation(dbs=7, flight=3, step=4, next_node=2,
-                                                                        perception_t=12.0)))
+                link = FaultyLink("air", "down", LinkSpec(), clock, transport=a, endpoint="twin",
+                                  keys=KeyRing.from_secret(key), sign="twin")
+                msg = Stamper("twin", clock)(Actuation(dbs=7, flight=3, step=4, next_node=2, perception_t=12.0))
                 link.send(keys.actuation(FLEET, 7), msg)
                 assert ev.wait(5)
             finally:
@@ -123,11 +123,14 @@ def test_actuation_decodes_with_raw_zenoh_and_plain_msgpack():
             raw.close()
     payload = box[0]
     d = msgpack.unpackb(payload)  # no bridge decoder involved
-    assert d["v"] == 1 and d["kind"] == "actuation" and d["dbs"] == 7 and d["next_node"] == 2
+    assert d["v"] == 2 and d["kind"] == "actuation" and d["dbs"] == 7 and d["next_node"] == 2
     assert d["seq"] == 1 and d["t"] == 12.5 and d["src"] == "twin" and d["perception_t"] == 12.0
     # checks documented in docs/protocol.md, done with the standard library only
     assert zlib.crc32(payload[:-4]).to_bytes(4, "big") == d["crc"] == payload[-4:]
-    assert hmac.new(key, payload[:-42], hashlib.sha256).digest() == d["tag"] == payload[-42:-10]
+    assert d["kid"] == "twin"
+    role_key = hmac.new(key, b"dronetwin-key:twin", hashlib.sha256).digest()  # the twin's key from the secret
+    assert role_key == derive(key, "twin")
+    assert hmac.new(role_key, payload[:-42], hashlib.sha256).digest() == d["tag"] == payload[-42:-10]
 
 
 def _raw_config(endpoint):

@@ -86,9 +86,9 @@ def test_check_validates_the_key(tmp_path):
     r = _cli("physical.cli", "--scenario", PAPER, "--check", environ=none)
     assert r.returncode == 0 and "none given yet" in r.stdout, r.stdout + r.stderr
     made = _cli("bridge.cli", "keys", "new", str(tmp_path / "k"))
-    assert made.returncode == 0 and (tmp_path / "k" / "fleet.key").is_file()
+    assert made.returncode == 0 and (tmp_path / "k" / "physical.key").is_file()
     r = _cli("physical.cli", "--scenario", PAPER, "--check", "--keys", str(tmp_path / "k"), environ=none)
-    assert r.returncode == 0 and "authentication key: ok" in r.stdout
+    assert r.returncode == 0 and "authentication keys: ok" in r.stdout
     again = _cli("bridge.cli", "keys", "new", str(tmp_path / "k"))
     assert again.returncode == 2 and "already there" in again.stderr
 

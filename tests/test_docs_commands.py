@@ -79,7 +79,8 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
     bridge = {c.split()[1] + (" " + c.split()[2] if c.split()[1] == "fault" else ""): c
               for c in commands(ROOT / "README.md") if c.startswith(".venv/bin/bridge") and "PORT" in c}
     assert set(bridge) == {"watch", "fault set", "fault clear", "stats"}, bridge
-    environ = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    # the tools find a demo's keys in runs/live/keys; this one's are elsewhere, named as a user would
+    environ = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", DRONETWIN_KEYS=str(tmp_path / "live" / "keys"))
     demo = Proc(["experiments.live", "--port", str(port), "--out", str(tmp_path / "live"), "--flights", "200",
                  "--historical", "12", "--warmup-epochs", "4", "--steps-per-epoch", "300", "--train-worlds", "64",
                  "--train-every", "100000"], environ)
@@ -87,9 +88,10 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
     try:
         line = demo.wait_for("zenoh on tcp/127.0.0.1:", timeout=60)
         assert f":{port}," in line
-        for cmd in bridge.values():  # the demo prints the README's commands with its port
-            assert cmd.replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in \
-                "\n".join(demo.lines).replace(".venv/bin/bridge", "bridge").replace(f"{BIN}/bridge", "bridge")
+        demo.wait_for("stats --connect", timeout=30)
+        printed = "\n".join(demo.lines).replace(".venv/bin/bridge", "bridge").replace(f"{BIN}/bridge", "bridge")
+        for cmd in bridge.values():  # the demo prints the README's commands with its port (and its keys)
+            assert cmd.replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in printed
         _, first = _wait_flight(demo, 0, lambda l: " twin 0 " not in l)  # the DBS follows the twin
 
         watch = subprocess.Popen(argv(bridge["watch"], **ep), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -99,7 +101,7 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
         watch.terminate()
         watch.wait(30)
 
-        r = subprocess.run(argv(bridge["fault set"], **ep), capture_output=True, text=True, timeout=60)
+        r = subprocess.run(argv(bridge["fault set"], **ep), capture_output=True, text=True, timeout=60, env=environ)
         assert r.returncode == 0, r.stdout + r.stderr
         acked = {l.split()[0] for l in r.stdout.splitlines() if " ok " in l}
         assert acked == {"physical/air/up", "physical/air/down", "twin/air/up", "twin/air/down"}, r.stdout
@@ -108,7 +110,7 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
         # the flight under way may still have had its actuations; a whole later one falls back
         i, part = _wait_flight(demo, n, lambda l: " twin 0 onboard " in l and " onboard 0 " not in l)
 
-        r = subprocess.run(argv(bridge["fault clear"], **ep), capture_output=True, text=True, timeout=60)
+        r = subprocess.run(argv(bridge["fault clear"], **ep), capture_output=True, text=True, timeout=60, env=environ)
         assert r.returncode == 0 and "4 endpoint(s) acknowledged" in r.stdout, r.stdout + r.stderr
         _wait_flight(demo, len(demo.lines), lambda l: " twin 0 " not in l)  # follows the twin again
 
@@ -179,7 +181,9 @@ def test_readme_hand_run_verbatim(user_dir):
     flights = (user_dir / "runs" / "physical" / "flights.jsonl").read_text().splitlines()
     assert len(flights) == 3
     assert any('"twin": 0' not in f for f in flights), twin_out[-2000:]
-    assert oct((user_dir / "runs" / "keys" / "fleet.key").stat().st_mode & 0o777) == "0o600"
+    made = sorted(p.name for p in (user_dir / "runs" / "keys").iterdir())
+    assert made == ["operator.key", "physical.key", "sensing.key", "twin.key"], made
+    assert all((user_dir / "runs" / "keys" / n).stat().st_mode & 0o777 == 0o600 for n in made)
 
 
 def test_two_host_run_through_a_standalone_router(user_dir):

@@ -40,7 +40,7 @@ import time, dataclasses, zenoh, sys
 sys.path.insert(0, {str(ROOT)!r})
 from bridge.transport import ZenohTransport, zenoh_config
 from bridge.messages import decode, encode, Actuation
-from bridge.auth import Signer
+from bridge.auth import SigningKey
 from bridge import keys
 got = []
 with ZenohTransport(zenoh_config(connect=["tcp/127.0.0.1:{port}"], mode="client")) as t:
@@ -52,10 +52,9 @@ with ZenohTransport(zenoh_config(connect=["tcp/127.0.0.1:{port}"], mode="client"
         for _ in range(3):
             t.publish(keys.actuation("{fleet}", 0), got[0])           # replay of a genuine one
         msg = decode(got[0])
-        bad = Signer(b"wrong-key-wrong-key-wrong-key!!!").sign(dataclasses.replace(msg, seq=msg.seq + 10**6,
-                                                                                    next_node=0))
+        bad = dataclasses.replace(msg, seq=msg.seq + 10**6, next_node=0)
         for _ in range(3):
-            t.publish(keys.actuation("{fleet}", 0), encode(bad))      # wrong key
+            t.publish(keys.actuation("{fleet}", 0), encode(bad, SigningKey("twin", b"wrong-key-wrong-key-wrong-key!!!")))
         time.sleep(0.5)
     print("forged", len(got) > 0, flush=True)
 """

@@ -60,9 +60,11 @@ def _feed(sc_phys, tr, clock, n_demos):
 
 
 def _enc(msg):
+    """As the physical process sends it: signed with the physical role's key."""
+    from bridge.auth import KeyRing
     from bridge.messages import encode
 
-    return encode(msg)
+    return encode(msg, KeyRing.from_secret(bytes.fromhex(KEY[4:])).signer("physical"))
 
 
 def _twin_run(tmp_path, name, intent_line, demos_from):
@@ -79,7 +81,7 @@ def _twin_run(tmp_path, name, intent_line, demos_from):
     phys_tr.subscribe(keys.actuation("test", "*"), lambda k, p: out.append(p))
     torch.manual_seed(0)
     tw = TwinProcess(sc_twin, twin_tr, clock, tmp_path / name, lockstep=False, config=_small_cfg(), seed=0,
-                     min_demos=2, echo=lambda s: None)
+                     min_demos=2, echo=lambda s: None, seq_start=1)
     try:
         clock.set(1.0)
         before = [p.detach().clone() for p in tw.trainer.model.parameters()]
@@ -125,6 +127,68 @@ def test_demo_store_survives_a_torn_write_and_dedupes(tmp_path):
     assert s2.append({"dbs": 0, "flight": 3, "world_seed": 9, "obs": [[1.0]], "actions": [0], "masks": [[1]]})
     s2.close()
     assert [r["flight"] for r in DemoStore(p).records] == [1, 2, 3]
+
+
+def _rec(i, width=4):
+    return {"dbs": 0, "flight": i, "world_seed": 100 + i, "obs": [[0.1 * i] * width] * 3, "actions": [1, 2, 0],
+            "masks": [[1] * 6] * 3}
+
+
+def test_demo_store_keeps_every_intact_record_past_a_damaged_one(tmp_path):
+    """One flipped byte in the middle of demos.bin (or garbage inside it) costs that record only:
+    the store resynchronises past it, keeps the 299 others, moves the damaged bytes aside (never
+    deleted, with their offsets) and says so in one line; a record of the wrong width is damage
+    too."""
+    import json
+
+    p = tmp_path / "demos.bin"
+    s = DemoStore(p)
+    for i in range(300):
+        assert s.append(_rec(i))
+        if i == 74:
+            at = p.stat().st_size  # a boundary between two records
+    s.close()
+    data = bytearray(p.read_bytes())
+    size = len(data)
+    data[size // 2] ^= 0x40  # one flipped byte in the middle
+    data[at:at] = b"\xff" * 8192  # and a stretch of garbage between two records further up
+    p.write_bytes(bytes(data))
+    lines = []
+    s2 = DemoStore(p, check=lambda r: all(len(o) == 4 for o in r["obs"]), warn=lines.append)
+    kept = [r["flight"] for r in s2.records]
+    assert len(kept) == 299 and len(set(kept)) == 299 and set(range(300)) - set(kept) != set()
+    assert len(lines) == 1 and "2 damaged stretch(es)" in lines[0] and "299 intact records kept" in lines[0]
+    aside = next(tmp_path.glob("demos.bin.damaged-*[0-9]"))
+    index = json.loads(aside.with_name(aside.name + ".json").read_text())
+    assert sum(b - a for a, b in index["spans"]) == aside.stat().st_size > 8192  # every damaged byte kept
+    assert s2.append(_rec(1000))
+    s2.close()
+    again = []
+    s3 = DemoStore(p, warn=again.append)  # the repaired file is clean now
+    assert not again and [r["flight"] for r in s3.records] == kept + [1000]
+    s3.close()
+    s4 = DemoStore(p, check=lambda r: all(len(o) == 5 for o in r["obs"]), warn=again.append)  # other width
+    assert s4.records == [] and len(again) == 1 and "0 intact records kept" in again[0]
+    s4.close()
+
+
+def test_demo_store_converts_the_earlier_format_keeping_the_original(tmp_path):
+    import struct
+
+    import msgpack
+
+    p = tmp_path / "demos.bin"
+    with open(p, "wb") as fh:  # the format before per-record checksums
+        for i in range(3):
+            body = msgpack.packb(_rec(i), use_bin_type=True)
+            fh.write(struct.pack(">I", len(body)) + body)
+    original = p.read_bytes()
+    lines = []
+    s = DemoStore(p, warn=lines.append)
+    assert [r["flight"] for r in s.records] == [0, 1, 2] and "converted" in lines[0]
+    assert (tmp_path / "demos.bin.v1").read_bytes() == original
+    s.close()
+    assert [r["flight"] for r in DemoStore(p).records] == [0, 1, 2]
 
 
 def test_mirror_predicts_state_at_decision_time(tmp_path):

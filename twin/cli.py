@@ -65,15 +65,13 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import dataclasses
 
-    from bridge.keys import liveliness
-    from bridge.lockstep import watch_liveliness
     from learning.gail import GAILConfig
     from physical.process import PeerError, StartError, open_endpoint
 
     from .process import TwinProcess
 
     try:
-        sc, transport, connect, clock, key = open_endpoint(
+        sc, transport, connect, clock, ring = open_endpoint(
             "twin", args.scenario, "twin", args.listen, args.connect, mode=args.mode, default_mode="client",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, connect_wait_s=args.wait_physical, echo=lambda s: print(s, flush=True))
@@ -91,21 +89,16 @@ def main(argv=None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())
-    seen = {"physical": False}
-
-    def on_live(key_expr, alive):
-        if alive != seen["physical"]:
-            seen["physical"] = alive
-            print(f"twin: physical {'appeared' if alive else 'disappeared'}", flush=True)
+    def on_physical(alive, instance):
+        print(f"twin: physical {'appeared' if alive else 'disappeared'}", flush=True)
 
     proc = None
     try:
-        watch_liveliness(transport, liveliness(sc.scenario.fleet, "physical"), on_live)
         proc = TwinProcess(sc, transport, clock, args.state, lockstep=args.clock == "lockstep", config=cfg,
                            seed=args.seed, min_demos=args.min_demos, epochs_per_train=args.epochs_per_train,
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
                            max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
-                           echo=lambda s: print(s, flush=True), key=key)
+                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)
@@ -114,8 +107,10 @@ def main(argv=None) -> int:
             return 2
         if proc.trainer.epoch > 0:
             proc.checkpoint()
+        import json
+
         print(f"twin: stopped; epochs {proc.trainer.epoch}, demonstrations {len(proc.store)}, "
-              f"actuations {proc.counters['actuations']}", flush=True)
+              f"actuations {proc.counters['actuations']}; refused {json.dumps(proc.refusals())}", flush=True)
     finally:
         if proc is not None:
             proc.close()

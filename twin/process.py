@@ -32,14 +32,15 @@ from typing import Any, Callable
 
 
 from bridge import keys
-from bridge.auth import Signer
+from bridge.auth import KeyRing
 from bridge.control import ControlAgent
 from bridge.link import FaultyLink
 from bridge.lockstep import LockstepFollower, follow_time, link_id
 from bridge.messages import Actuation, Demonstration, RequestReport, Stamper, Telemetry, WindReport
+from bridge.presence import Presence
 from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
-from physical.process import auth_key, link_spec
+from physical.process import keyring, limits_of, link_spec
 
 from .mirror import Mirror
 from .store import DemoStore
@@ -62,7 +63,12 @@ class TwinProcess:
                  config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
                  epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
-                 dbs: int = 0, key: bytes | None = None):
+                 dbs: int = 0, keys_: KeyRing | None = None,
+                 on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None):
+        """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
+        ``on_physical(alive, instance)``: the physical process came or went (authenticated).
+        ``seq_start``: the first actuation sequence number (default: above the persisted one and
+        the wall clock in microseconds, so no receiver takes a restarted twin's for replays)."""
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -74,17 +80,22 @@ class TwinProcess:
         self.epochs_per_train, self.train_every_s = epochs_per_train, train_every_s
         self.checkpoint_every, self.max_epochs = checkpoint_every, max_epochs
         self.warmup_epochs = warmup_epochs
+        ring = keys_ if keys_ is not None else keyring(sc, role="twin")
+        limits = limits_of(sc)
         s = sc.scenario.seed
-        mk = lambda name, d, i: FaultyLink(name, d, link_spec(sc, name, d), clock, rng_seed=s * 16 + i,  # noqa: E731
-                                           transport=transport, endpoint="twin")
-        self.back = mk("backhaul", "up", 8)  # receiving side
-        self.air_up = mk("air", "up", 9)  # receiving side
-        self.air_down = mk("air", "down", 10)  # sending side: actuations
+        mk = lambda name, d, i, sign: FaultyLink(name, d, link_spec(sc, name, d), clock,  # noqa: E731
+                                                 rng_seed=s * 16 + i, transport=transport, endpoint="twin",
+                                                 keys=ring, sign=sign, limits=limits)
+        self.back = mk("backhaul", "up", 8, None)  # receiving side
+        self.air_up = mk("air", "up", 9, None)  # receiving side
+        self.air_down = mk("air", "down", 10, "twin")  # sending side: actuations
         self.links = [self.back, self.air_up, self.air_down]
-        # the liveliness token is declared last, once every subscription is in place
-        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False)
+        # the presence (token and hellos) starts last, once every subscription is in place
+        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False,
+                                    keyring=ring)
         self.mirror = Mirror(sc)
-        self.store = DemoStore(self.state_dir / "demos.bin")
+        self.limits = limits
+        self.store = DemoStore(self.state_dir / "demos.bin", check=self._record_ok, warn=echo)
         self.trainer = GailTrainer(sc, config or GAILConfig(), seed=seed)
         self.counters = Counter()
         self._pending: dict[tuple[int, int], Telemetry] = {}
@@ -96,26 +107,35 @@ class TwinProcess:
         self.quiet_s = 10.0
         self._metrics_fh = None
         self._restore()
-        self.signer = Signer(auth_key(sc) if key is None else key)
-        self.stamp = Stamper("twin", clock, start=self._read_seq() + 1)
-        self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report)
-        self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry)
-        self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo)
+        # above any number an earlier twin used (persisted), and time-based for a lost state
+        self.stamp = Stamper("twin", clock, start=seq_start if seq_start is not None
+                             else max(self._read_seq() + 1, time.time_ns() // 1000))
+        self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report, accept=("physical",))
+        self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry, accept=("physical",))
+        self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo, accept=("physical",))
         self.follower = None
         self._stop = threading.Event()
         self.mismatch: str | None = None
         self._run_stop: threading.Event | None = None
         if not lockstep and hasattr(clock, "align"):
-            follow_time(transport, self.fleet, clock, on_mismatch=self._on_mismatch)
+            self.control.add_gate("clock", follow_time(transport, self.fleet, clock, ring, peer="physical"))
         if lockstep:
             self.follower = LockstepFollower(transport, self.fleet, clock,
                                              out_links={link_id(self.air_down): self.air_down},
                                              in_links={link_id(self.back): self.back,
                                                        link_id(self.air_up): self.air_up},
-                                             on_step=self.step, endpoint="twin", on_mismatch=self._on_mismatch)
+                                             on_step=self.step, endpoint="twin", keyring=ring, role="twin",
+                                             peer="physical", on_rejoin=self._on_rejoin)
+            self.control.add_gate("clock", self.follower.gate)
         self._thread = None
-        if hasattr(transport, "declare_token"):
-            transport.declare_token(keys.liveliness(self.fleet, "twin"))
+        self.presence = Presence(transport, self.fleet, "twin", "physical", clock,
+                                 "lockstep" if lockstep else "realtime", ring, on_change=on_physical,
+                                 on_mismatch=self._on_mismatch)
+        self.control.add_gate("hello", self.presence.gate)
+        self.presence.start()
+
+    def _on_rejoin(self, instance: str) -> None:
+        self.echo(f"twin: a new physical process ({instance}): following it from its next step")
 
     def _on_mismatch(self, text: str) -> None:
         """The physical process runs the other clock: say so once and stop serving."""
@@ -124,6 +144,13 @@ class TwinProcess:
             self._stop.set()
             if self._run_stop is not None:
                 self._run_stop.set()
+
+    def _record_ok(self, rec: dict) -> bool:
+        """A stored record is sound if it is a demonstration this scenario's twin could have
+        accepted (the same checks as on the wire)."""
+        Demonstration(dbs=rec["dbs"], flight=rec["flight"], world_seed=rec["world_seed"], nodes=rec["actions"],
+                      observations=rec["obs"], actions=rec["actions"], masks=rec["masks"]).validate(self.limits)
+        return True
 
     # ------------------------------------------------------------------ persistence
     def _ckpt_dir(self) -> Path:
@@ -217,7 +244,6 @@ class TwinProcess:
             a = int(self.trainer.policy_act(obs, mask)[0])
             msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
                                        perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
-            msg = self.signer.sign(msg)
             self._write_seq(msg.seq)
             self.air_down.send(keys.actuation(self.fleet, tel.dbs), msg)
             self._answered.add((flight, step))
@@ -300,7 +326,14 @@ class TwinProcess:
             else:
                 stop.wait(0.2)
 
+    def refusals(self) -> dict:
+        """Every payload this process refused, by gate and cause (links, control, clock, hello)."""
+        out = {link_id(l): l.gate.rejected() for l in self.links}
+        out.update({name: g["rejected"] for name, g in self.control.plane_stats().items()})
+        return out
+
     def close(self) -> None:
+        self.presence.close()
         if self.follower is not None:
             self.follower.close()
         self.control.close()
