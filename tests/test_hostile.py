@@ -214,6 +214,7 @@ attacks = {{
                                    crc(m("telemetry", "physical", **{{**tel, "node": 99}})), os.urandom(64)],
     keys.clock(F, "tick"): lambda: [crc(m("clock_tick", "physical", n=3, sent={{"air/up": "x"}}, instance="")),
                                     fake(m("clock_tick", "physical", n=10**6, sent={{"air/up": 1 << 39}}, instance="z")),
+                                    fake({{**m("clock_tick", "physical", n=7, sent={{}}, instance="z"), "t": 1e9}}),
                                     os.urandom(48)],
     keys.clock(F, "ack"): lambda: [crc(m("clock_ack", "twin", n=1, endpoint="twin", sent={{"air/down": "bad"}},
                                          next_due=-1.0, instance="")),
@@ -298,6 +299,32 @@ def test_a_forger_steers_nothing_loses_nothing_stalls_nothing(tmp_path):
     refused = json.loads(stopped.split("refused ", 1)[1])
     assert refused["air/up"]["unsigned"] > 0 and refused["air/up"]["bad_tag"] > 0  # telemetry, demos
     assert sum(refused["clock"].values()) > 0 and refused["hello"]["bad_tag"] > 0  # ticks, an impostor physical
+
+
+def test_an_impostors_twin_token_makes_nobody_wait(tmp_path):
+    """No twin, but a third session holding `alive/twin` (and sending made-up hellos): the DBS
+    does not wait for actuations nobody will send; it decides on board at once, every flight."""
+    sc = write_scenario(tmp_path, fleet=FLEET)
+    port = free_port()
+    e = env()
+    ph = physical(sc, tmp_path / "phys", port, e, 3, "--wait-twin", "15", "--historical", "0")
+    forger = None
+    try:
+        ph.wait_for("listening on", timeout=60)
+        forger = subprocess.Popen([sys.executable, "-c", FORGER.format(root=str(ROOT), fleet=FLEET, port=port,
+                                                                      duration=60)],
+                                  cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert forger.stdout.readline().strip() == "forger up"  # its token is there while the DBS waits
+        assert ph.wait(120) == 0
+        assert ph.count("no twin appeared") == 1 and ph.count("twin appeared") == 1  # only the 'no twin' line
+    finally:
+        ph.stop()
+        if forger is not None:
+            forger.kill()
+            forger.communicate(timeout=30)
+    fl = flights(tmp_path / "phys")
+    assert len(fl) == 3 and all(f["twin"] == 0 for f in fl)
+    assert max(d["waited"] for f in fl for d in f["decisions"]) == 0.0
 
 
 def test_a_new_physical_process_on_the_same_port_flies_with_the_twin_still_up(tmp_path):
