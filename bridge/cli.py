@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     fset.add_argument("--rate-bytes", type=number, help="rate limit, bytes per scenario second")
     fset.add_argument("--queue-limit", type=int, help="maximum messages in flight")
     fset.add_argument("--partition", action="store_true", help="deliver nothing")
+    fset.add_argument("--contact-period", type=number, metavar="S",
+                      help="intermittent connectivity: a contact window opens every S scenario seconds")
+    fset.add_argument("--contact-window", type=number, metavar="S",
+                      help="length of each contact window (messages sent outside one wait for the next)")
 
     fclear = fsub.add_parser("clear", parents=[common], help="restore a link's scenario faults",
                              description="Restore a link's fault spec to each endpoint's scenario spec.")
@@ -144,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
 def spec_from_args(args: argparse.Namespace) -> LinkSpec:
     mapping: dict[str, Any] = {}
     for name in ("delay", "jitter", "delay_dist", "pareto_alpha", "loss", "corrupt", "duplicate", "rate_msgs",
-                 "rate_bytes", "queue_limit"):
+                 "rate_bytes", "queue_limit", "contact_period", "contact_window"):
         value = getattr(args, name)
         if value is not None:
             mapping[name] = value

@@ -46,7 +46,8 @@ class LinkSpec:
     """Faults of one link direction. All times are scenario seconds. Defaults: a perfect link.
 
     Pipeline per message: partition -> Bernoulli loss -> Gilbert-Elliott loss -> value noise
-    -> encode -> corruption -> queue limit -> rate limit -> delay (+jitter) -> duplication.
+    -> encode (and sign) -> corruption -> queue limit -> rate limit -> contact window -> delay
+    (+jitter) -> duplication.
     """
 
     delay: float = 0.0
@@ -85,6 +86,14 @@ class LinkSpec:
     """Maximum messages in flight (scheduled, not yet delivered); 0: unlimited. Overflow is dropped."""
     partition: bool = False
     """Deliver nothing while true."""
+    contact_period: float = 0.0
+    """Intermittent connectivity (0: always connected): the link is up for ``contact_window``
+    scenario seconds at the start of every ``contact_period``, counted from the link's time
+    origin (:attr:`bridge.link.FaultyLink.time_origin`; the physical process sets it to each
+    flight's launch), and always before it.  A message sent while it is down waits (store and forward) and leaves
+    when the next window opens, then takes its delay."""
+    contact_window: float = 0.0
+    """Length of each contact window (s), at most ``contact_period``."""
 
     def __post_init__(self) -> None:
         dist = self.delay_dist or ("uniform" if self.jitter > 0 else "constant")
@@ -96,7 +105,8 @@ class LinkSpec:
         _validate(self, "spec")
         defaults = _DEFAULTS or {}
         clean = bool(defaults) and all(getattr(self, k) == v for k, v in defaults.items())
-        timing = self.delay > 0 or self.jitter > 0 or self.rate_msgs > 0 or self.rate_bytes > 0
+        timing = self.delay > 0 or self.jitter > 0 or self.rate_msgs > 0 or self.rate_bytes > 0 or \
+            self.contact_period > 0
         object.__setattr__(self, "_clean", clean)
         object.__setattr__(self, "_timing", timing)
 
@@ -124,6 +134,13 @@ class LinkSpec:
             if value != getattr(default, f.name):
                 out[f.name] = dict(value) if f.name == "noise" else value
         return out
+
+    def next_open(self, t: float) -> float:
+        """The first time >= ``t`` (counted from the time origin) the link is up."""
+        if self.contact_period <= 0 or t < 0:  # before the origin: up (the DBS at its base)
+            return t
+        k, into = divmod(t, self.contact_period)
+        return t if into < self.contact_window else (k + 1) * self.contact_period
 
     def spec_hash(self) -> str:
         """Short stable hash of the spec (acknowledged by endpoints)."""
@@ -156,7 +173,7 @@ _DEFAULTS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(LinkS
 _DEFAULTS["delay_dist"] = "constant"
 
 _FLOAT_FIELDS = {"delay", "jitter", "pareto_alpha", "loss", "ge_p", "ge_r", "ge_h", "ge_k", "corrupt",
-                 "duplicate", "rate_msgs", "rate_bytes"}
+                 "duplicate", "rate_msgs", "rate_bytes", "contact_period", "contact_window"}
 _PROB_FIELDS = {"loss", "ge_p", "ge_r", "ge_h", "ge_k", "corrupt", "duplicate"}
 _BOOL_FIELDS = {"reorder", "partition"}
 
@@ -207,7 +224,10 @@ def _validate(spec: LinkSpec, where: str) -> None:
         value = getattr(spec, name)
         if not 0.0 <= value <= 1.0:
             raise ConfigError(f"{where}.{name}: must be a probability in [0, 1], got {value!r}")
-    for name in ("delay", "jitter", "rate_msgs", "rate_bytes"):
+    if spec.contact_period > 0 and not 0 < spec.contact_window <= spec.contact_period:
+        raise ConfigError(f"{where}.contact_window: must be in (0, contact_period = {spec.contact_period}], got "
+                          f"{spec.contact_window!r}")
+    for name in ("delay", "jitter", "rate_msgs", "rate_bytes", "contact_period", "contact_window"):
         if getattr(spec, name) < 0:
             raise ConfigError(f"{where}.{name}: must be >= 0, got {getattr(spec, name)!r}")
     if spec.pareto_alpha <= 0:

@@ -114,6 +114,8 @@ class FaultyLink:
         self._ages: collections.deque = collections.deque(maxlen=_SAMPLES)
         self._c = collections.Counter()
         self._signer = keys.signer(sign) if sign else None
+        self.time_origin = 0.0
+        """Scenario time from which contact windows are counted (see LinkSpec.contact_period)."""
         self.gate = Gate(keys, limits, counters=self._c, lock=self._lock)
         self._manual = isinstance(clock, ManualClock)
         if self._manual:
@@ -241,6 +243,8 @@ class FaultyLink:
                  (len(payload) / spec.rate_bytes if spec.rate_bytes > 0 else 0.0)
             depart = max(now, self._busy_until) + tx
             self._busy_until = depart
+        if spec.contact_period > 0:  # store and forward: wait for the next contact window
+            depart = self.time_origin + spec.next_open(depart - self.time_origin)
         due = depart + self._sample_delay(spec)
         if not spec.reorder:
             due = max(due, self._last_due)

@@ -20,11 +20,35 @@ import numpy as np
 from .world import Params, View, WindField, cluster_sites, user_rates
 
 
+def information_time(t, spec, report_interval_s: float, history_s: float):
+    """The flight-local time of the newest sensor report an observer holds at flight-local
+    times ``t`` (array), when reports are made every ``report_interval_s`` from
+    ``-history_s`` and reach it through a link of :class:`bridge.faults.LinkSpec` ``spec``:
+    its base delay, and its contact windows counted from launch (up before launch, at the
+    base; after it, a report made while the link is down leaves when the next window opens).  None for ``spec``: a perfect link.
+
+    This is what a live perception built from the reports that arrived holds (jitter, loss
+    and noise aside): the offline environments use it to give a policy the view it will have
+    live (the persistence snapshot at this time)."""
+    t = np.asarray(t, dtype=float)
+    delay = 0.0 if spec is None else spec.delay
+    u = t - delay  # the newest report time that could have arrived
+    if spec is not None and spec.contact_period > 0:
+        period, window = spec.contact_period, spec.contact_window
+        k, into = np.divmod(u, period)
+        # before launch (at the base) or in a window: everything up to u has left; in a
+        # blackout: what was made before the end of the last window (the rest waits)
+        u = np.where((u < 0) | (into < window), u, k * period + window - 1e-9)
+    step = np.floor((u + history_s) / report_interval_s)
+    return np.maximum(-history_s + step * report_interval_s, -history_s)
+
+
 @dataclass
 class _FlightKnowledge:
     wind: dict = field(default_factory=dict)  # station -> (t, u, v)
     wind_hist: dict = field(default_factory=dict)  # station -> [sum_u, sum_v, n]
     requests: dict = field(default_factory=dict)  # (cluster, user) -> (t_u, bits)
+    heard: dict = field(default_factory=dict)  # (cluster, user) -> report time of its announcement
     newest_t: float = -np.inf
 
 
@@ -69,8 +93,25 @@ class Perception:
         with self._lock:
             k = self._k(flight)
             for u, tu, b in zip(users, times, sizes):
-                k.requests[(int(cluster), int(u))] = (float(tu), float(b))
+                key = (int(cluster), int(u))
+                k.requests[key] = (float(tu), float(b))
+                k.heard.setdefault(key, float(t))
             k.newest_t = max(k.newest_t, t)
+
+    def flight_log(self, flight: int) -> dict[int, list[tuple[float, float]]]:
+        """Every request heard of a flight, per cluster: (request time, time it was heard)."""
+        with self._lock:
+            k = self._flights.get(int(flight))
+            if k is None:
+                return {}
+            out: dict[int, list[tuple[float, float]]] = {}
+            for (c, u), (tu, _) in k.requests.items():
+                out.setdefault(c, []).append((tu, k.heard.get((c, u), tu)))
+            return out
+
+    def flights(self) -> list[int]:
+        with self._lock:
+            return sorted(self._flights)
 
     def newest(self, flight: int) -> float:
         """Scenario time (flight-local) of the newest report heard for a flight."""

@@ -325,6 +325,7 @@ class PhysicalProcess:
         launch = self.clock.now() + history
         for fi in range(self.n_flights):
             launch = self._catch_up(launch, history)
+            self.sense.time_origin = launch  # the sensing link's contact windows count from launch
             world = make_world(sc, base + fi)
             f = Flight(fi, world, self.weights)
             self.perception.forget_before(fi)

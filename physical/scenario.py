@@ -82,6 +82,17 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "peak_spread_s": _f(300.0, "Std of request times around their cluster's peak time", "s", 0.0, 1e6),
         "announce_lead_s": _f(900.0, "Mean of the exponential lead time between a request's announcement "
                               "and its time t_u", "s", 0.0, 1e7),
+        "peak_pattern": _f("per_flight", "How a cluster's request peak is drawn: per_flight (uniform in "
+                           "[0.1 T, 0.9 T], anew each realisation) or recurring (the cluster's typical time, "
+                           "peak_times_s, plus a per-flight jitter of std peak_jitter_s: a pattern to learn)",
+                           t=str, choices=("per_flight", "recurring")),
+        "peak_times_s": Field(list, [], "Recurring pattern: each cluster's typical peak time (empty: drawn "
+                              "from pattern_seed, uniform in [0.1 T, 0.9 T], like the cluster sites)", "s",
+                              item_type=float),
+        "pattern_seed": _f(11, "Recurring pattern: seed of the typical peak times when peak_times_s is empty",
+                           t=int, lo=0),
+        "peak_jitter_s": _f(0.0, "Recurring pattern: std of a cluster's peak around its typical time, per "
+                            "realisation", "s", 0.0, 1e6),
     },
     "radio": {
         "altitude_m": _f(50.0, "DBS altitude H (Table I)", "m", 1.0, 10_000.0),
@@ -223,6 +234,7 @@ class Scenario:
             merged = secs[sec].as_dict()
             merged.update(vals)
             secs[sec] = Section(_validate_table(self.path, sec, merged, SCHEMA[sec]))
+        _check_pattern(self.path, secs)
         intent = self.intent
         if weights is not None:
             if self.role != "physical":
@@ -334,6 +346,17 @@ def _check_intent(file, table, n_clusters) -> dict:
     return vals
 
 
+def _check_pattern(file, sections) -> None:
+    """A recurring pattern's typical peak times: one per cluster, inside the horizon."""
+    times = sections["users"].peak_times_s
+    n, horizon = sections["clusters"].count, sections["dbs"].horizon_s
+    if times and len(times) != n:
+        raise ScenarioError(file, "users.peak_times_s", f"expected {n} times (one per cluster), got {len(times)}")
+    for i, t in enumerate(times):
+        if not 0.0 <= t <= horizon:
+            raise ScenarioError(file, f"users.peak_times_s[{i}]", f"{t} is outside [0, dbs.horizon_s = {horizon}]")
+
+
 def _parse_events(file, events, n_clusters) -> tuple:
     if not isinstance(events, list):
         raise ScenarioError(file, "events", "expected an array of tables [[events]]")
@@ -389,6 +412,7 @@ def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> S
             raise _unknown(file, name, name, known_top)
     sections = {name: Section(_validate_table(file, name, doc.get(name, {}), schema)) for name, schema in SCHEMA.items()}
     n = sections["clusters"].count
+    _check_pattern(file, sections)
     events = _parse_events(file, doc.get("events", []), n)
     raw_links = doc.get("links", {})
     links = _parse_links(file, raw_links)
@@ -421,7 +445,8 @@ def cluster_variant(sc: Scenario, n_clusters: int) -> Scenario:
     if not 1 <= n_clusters <= sc.clusters.count:
         raise ScenarioError(sc.path, "clusters.count", f"a variant needs 1..{sc.clusters.count} clusters")
     weights = None if sc.intent is None else sc.intent.weights[:n_clusters]
-    return sc.with_overrides(weights=weights, clusters={"count": n_clusters})
+    peaks = sc.users.peak_times_s[:n_clusters]  # the first n clusters' typical peaks (empty: drawn alike)
+    return sc.with_overrides(weights=weights, clusters={"count": n_clusters}, users={"peak_times_s": peaks})
 
 
 def load_or_exit(prog: str, path: str | Path, role: str = "physical") -> Scenario:

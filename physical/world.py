@@ -213,6 +213,16 @@ def user_rates(sc: Scenario, user_xy, centers_of_user, zeta_los, zeta_nlos) -> n
     return model.achievable_rate(p_los, snr_los, snr_nlos, r.bandwidth_hz)
 
 
+def typical_peaks(sc: Scenario) -> np.ndarray:
+    """A recurring pattern's typical peak time per cluster (``users.peak_times_s``, or drawn
+    from ``users.pattern_seed`` uniformly in [0.1 T, 0.9 T]: a fixed property of the map, like
+    the cluster sites; the first n of a draw are those of the first n clusters)."""
+    if sc.users.peak_times_s:
+        return np.asarray(sc.users.peak_times_s, dtype=float)
+    T = sc.dbs.horizon_s
+    return np.random.default_rng(sc.users.pattern_seed).uniform(0.1 * T, 0.9 * T, size=sc.clusters.count)
+
+
 #: the world's random components, each drawn from its own stream (so that a key naming one,
 #: e.g. ``users.announce_lead_s = 0``, which skips its draw, changes nothing else); append
 #: new components at the end to keep the earlier streams
@@ -241,7 +251,10 @@ def make_world(sc: Scenario, seed: int) -> World:
     sigma_b = sc.users.request_bits_sigma
     bits = sc.users.request_bits * (np.exp(rng["bits"].normal(-0.5 * sigma_b**2, sigma_b, size=U))
                                     if sigma_b > 0 else np.ones(U))
-    peaks = rng["peaks"].uniform(0.1 * T, 0.9 * T, size=C)
+    if sc.users.peak_pattern == "recurring":  # the cluster's typical time, jittered per flight
+        peaks = typical_peaks(sc) + rng["peaks"].normal(0.0, sc.users.peak_jitter_s, size=C)
+    else:
+        peaks = rng["peaks"].uniform(0.1 * T, 0.9 * T, size=C)
     req_t = peaks[user_cluster] + rng["request_times"].normal(0.0, sc.users.peak_spread_s, size=U)
     for ev in sc.events:
         if ev.kind == "request_shift":
