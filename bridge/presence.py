@@ -59,6 +59,8 @@ class Presence:
         self._token = None  # None: no liveliness here (not zenoh); else whether the peer's token is there
         self._was_present = False
         self._mismatch_said = False
+        self.mismatch: str | None = None
+        """Set when the peer announced the other clock (it never counts as present)."""
         self._seq = time.time_ns() // 1000
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -77,8 +79,9 @@ class Presence:
         if msg.clock != self.clock_mode:
             if not self._mismatch_said:
                 self._mismatch_said = True
+                self.mismatch = mismatch_text(self.clock_mode, self.peer, msg.clock)
                 if self.on_mismatch is not None:
-                    self.on_mismatch(mismatch_text(self.clock_mode, self.peer, msg.clock))
+                    self.on_mismatch(self.mismatch)
             return
         with self._lock:
             self._last_wall = time.monotonic()
@@ -101,10 +104,11 @@ class Presence:
             return fresh and self._token is not False
 
     def wait(self, timeout: float) -> bool:
-        """Wait up to ``timeout`` wall seconds for the peer; True if it is there."""
+        """Wait up to ``timeout`` wall seconds for the peer; True if it is there (False at once
+        if it announced the other clock: it will never be)."""
         deadline = time.monotonic() + timeout
         while not self.present():
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or self.mismatch is not None:
                 return False
             time.sleep(0.05)
         return True

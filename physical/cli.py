@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         if args.wait_twin > 0:
             print(f"physical: listening on {', '.join(endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
                   f"{args.clock}); waiting up to {args.wait_twin:g} s for the twin", flush=True)
-            if not proc.presence.wait(args.wait_twin):
+            if not proc.presence.wait(args.wait_twin) and proc.presence.mismatch is None:
                 print(f"physical: no twin appeared within {args.wait_twin:g} s: flying on the onboard controller "
                       f"(start `twin --scenario {args.scenario} --connect {(endpoints or ['ENDPOINT'])[0]}` to "
                       f"join)", flush=True)
