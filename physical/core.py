@@ -57,6 +57,26 @@ class Batch:
     wind_dt: float
     wind_max: np.ndarray  # (B,) max wind speed, for bounds
     nodes_xy: np.ndarray = field(repr=False, default=None)  # (B, C+1, 2): origin then centres
+    info_t: np.ndarray = field(repr=False, default=None)  # (B,) the views' information time (inf: perfect)
+    # -- a perceiver whose knowledge moves with time (see :meth:`perceived`) --------------------------
+    announce_t: np.ndarray = field(repr=False, default=None)  # (B, C, M) when each entry became known
+    schedule: object = field(repr=False, default=None)  # decision time -> information time (``info(t)``)
+    forecast: "ForecastTable | None" = field(repr=False, default=None)  # requests not yet announced
+
+    def perceived(self, schedule=None, forecast=None) -> "Batch":
+        """This batch (a truth, or a noisy copy of one) as a perceiver sees it whose
+        information at decision time ``t`` is ``schedule.info(t)`` (None: all of it): the
+        requests announced by then, the wind held as it was then (persistence), and, with a
+        ``forecast`` (:class:`ForecastTable`), the requests not yet announced, forecast."""
+        from dataclasses import replace
+
+        return replace(self, schedule=schedule, forecast=forecast)
+
+    def info(self, b, t) -> np.ndarray:
+        """The information time of decisions at times ``t`` (n,) in worlds ``b`` (n,)."""
+        if self.schedule is not None:
+            return self.schedule.info(t)
+        return self.info_t[b]
 
     @classmethod
     def stack(cls, views: list[View]) -> "Batch":
@@ -81,6 +101,8 @@ class Batch:
                 raise ValueError("views of one batch must share the wind time grid")
         origin = np.stack([v.origin for v in views])
         centers = np.stack([v.centers for v in views])
+        fcs = [v.forecast for v in views]
+        forecast = None if all(f is None for f in fcs) else ForecastTable.stack(fcs, centers.shape[1])
         return cls(
             params=p,
             origin=origin,
@@ -94,6 +116,10 @@ class Batch:
             wind_dt=dts.pop(),
             wind_max=np.array([v.wind.max_speed() for v in views]),
             nodes_xy=np.concatenate([origin[:, None, :], centers], axis=1),
+            info_t=np.array([v.perceived_at for v in views], dtype=float),
+            announce_t=np.stack([pad(v.announce_t if v.announce_t is not None
+                                     else np.full(v.req_t.shape, -np.inf), np.inf) for v in views]),
+            forecast=forecast,
         )
 
     @property
@@ -159,10 +185,45 @@ class Batch:
         return rt, rt + p.lifetime_s, self.transfer_s.reshape(-1, M), binds
 
     @cached_property
+    def _announced(self) -> np.ndarray | None:
+        """(B*C, M) announcement times of the entries, for a perceiver whose knowledge moves
+        (None when every entry is known whatever the time)."""
+        if self.schedule is None or self.announce_t is None:
+            return None
+        return np.where(self.known, self.announce_t, np.inf).reshape(-1, self.req_t.shape[2])
+
+    @cached_property
     def legs(self) -> "LegTable":
         """The :class:`LegTable` of this batch (filled as legs are asked for; a batch never
         changes)."""
         return LegTable(self)
+
+
+@dataclass(frozen=True)
+class ForecastTable:
+    """A predictor's pattern per (world, cluster), flattened like the request tables (row
+    ``b * C + k``): typical peak, jitter, spread and users; the mean announcement lead per
+    world.  See :mod:`physical.forecast`."""
+
+    mu: np.ndarray
+    jitter: np.ndarray
+    spread: np.ndarray
+    users: np.ndarray
+    lead: np.ndarray  # (B,)
+
+    @classmethod
+    def stack(cls, patterns: list, n_clusters: int) -> "ForecastTable":
+        """One pattern per world (None: nothing forecast there)."""
+        zero = np.zeros(n_clusters)
+        pick = lambda name: np.concatenate([zero if p is None else np.asarray(getattr(p, name), float)  # noqa: E731
+                                            for p in patterns])
+        return cls(pick("mu"), pick("jitter"), pick("spread"), pick("users"),
+                   np.array([0.0 if p is None else float(p.lead) for p in patterns]))
+
+    @classmethod
+    def of(cls, pattern, n_worlds: int) -> "ForecastTable":
+        """The same pattern in every world."""
+        return cls.stack([pattern] * n_worlds, len(pattern.mu))
 
 
 @dataclass
@@ -346,27 +407,46 @@ class Hop:
     fits: np.ndarray  # home within E and T afterwards (visits and ended episodes not looked at)
 
 
-def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bool = True) -> Hop:
+def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bool = True, info=None) -> Hop:
     """Fly from nodes ``node`` at times ``t`` with energies ``e`` used to clusters ``k`` of
     worlds ``b`` (all (n,)), serve them and look at the way home: the one visit of the flight
     model (see the module docstring).  ``legs``: take the legs from that table (the same
-    numbers) instead of computing them."""
+    numbers) instead of computing them.  ``info``: the information time of the decision each
+    evaluation is for (default: the batch's at ``t``); a batch whose knowledge moves
+    (:meth:`Batch.perceived`) counts only the requests announced by then and holds the wind as
+    it was then, and a forecast adds the expected requests not yet announced."""
     p = batch.params
+    moving = batch.schedule is not None
+    if moving or batch.forecast is not None:
+        s = batch.info(b, t) if info is None else np.asarray(info, dtype=float)
+    t_w = np.minimum(t, s) if moving else t  # the wind a perceiver holds: as it was at s
     if legs is None:
         dst = batch.centers[b, k]
-        t_leg, e_leg = leg(batch, b, batch.nodes_xy[b, node], dst, t, p.cluster_radius)
+        t_leg, e_leg = leg(batch, b, batch.nodes_xy[b, node], dst, t_w, p.cluster_radius)
     else:
-        t_leg, e_leg = legs.to(b, node, k, t)
+        t_leg, e_leg = legs.to(b, node, k, t_w)
     t_a = t + (t_leg - 2.0 * p.cluster_radius / p.ground_speed)
     t_cross_end = t + t_leg
     rt_all, end_all, transfer, binds = batch._requests
     flat = b * batch.n_clusters + k  # row of (world, cluster) in the (B*C, M) request tables
     rt = rt_all.take(flat, axis=0)  # (n, M), +inf where not known
-    pending = (rt <= t_cross_end[:, None]) & (end_all.take(flat, axis=0) >= t_a[:, None])
+    announced = batch._announced
+    if announced is not None:  # the requests this perceiver has heard of by s
+        rt = np.where(announced.take(flat, axis=0) <= s[:, None], rt, np.inf)
+        end = rt + p.lifetime_s
+    else:
+        end = end_all.take(flat, axis=0)
+    pending = (rt <= t_cross_end[:, None]) & (end >= t_a[:, None])
+    served = np.count_nonzero(pending, axis=1).astype(float)
     later = expired = None
     if counts:
         later = np.count_nonzero((rt > t_cross_end[:, None]) & (rt <= p.horizon_s), axis=1).astype(float)
-        expired = np.count_nonzero((end_all.take(flat, axis=0) < t_a[:, None]) & (rt >= 0), axis=1).astype(float)
+        expired = np.count_nonzero((end < t_a[:, None]) & (rt >= 0), axis=1).astype(float)
+    if batch.forecast is not None:
+        add = _forecast(batch, b, flat, rt, s, t_a - p.lifetime_s, t_cross_end, counts)
+        served = served + add[0]
+        if counts:
+            later, expired = later + add[1], expired + add[2]
     bind = binds.take(flat)
     max_d = np.zeros(len(flat))
     if bind.any():  # elsewhere no known transfer outlasts the crossing: the hover is 0 anyway
@@ -376,13 +456,37 @@ def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bo
     e_cir = model.circular_energy(hover, p.ground_speed, p.circle_radius, p.c1, p.c2)
     depart = t_cross_end + hover
     e_after = e + e_leg + e_cir
+    d_w = np.minimum(depart, s) if moving else depart
     if legs is None:
-        t_home, e_home = leg(batch, b, dst, batch.origin[b], depart, 0.0)
+        t_home, e_home = leg(batch, b, dst, batch.origin[b], d_w, 0.0)
     else:
-        t_home, e_home = legs.home(b, k + 1, depart)
+        t_home, e_home = legs.home(b, k + 1, d_w)
     fits = model.energy_feasible(e_after, e_home, p.energy_j) & (depart + t_home <= p.horizon_s)
-    return Hop(t_a, depart, e_after, e_home, np.count_nonzero(pending, axis=1).astype(float), later, expired, hover,
-               fits)
+    return Hop(t_a, depart, e_after, e_home, served, later, expired, hover, fits)
+
+
+def _forecast(batch: Batch, b, flat, rt, s, lo, hi, counts: bool):
+    """Expected requests not yet announced at information times ``s`` (n,): pending in the
+    visit window ``[lo, hi]``, to come after it, expired before it (physical.forecast)."""
+    from .forecast import expected_unannounced, posterior
+
+    fc = batch.forecast
+    known = np.isfinite(rt)
+    m = np.count_nonzero(known, axis=1)
+    sum_x = np.where(known, rt, 0.0).sum(axis=1)
+    spread = fc.spread.take(flat)
+    mu, var = posterior(fc.mu.take(flat), fc.jitter.take(flat), spread, m, sum_x)
+    left = np.maximum(fc.users.take(flat) - m, 0.0)
+    lead = fc.lead.take(b)
+    ok = np.isfinite(s)
+    s_ = np.where(ok, s, 0.0)
+    left = np.where(ok, left, 0.0)
+    pend = expected_unannounced(left, mu, var, spread, s_, lead, lo, hi)
+    if not counts:
+        return pend, None, None
+    later = expected_unannounced(left, mu, var, spread, s_, lead, hi, batch.params.horizon_s)
+    expired = expected_unannounced(left, mu, var, spread, s_, lead, s_, lo)
+    return pend, later, expired
 
 
 def evaluate_targets(batch: Batch, state: State, clusters=None, legs: LegTable | None = None) -> Targets:
@@ -392,8 +496,11 @@ def evaluate_targets(batch: Batch, state: State, clusters=None, legs: LegTable |
     if clusters is None:
         clusters = np.broadcast_to(np.arange(C), (N, C))
     J = clusters.shape[1]
+    info = None
+    if batch.schedule is not None or batch.forecast is not None:  # the decision's information time
+        info = np.repeat(batch.info(state.b, state.t), J)
     h = hop(batch, np.repeat(state.b, J), np.repeat(state.node, J), clusters.reshape(-1), np.repeat(state.t, J),
-            np.repeat(state.e, J), legs)
+            np.repeat(state.e, J), legs, info=info)
     visited = np.take_along_axis(state.visited, clusters, axis=1).reshape(-1)
     ok = ~visited & h.fits & ~np.repeat(state.done, J)
     shape = (N, J)
@@ -403,11 +510,13 @@ def evaluate_targets(batch: Batch, state: State, clusters=None, legs: LegTable |
 
 
 def home_leg(batch: Batch, state: State, legs: LegTable | None = None):
-    """(time, energy) to fly home from each episode's node now (``legs``: from that table)."""
+    """(time, energy) to fly home from each episode's node now (``legs``: from that table; a
+    perceiver whose knowledge moves holds the wind of its information time)."""
+    t = state.t if batch.schedule is None else np.minimum(state.t, batch.info(state.b, state.t))
     if legs is not None:
-        return legs.home(state.b, state.node, state.t)
+        return legs.home(state.b, state.node, t)
     src = batch.nodes_xy[state.b, state.node]
-    return leg(batch, state.b, src, batch.origin[state.b], state.t, 0.0)
+    return leg(batch, state.b, src, batch.origin[state.b], t, 0.0)
 
 
 def action_mask(targets: Targets) -> np.ndarray:

@@ -73,16 +73,19 @@ def weighted_mass(a, b, s, mean, sd, lead):
     b = np.maximum(b, a)
     za, zb = (a - mean) / sd, (b - mean) / sd
     plain = ndtr(zb) - ndtr(za)
-    if lead <= 0:
+    lead = np.asarray(lead, dtype=float)
+    if not np.any(lead > 0):
         return plain
     # int N(t) exp(-(t - s)/L) dt = exp((s - mean)/L + sd^2/(2 L^2)) [Phi((t - mean + sd^2/L)/sd)]
-    shift = sd / lead
-    log_k = (s - mean) / lead + 0.5 * shift * shift
+    safe = np.where(lead > 0, lead, 1.0)
+    shift = sd / safe
+    log_k = (s - mean) / safe + 0.5 * shift * shift
     hi, lo = log_ndtr(zb + shift), log_ndtr(za + shift)
     # exp(log_k) (Phi(hi) - Phi(lo)), computed in logs so a large log_k does not overflow
     with np.errstate(over="ignore", invalid="ignore"):
         diff = np.exp(log_k + hi) * -np.expm1(np.minimum(lo - hi, 0.0))
-    return np.clip(plain - np.nan_to_num(diff, nan=0.0, posinf=0.0), 0.0, None)
+    diff = np.where(lead > 0, np.nan_to_num(diff, nan=0.0, posinf=0.0), 0.0)
+    return np.clip(plain - diff, 0.0, None)
 
 
 def expected_unannounced(n_left, mean, var_peak, spread, s, lead, a, b):

@@ -126,6 +126,22 @@ class Encoder:
             self._remember(state, new, out[new], key[new])
         return out
 
+    def _perceived_requesting(self, state: State) -> np.ndarray:
+        """Requests a perceiver whose knowledge moves counts so far, per episode: those
+        announced by its information time (within [0, T]); with a forecast, each cluster's
+        expected users when more than that."""
+        v = self.view
+        C, B = self.C, v.size
+        s = v.info(state.b, state.t)
+        rt = v._requests[0].reshape(B, C, -1)[state.b]  # (N, C, M), +inf where unknown
+        heard = np.isfinite(rt) & (rt >= 0) & (rt <= v.params.horizon_s)
+        if v._announced is not None:
+            heard &= v._announced.reshape(B, C, -1)[state.b] <= s[:, None, None]
+        n = np.count_nonzero(heard, axis=2).astype(float)
+        if v.forecast is not None:
+            n = np.maximum(n, v.forecast.users.reshape(B, C)[state.b])
+        return n.sum(axis=1)
+
     # -- the remembered states ------------------------------------------------------------------
     def _recall(self, state: State):
         """Per episode: its (world, node) memo slot, the key a remembered state must match
@@ -175,7 +191,7 @@ class Encoder:
         b, node, t = state.b, state.node, state.t
         out = np.zeros((N, self.D), np.float32)
         _, e_home = home_leg(v, state, self.legs)
-        req = self._requesting[b]
+        req = self._requesting[b] if v.schedule is None and v.forecast is None else self._perceived_requesting(state)
         out[:, 0] = t / p.horizon_s
         out[:, 1] = state.e / p.energy_j
         out[:, 2] = e_home / p.energy_j
@@ -184,12 +200,13 @@ class Encoder:
         out[np.arange(N), GLOBAL + node] = 1.0
         o = GLOBAL + C + 1
         per = out[:, o:o + PER_CLUSTER * C].reshape(N, C, PER_CLUSTER)
+        t_w = t if v.schedule is None else np.minimum(t, v.info(b, t))  # the wind as the perceiver holds it
         if self.tables:
             rel = self._rel[b * (C + 1) + node]
-            wind = self._wind.rows(b * v.wind_values.shape[1] + v.time_index(b, t), self._fill_wind).reshape(N, C, 2)
+            wind = self._wind.rows(b * v.wind_values.shape[1] + v.time_index(b, t_w), self._fill_wind).reshape(N, C, 2)
         else:
             rel = (v.centers[b] - v.nodes_xy[b, node][:, None, :]) / p.area_m
-            wind = v.wind(np.repeat(b, C), v.centers[b].reshape(-1, 2), np.repeat(t, C)).reshape(N, C, 2)
+            wind = v.wind(np.repeat(b, C), v.centers[b].reshape(-1, 2), np.repeat(t_w, C)).reshape(N, C, 2)
         per[..., 0] = state.visited
         per[..., 1] = targets.feasible
         per[..., 2] = rel[..., 0]
@@ -217,11 +234,14 @@ class Encoder:
         i, k = np.divmod(np.flatnonzero(targets.feasible.reshape(-1)), C)  # feasible first hops
         if not len(i):
             return
+        # later hops are imagined with the information of the decision now
+        s = None if v.schedule is None and v.forecast is None else v.info(state.b, state.t)[i]
         b1 = state.b[i]
         vis = state.visited[i]
         vis[np.arange(len(i)), k] = True
         r, j = np.nonzero(~vis)  # second clusters after (i, k)
-        h2 = hop(v, b1[r], k[r] + 1, j, targets.depart[i, k][r], targets.energy[i, k][r], self.legs, counts=False)
+        h2 = hop(v, b1[r], k[r] + 1, j, targets.depart[i, k][r], targets.energy[i, k][r], self.legs, counts=False,
+                 info=None if s is None else s[r])
         ok = np.flatnonzero(h2.fits)
         r, j = r[ok], j[ok]  # feasible pairs: episode i[r], first k[r], second j
         ii, kk = i[r], k[r]
@@ -233,7 +253,8 @@ class Encoder:
         vis = vis[r]
         vis[np.arange(len(r)), j] = True
         q, l3 = np.nonzero(~vis)  # third clusters after pair q
-        h3 = hop(v, b1[r][q], j[q] + 1, l3, h2.depart[ok][q], h2.energy[ok][q], self.legs, counts=False)
+        h3 = hop(v, b1[r][q], j[q] + 1, l3, h2.depart[ok][q], h2.energy[ok][q], self.legs, counts=False,
+                 info=None if s is None else s[r][q])
         served = np.where(h3.fits, h3.served, 0.0)
         n_ok = np.bincount(q, weights=h3.fits, minlength=len(r))
         total = np.bincount(q, weights=served, minlength=len(r))

@@ -43,6 +43,28 @@ def information_time(t, spec, report_interval_s: float, history_s: float):
     return np.maximum(-history_s + step * report_interval_s, -history_s)
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """When an observer's information is from, as a function of decision time: the reports of
+    a link (``spec``: a :class:`bridge.faults.LinkSpec`, None for a perfect one) made every
+    ``report_interval_s`` from ``-history_s``.  ``info(t)`` is :func:`information_time`; a
+    :meth:`physical.core.Batch.perceived` view uses it to see a world as that observer does."""
+
+    spec: object
+    report_interval_s: float
+    history_s: float
+
+    def info(self, t):
+        return information_time(t, self.spec, self.report_interval_s, self.history_s)
+
+    @classmethod
+    def of_link(cls, sc, name: str, spec=None) -> "Schedule":
+        """The schedule of a scenario's link ``name`` (its ``up`` direction), or of ``spec``."""
+        if spec is None:
+            spec = sc.links.get(name, {}).get("up")
+        return cls(spec, sc.live.report_interval_s, sc.wind.history_s)
+
+
 @dataclass
 class _FlightKnowledge:
     wind: dict = field(default_factory=dict)  # station -> (t, u, v)

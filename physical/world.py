@@ -295,6 +295,8 @@ class View:
     known: np.ndarray
     wind: WindField
     perceived_at: float  # scenario time of the information (inf for perfect knowledge)
+    announce_t: np.ndarray | None = None  # (C, M) when each entry was announced (None: known from the start)
+    forecast: object = None  # a physical.forecast.Pattern: the requests not yet announced, forecast
 
     @property
     def requesting(self) -> np.ndarray:
@@ -302,27 +304,43 @@ class View:
         return inside.sum(axis=1)
 
     @staticmethod
-    def _pad(world: World, mask: np.ndarray, req_t: np.ndarray) -> tuple:
+    def _pad(world: World, mask: np.ndarray, req_t: np.ndarray, *per_user) -> tuple:
+        """Per-user arrays laid out (C, M) by cluster: request times, transfer times, the
+        known mask, then each of ``per_user``."""
         C = world.n_clusters
         counts = np.bincount(world.user_cluster, minlength=C)
         M = max(int(counts.max()), 1)
-        rt = np.zeros((C, M))
-        tr = np.zeros((C, M))
-        kn = np.zeros((C, M), dtype=bool)
         slot = np.zeros(len(world.user_cluster), dtype=np.int64)
         seen = np.zeros(C, dtype=np.int64)
         for u, k in enumerate(world.user_cluster):
             slot[u] = seen[k]
             seen[k] += 1
-        rt[world.user_cluster, slot] = req_t
-        tr[world.user_cluster, slot] = world.transfer_s
-        kn[world.user_cluster, slot] = mask
-        return rt, tr, kn
+        out = []
+        for values, fill in ((req_t, 0.0), (world.transfer_s, 0.0), (mask, False), *((v, np.inf) for v in per_user)):
+            a = np.full((C, M), fill, dtype=np.asarray(values).dtype)
+            a[world.user_cluster, slot] = values
+            out.append(a)
+        return tuple(out)
 
     @classmethod
     def truth(cls, world: World) -> "View":
-        rt, tr, kn = cls._pad(world, np.ones(len(world.user_cluster), dtype=bool), world.request_t)
-        return cls(world.params, world.origin, world.centers, rt, tr, kn, world.wind, np.inf)
+        rt, tr, kn, ann = cls._pad(world, np.ones(len(world.user_cluster), dtype=bool), world.request_t,
+                                   world.announce_t)
+        return cls(world.params, world.origin, world.centers, rt, tr, kn, world.wind, np.inf, ann)
+
+    @classmethod
+    def noisy(cls, world: World, wind_noise: float, time_noise: float, rng: np.random.Generator) -> "View":
+        """The truth with Gaussian value noise on every request time (s) and on the wind of
+        every station and time step (m/s): what an erroneous perceiver would hear, to be seen
+        through a schedule (:meth:`physical.core.Batch.perceived`).  The announcement times
+        are the true ones (noise changes what a report says, not when it comes)."""
+        time_rng, wind_rng = rng.spawn(2)
+        t = world.request_t + (time_rng.normal(0.0, time_noise, size=len(world.request_t)) if time_noise > 0 else 0.0)
+        rt, tr, kn, ann = cls._pad(world, np.ones(len(world.user_cluster), dtype=bool), t, world.announce_t)
+        wind = world.wind
+        if wind_noise > 0:
+            wind = replace(wind, values=wind.values + wind_rng.normal(0.0, wind_noise, size=wind.values.shape))
+        return cls(world.params, world.origin, world.centers, rt, tr, kn, wind, np.inf, ann)
 
     @classmethod
     def snapshot(cls, world: World, at_s: float, wind_noise: float = 0.0, time_noise: float = 0.0,

@@ -151,3 +151,60 @@ def test_the_predictor_learns_the_pattern_and_beats_persistence(sc):
     lo = d.mean() - 2.58 * d.std(ddof=1) / np.sqrt(len(d))
     assert lo > 0, (err_pred.mean(), err_persist.mean())  # better than persistence, 99% paired interval
     assert err_pred.mean() < 0.75 * err_persist.mean(), (err_pred.mean(), err_persist.mean())
+
+
+def test_a_view_whose_knowledge_moves_is_the_snapshot_at_each_decisions_information_time(sc):
+    """Batch.perceived(schedule): at every decision of a flight the targets and the observation
+    are exactly those of View.snapshot at the schedule's information time (what a live
+    perception built from the reports that arrived holds), here through contact windows."""
+    from physical.core import Batch, State, action_mask, evaluate_targets, step
+    from physical.observation import Encoder, observe
+    from physical.perception import Schedule
+    from physical.world import View
+
+    sched = Schedule(LinkSpec(delay=45.0, contact_period=900.0, contact_window=60.0), 60.0, 1800.0)
+    worlds = [make_world(sc, s) for s in range(12)]
+    truth = Batch.stack([View.truth(w) for w in worlds])
+    enc = Encoder(truth.perceived(sched), tables=True)
+    st = State.start(np.arange(len(worlds)), sc.clusters.count)
+    rng = np.random.default_rng(0)
+    checked = 0
+    while not st.done.all():
+        tg = enc.targets(st)
+        obs = enc.observe(st, tg)
+        for i in np.flatnonzero(~st.done):
+            s_i = sched.info(np.array([st.t[i]]))[0]
+            snap = Batch.stack([View.snapshot(worlds[i], s_i)])
+            one = st.take([i])
+            one.b[:] = 0
+            ref_tg = evaluate_targets(snap, one)
+            np.testing.assert_array_equal(ref_tg.served[0], tg.served[i])
+            np.testing.assert_array_equal(ref_tg.feasible[0], tg.feasible[i])
+            np.testing.assert_array_equal(observe(snap, one, ref_tg)[0], obs[i])
+            checked += 1
+        mask = action_mask(tg)
+        st, _, _ = step(truth, st, np.array([rng.choice(np.flatnonzero(m)) for m in mask]))
+    assert checked >= 30
+
+
+def test_a_forecast_adds_the_expected_unannounced_requests_to_a_visit():
+    from physical.core import Batch, ForecastTable, State, evaluate_targets
+    from physical.perception import Schedule
+    from physical.world import View
+
+    sc_ = paper().with_overrides(users=RECURRING)
+    w = make_world(sc_, 3)
+    truth = Batch.stack([View.truth(w)])
+    sched = Schedule(None, 60.0, 1800.0)
+    plain = truth.perceived(sched)
+    pat = Pattern.of_scenario(sc_)
+    fc = truth.perceived(sched, ForecastTable.of(pat, 1))
+    st = State.start([0], sc_.clusters.count)
+    a, b = evaluate_targets(plain, st), evaluate_targets(fc, st)
+    assert np.all(b.served >= a.served) and b.served.sum() > a.served.sum()
+    assert np.all(b.pending_later >= a.pending_later)
+    # the forecast knows every user will request: what it adds is at most the users not yet heard of
+    heard = (w.announce_t <= 0.0)
+    for k in range(sc_.clusters.count):
+        assert b.served[0, k] + b.pending_later[0, k] + b.expired[0, k] <= pat.users[k] + 1e-6 + \
+            np.count_nonzero(heard & (w.user_cluster == k))
