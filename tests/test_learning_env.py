@@ -106,10 +106,18 @@ def test_seed_ranges_are_disjoint(sc):
     assert not (e & t) and not (e & d) and not (t & d)
 
 
-def test_snapshot_perception_changes_the_view_not_the_truth(sc):
+def test_link_perception_changes_the_view_not_the_truth(sc):
+    """Through the scenario's sensing link the DBS knows, at launch, only the requests announced
+    by its information time (900 s before): fewer than the truth, and it counts fewer served."""
+    from physical.core import State, evaluate_targets
+
     seeds = eval_seeds(sc, 5)
     p_truth = WorldPool(sc, seeds)
     p_late = WorldPool(sc, seeds, Perception.delayed(sc))
     assert p_truth.view is p_truth.truth
     np.testing.assert_array_equal(p_truth.truth.req_t, p_late.truth.req_t)
-    assert p_late.view.known.sum() < p_late.truth.known.sum()  # stale: fewer requests announced
+    st = State.start(np.arange(5), sc.clusters.count)
+    assert p_late.view.info(st.b, st.t).tolist() == [-900.0] * 5
+    late, true = evaluate_targets(p_late.view, st), evaluate_targets(p_truth.truth, st)
+    assert np.all(late.served <= true.served) and (late.served + late.pending_later).sum() < \
+        (true.served + true.pending_later).sum()

@@ -43,8 +43,16 @@ SCENARIOS = _scenarios()
 PERCEPTIONS = ("truth", "delayed", "erroneous")
 
 
+def _snapshot(sc, delay, wind_noise=0.0, time_noise=0.0):
+    """A fixed view (the reference encoding predates views whose knowledge moves; those are
+    checked against per-decision snapshots in tests/test_pattern.py)."""
+    return Perception("snapshot", delay, wind_noise, time_noise)
+
+
 def _perception(kind, sc):
-    return {"truth": None, "delayed": Perception.delayed(sc), "erroneous": Perception.erroneous(sc)}[kind]
+    p = sc.perception
+    return {"truth": None, "delayed": _snapshot(sc, sc.sensing_delay_s),
+            "erroneous": _snapshot(sc, 0.0, p.wind_noise_mps, p.request_time_noise_s)}[kind]
 
 
 def _same_bits(a, b):
@@ -75,7 +83,7 @@ def test_vec_env_observations_are_the_reference_ones(name, sc, kind):
 @pytest.mark.parametrize("name,sc", SCENARIOS[:5], ids=[n for n, _ in SCENARIOS[:5]])
 def test_flights_to_their_end_are_the_reference_ones(name, sc):
     """Without autoreset: every state of whole flights, the ended ones (home, t > 0) too."""
-    pool = WorldPool(sc, train_seeds(sc, 64, start=500), Perception.delayed(sc), sc.intent.weights)
+    pool = WorldPool(sc, train_seeds(sc, 64, start=500), _perception("delayed", sc), sc.intent.weights)
     env = VecEnv(pool, 64, autoreset=False)
     obs, mask = env.reset(worlds=np.arange(64))
     rng = np.random.default_rng(1)
