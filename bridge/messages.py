@@ -394,6 +394,12 @@ class Demonstration(Message):
     actions: list[int]
     masks: list[list[int]] = field(default_factory=list)
     """Per decision, the action mask (1 allowed) over (home, cluster 1..C)."""
+    times: list[float] = field(default_factory=list)
+    """Per decision, the flight-local time the DBS decided at."""
+    energies: list[float] = field(default_factory=list)
+    """Per decision, the energy it had used by then, J."""
+    served: list[float] = field(default_factory=list)
+    """Per decision, the users served at the visit it led to (0 for home)."""
 
     def _check(self, lim: Limits) -> None:
         c, C = type(self), lim.n_clusters
@@ -401,6 +407,11 @@ class Demonstration(Message):
         n = len(self.actions)
         _require(n >= 1 and len(self.observations) == n and len(self.masks) == n, c, "actions",
                  "observations, actions and masks differ in length (or are empty)")
+        _require(all(len(x) in (0, n) for x in (self.times, self.energies, self.served)), c, "times",
+                 "times, energies and served must have one entry per decision")
+        _require(all(abs(x) <= lim.max_abs_t for x in self.times), c, "times", "out of range")
+        _require(all(0 <= x <= 1e12 for x in self.energies), c, "energies", "not energies in [0, 1e12] J")
+        _require(all(0 <= x <= (lim.n_users or 1e9) for x in self.served), c, "served", "not counts in [0, users]")
         if C is not None:
             _require(n <= C + 1, c, "actions", f"more than {C + 1} decisions")
             _require(all(_in(a, 0, C + 1) for a in self.actions), c, "actions", "not node indices")

@@ -174,7 +174,8 @@ def summary(sc, out: Path, wall: float) -> None:
         plan = solve(Batch.stack([View.truth(make_world(sc, f["world_seed"]))]), w).utility
         us.append(f["utility"])
         ps.append(plan)
-        cum_up, cum_down = f["links"].get("air/up", {}), f["links"].get("air/down", {})
+        numeric = lambda d: {k: v for k, v in d.items() if isinstance(v, (int, float))}  # noqa: E731
+        cum_up, cum_down = numeric(f["links"].get("air/up", {})), numeric(f["links"].get("air/down", {}))
         # the counters are cumulative: show this flight's share
         up = {k: v - prev_up.get(k, 0) for k, v in cum_up.items()}
         down = {k: v - prev_down.get(k, 0) for k, v in cum_down.items()}

@@ -181,6 +181,16 @@ class GailTrainer:
         self.changes: list[dict] = []
         """Detected changes: epoch, regime start, p-value, held-out and new agreement."""
 
+    def set_world(self, scenario, perception: Perception | None = None) -> None:
+        """Train from now on in worlds of ``scenario`` (a twin-role one: e.g. the twin's model of
+        the world, with a learned request pattern) seen with ``perception``; the episodes start
+        afresh there."""
+        if scenario.intent is not None:
+            raise ValueError("GAIL never sees the intent: give a twin-role scenario")
+        pool = WorldPool(scenario, train_seeds(scenario, self.cfg.ppo.train_worlds), perception, weights=None)
+        self.env.set_pool(pool)
+        self.env.reset()
+
     # -- demonstrations -------------------------------------------------------------------
     def add_demonstrations(self, demos) -> int:
         """Add completed flights (``Demo`` or their ``to_msg()`` dicts); -> total count."""

@@ -27,17 +27,31 @@ from .policies import greedy
 from .world import View, World
 
 
-def expert_flight(world: World, weights) -> tuple[tuple, list, list, list]:
-    """The DBS's own optimal flight (planner on perfect knowledge, true intent), recorded per
-    decision as the observation the policy encoding gives, the action and the action mask.
-    Returns (sequence, observations, actions, masks); the last action is home (0)."""
+@dataclass(frozen=True)
+class ExpertFlight:
+    """The DBS's own optimal flight of a world (planner on perfect knowledge, true intent),
+    per decision: the observation the policy encoding gives on the truth, the action, the
+    action mask, and the DBS's state when it decided (time, energy used, users served at the
+    visit the action led to): what a twin needs to encode the flight in its own view."""
+
+    sequence: tuple
+    observations: list
+    actions: list
+    masks: list
+    times: list
+    energies: list
+    served: list
+
+
+def expert_flight(world: World, weights) -> ExpertFlight:
+    """The DBS's optimal flight of ``world``; its last action is home (0)."""
     from .planner import solve
 
     truth = Batch.stack([View.truth(world)])
     plan = solve(truth, weights)
     st = State.start([0], world.n_clusters)
     q = list(plan.sequence)
-    obs, acts, masks = [], [], []
+    obs, acts, masks, times, energies, served = [], [], [], [], [], []
     while not st.done[0]:
         tg = evaluate_targets(truth, st)
         while q and not tg.feasible[0, q[0]]:
@@ -46,8 +60,11 @@ def expert_flight(world: World, weights) -> tuple[tuple, list, list, list]:
         obs.append(observe(truth, st, tg)[0])
         masks.append(action_mask(tg)[0])
         acts.append(a)
-        st, _, _ = step(truth, st, np.array([a]), tg)
-    return plan.sequence, obs, acts, masks
+        times.append(float(st.t[0]))
+        energies.append(float(st.e[0]))
+        st, now, _ = step(truth, st, np.array([a]), tg)
+        served.append(float(now[0]))
+    return ExpertFlight(plan.sequence, obs, acts, masks, times, energies, served)
 
 
 def hold(batch: Batch, state: State, dt: float) -> State:

@@ -69,6 +69,7 @@ class Schedule:
 class _FlightKnowledge:
     wind: dict = field(default_factory=dict)  # station -> (t, u, v)
     wind_hist: dict = field(default_factory=dict)  # station -> [sum_u, sum_v, n]
+    wind_log: dict = field(default_factory=dict)  # station -> [(t, u, v), ...] every report
     requests: dict = field(default_factory=dict)  # (cluster, user) -> (t_u, bits)
     heard: dict = field(default_factory=dict)  # (cluster, user) -> report time of its announcement
     newest_t: float = -np.inf
@@ -109,6 +110,7 @@ class Perception:
             h[0] += u
             h[1] += v
             h[2] += 1
+            k.wind_log.setdefault(station, []).append((t, u, v))
             k.newest_t = max(k.newest_t, t)
 
     def add_requests(self, flight: int, t: float, cluster: int, users, times, sizes) -> None:
@@ -149,8 +151,10 @@ class Perception:
             for f in [f for f in self._flights if f < flight]:
                 del self._flights[f]
 
-    def view(self, flight: int, transfer_s_of=None) -> View:
-        """The perceived world of a flight.
+    def view(self, flight: int, transfer_s_of=None, at: float | None = None, forecast=None) -> View:
+        """The perceived world of a flight (``at``: as it was perceived from the reports made
+        by then; ``forecast``: a :class:`physical.forecast.Pattern` for the requests not yet
+        announced).
 
         Wind: each station's latest report (stations never heard of: 0), held constant; with
         ``predict_wind`` it relaxes from the latest report toward the station's running mean
@@ -160,9 +164,18 @@ class Perception:
         """
         with self._lock:
             k = self._k(flight)
-            wind = dict(k.wind)
-            hist = {s: tuple(v) for s, v in k.wind_hist.items()}
-            reqs = dict(k.requests)
+            if at is None:
+                wind = dict(k.wind)
+                hist = {s: tuple(v) for s, v in k.wind_hist.items()}
+                reqs = dict(k.requests)
+            else:
+                wind, hist = {}, {}
+                for st, log in k.wind_log.items():
+                    rows = [r for r in log if r[0] <= at]
+                    if rows:
+                        wind[st] = max(rows, key=lambda r: r[0])
+                        hist[st] = (sum(r[1] for r in rows), sum(r[2] for r in rows), len(rows))
+                reqs = {key: val for key, val in k.requests.items() if k.heard.get(key, -np.inf) <= at}
         g = self.grid
         p = self.params
         latest = np.zeros((g * g, 2))
@@ -197,4 +210,5 @@ class Perception:
                 rt[c, j] = tu
                 tr[c, j] = transfer_s_of(c, u, b) if transfer_s_of is not None else b / self.nominal_rate
                 kn[c, j] = True
-        return View(p, self.origin, self.centers, rt, tr, kn, wf, float(max([t for t, _, _ in wind.values()] or [-np.inf])))
+        newest = float(max([t for t, _, _ in wind.values()] or [-np.inf]))
+        return View(p, self.origin, self.centers, rt, tr, kn, wf, newest, None, forecast)

@@ -278,11 +278,43 @@ class PhysicalProcess:
         self.air_up.send(keys.telemetry(self.fleet, self.dbs), self.stamp(msg))
         self.counters["telemetry"] += 1
 
+    def _archive(self, flight: int, world, since: float, decision_times=None) -> None:
+        """The sensors' archive of a flight, on `backhaul` only (the DBS at home needs none of
+        it): every request announced after ``since`` (flight-local), each with the report time
+        that would have carried it, so a twin learning the pattern sees whole flights; and,
+        for a historical flight (``decision_times``), the wind stations at the twin's
+        information time of each of the flight's decisions, so it can see the flight as it
+        would have seen it live.  None of this reaches the DBS's own perception."""
+        from .perception import Schedule
+
+        interval, history = self.sc.live.report_interval_s, self.sc.wind.history_s
+        if decision_times is not None:
+            sched = Schedule.of_link(self.sc, "backhaul", link_spec(self.sc, "backhaul", "up"))
+            wf = world.wind
+            xy = wf.station_xy()
+            for r in sorted(set(float(x) for x in sched.info(np.asarray(decision_times, float)))):
+                w = wf.at(xy, np.full(len(xy), r))
+                for sidx in range(len(xy)):
+                    self.back.send(keys.backhaul(self.fleet, "wind"), self.stamp(WindReport(
+                        station=sidx, x=float(xy[sidx, 0]), y=float(xy[sidx, 1]), wind_u=float(w[sidx, 0]),
+                        wind_v=float(w[sidx, 1]), flight=flight, t_local=r)))
+        heard = np.maximum(np.ceil((world.announce_t + history) / interval) * interval - history, -history)
+        new = world.announce_t > since
+        for r in np.unique(heard[new]):
+            for c in np.unique(world.user_cluster[new & (heard == r)]):
+                idx = np.flatnonzero(new & (heard == r) & (world.user_cluster == c))
+                self.back.send(keys.backhaul(self.fleet, "requests"), self.stamp(RequestReport(
+                    cluster=int(c), users=[int(u) for u in idx], request_times=[float(world.request_t[u]) for u in idx],
+                    sizes_bits=[float(world.request_bits[u]) for u in idx], flight=flight, t_local=float(r))))
+
     def _demo(self, flight: int, world) -> None:
-        seq, obs, acts, masks = expert_flight(world, self.weights)
-        msg = Demonstration(dbs=self.dbs, flight=flight, world_seed=int(world.seed), nodes=[int(a) for a in acts],
-                            observations=[[float(x) for x in o] for o in obs], actions=[int(a) for a in acts],
-                            masks=[[int(m) for m in row] for row in masks])
+        ex = expert_flight(world, self.weights)
+        if flight < 0:  # a historical flight: the twin gets its archive with it
+            self._archive(flight, world, -np.inf, ex.times)
+        msg = Demonstration(dbs=self.dbs, flight=flight, world_seed=int(world.seed), nodes=[int(a) for a in ex.actions],
+                            observations=[[float(x) for x in o] for o in ex.observations],
+                            actions=[int(a) for a in ex.actions], masks=[[int(m) for m in row] for row in ex.masks],
+                            times=ex.times, energies=ex.energies, served=ex.served)
         self.air_up.send(keys.demo(self.fleet, self.dbs), self.stamp(msg))
         self.counters["demos"] += 1
 
@@ -355,6 +387,7 @@ class PhysicalProcess:
                 nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
                 self._advance(launch + nxt)
             self._finish(f)
+            self._archive(fi, world, last_report)  # the rest of the flight's requests, for the twin
             if lv.hindsight_demos:
                 self._demo(fi, world)
             launch = launch + f.state.t[0] + history

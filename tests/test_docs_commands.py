@@ -130,6 +130,17 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
     assert demo.p.returncode is not None
 
 
+def test_the_demo_runs_to_its_summary(tmp_path):
+    """The main job at a small size: both processes, flights that follow the twin, the table and
+    the summary line, exit 0."""
+    r = subprocess.run([sys.executable, "-m", "experiments.live", "--out", str(tmp_path / "live"), "--flights", "2",
+                        "--historical", "8", "--warmup-epochs", "2", "--steps-per-epoch", "200", "--train-worlds",
+                        "32", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=400,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "summary: 2 flights" in r.stdout and "decisions from the twin" in r.stdout, r.stdout[-2000:]
+
+
 @pytest.fixture
 def user_dir(tmp_path):
     """A directory laid out like the repository root for the docs' relative paths."""

@@ -53,10 +53,12 @@ def _feed(sc_phys, tr, clock, n_demos):
                     t_decide=0.0, visited=[0] * 5, served=[0.0] * 5)
     tr.publish(keys.telemetry("test", 0), _enc(stamp(tel)))
     for i in range(n_demos):
-        _, obs, acts, masks = expert_flight(make_world(sc_phys, 500 + i), np.asarray(sc_phys.intent.weights))
+        ex = expert_flight(make_world(sc_phys, 500 + i), np.asarray(sc_phys.intent.weights))
         tr.publish(keys.demo("test", 0), _enc(stamp(Demonstration(
-            dbs=0, flight=-1 - i, world_seed=500 + i, nodes=acts, observations=[list(map(float, o)) for o in obs],
-            actions=acts, masks=[[int(m) for m in row] for row in masks]))))
+            dbs=0, flight=-1 - i, world_seed=500 + i, nodes=ex.actions,
+            observations=[list(map(float, o)) for o in ex.observations], actions=ex.actions,
+            masks=[[int(m) for m in row] for row in ex.masks], times=ex.times, energies=ex.energies,
+            served=ex.served))))
 
 
 def _enc(msg):
@@ -90,6 +92,7 @@ def _twin_run(tmp_path, name, intent_line, demos_from):
         clock.advance(10.0)
         silent = list(out)  # no demonstration yet: no policy, nothing published
         _feed(demos_from, phys_tr, clock, n_demos=3)
+        assert tw.encode_demos(clock.now(), force=True) == 3  # encoded in the twin's own view
         tw.train(2)
         tw.actuate()
         clock.advance(10.0)  # the air link's delay: deliver what is due
@@ -203,9 +206,19 @@ def test_mirror_predicts_state_at_decision_time(tmp_path):
     m.on_wind(WindReport(0, 2500.0, 2500.0, 8.0, 0.0, flight=3, t_local=1000.0))
     m.on_wind(WindReport(0, 2500.0, 2500.0, 2.0, 0.0, flight=3, t_local=1100.0))
     v = m.perception.view(3)
-    # the forecast relaxes from the last report (2 m/s) toward the running mean (5 m/s)
-    w_now = v.wind.at([2500.0, 2500.0], 1100.0)[0]
-    w_later = v.wind.at([2500.0, 2500.0], 1100.0 + 3 * sc.wind.ou_tau_s)[0]
-    assert w_now == pytest.approx(2.0, abs=0.3) and w_later == pytest.approx(5.0, abs=0.3)
+    # the mirror holds the last report (persistence), as the views it is trained on do
+    later = 1100.0 + 3 * sc.wind.ou_tau_s
+    assert v.wind.at([2500.0, 2500.0], 1100.0)[0] == pytest.approx(2.0) == v.wind.at([2500.0, 2500.0], later)[0]
+    # as it was at t = 1050: only the first report
+    assert m.perception.view(3, at=1050.0).wind.at([2500.0, 2500.0], 1100.0)[0] == pytest.approx(8.0)
+    # an Ornstein-Uhlenbeck forecast relaxes from the last report (2 m/s) toward the running mean (5 m/s)
+    from physical.perception import Perception
+
+    ou = Perception(sc, predict_wind=True)
+    for w in (8.0, 2.0):
+        ou.add_wind(3, 0, 1000.0 if w == 8.0 else 1100.0, w, 0.0)
+    vo = ou.view(3)
+    assert vo.wind.at([2500.0, 2500.0], 1100.0)[0] == pytest.approx(2.0, abs=0.3)
+    assert vo.wind.at([2500.0, 2500.0], later)[0] == pytest.approx(5.0, abs=0.3)
     obs, mask, pt = m.decision_input(tel)
     assert obs.shape == (1, obs_dim(5)) and mask.shape == (1, 6) and not mask[0, 4] and pt == 1100.0

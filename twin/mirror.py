@@ -1,16 +1,22 @@
 """The mirror and predictor: the twin's picture of the world and of the DBS.
 
 The world comes only from sensor reports that crossed the `backhaul` link (a
-:class:`~physical.perception.Perception` with an Ornstein-Uhlenbeck wind forecast: each
-station's last report relaxes toward its running mean with the field's correlation time
-``wind.ou_tau_s``, a scenario parameter the twin may know; the intent it may not).  The DBS
-comes only from its telemetry on `air`/up.
+:class:`~physical.perception.Perception`), the DBS only from its telemetry on `air`/up.  The
+predictor (:class:`twin.predictor.PatternLearner`) learns the request pattern from the flights
+the twin has seen, and the mirror's view of a flight forecasts the requests not yet announced
+(:mod:`physical.forecast`) on top of those heard.  The wind is each station's latest report,
+held (persistence), as in the views the twin's policy is trained on; the twin never sees the
+intent.
 
-Prediction: telemetry arrives before the decision it asks for (on arrival at a cluster, for
-the departure; or before launch), so the twin predicts the DBS's state at the decision time
-(the telemetry carries the time and the energy the DBS will have then) and the world at that
-time (wind forecast to the decision time; requests as announced by now), so the actuation is
-computed for where the DBS will be when it lands.
+Prediction of the DBS: telemetry arrives before the decision it asks for (on arrival at a
+cluster, for the departure; or before launch), so the twin predicts the DBS's state at the
+decision time (the telemetry carries the time and the energy the DBS will have then) and
+decides on the world as it knows it then.
+
+Demonstrations: the DBS sends its expert flights as the states it decided in (time, energy,
+visits); the mirror encodes each decision in its own view of that flight as it would have been
+at that decision (the reports heard by the backhaul's information time, and the forecast), so
+the demonstrations and the twin's own flights are seen alike (trained as it flies).
 """
 
 from __future__ import annotations
@@ -19,16 +25,22 @@ import numpy as np
 
 from physical.core import Batch, State, action_mask, evaluate_targets
 from physical.observation import observe
-from physical.perception import Perception
+from physical.perception import Perception, Schedule
+
+from .predictor import PatternLearner
 
 
 class Mirror:
-    def __init__(self, sc):
+    def __init__(self, sc, pattern_window: int = 32):
         if sc.intent is not None:
             raise ValueError("the mirror is built from the twin-role scenario")
         self.sc = sc
-        self.perception = Perception(sc, predict_wind=True)
+        self.perception = Perception(sc)
         self.n_clusters = sc.clusters.count
+        self.schedule = Schedule.of_link(sc, "backhaul")
+        self.learner = PatternLearner(self.n_clusters, window=pattern_window,
+                                      report_interval_s=sc.live.report_interval_s)
+        self._learned: set[int] = set()
 
     def on_wind(self, msg) -> None:
         self.perception.add_wind(msg.flight, msg.station, msg.t_local, msg.wind_u, msg.wind_v)
@@ -36,6 +48,27 @@ class Mirror:
     def on_requests(self, msg) -> None:
         self.perception.add_requests(msg.flight, msg.t_local, msg.cluster, msg.users, msg.request_times,
                                      msg.sizes_bits)
+
+    @property
+    def pattern(self):
+        """The learned request pattern (None until enough flights were seen)."""
+        return self.learner.pattern()
+
+    def learn_flight(self, flight: int) -> None:
+        """Give the predictor a finished flight's requests (once)."""
+        if flight in self._learned:
+            return
+        log = self.perception.flight_log(flight)
+        if log:
+            self._learned.add(flight)
+            self.learner.add_flight(log)
+
+    def forget_before(self, flight: int) -> None:
+        """Drop the flights before ``flight`` (their requests learnt first)."""
+        for f in self.perception.flights():
+            if f < flight:
+                self.learn_flight(f)
+        self.perception.forget_before(flight)
 
     def predicted_state(self, tel) -> State:
         """The DBS's state at the decision its telemetry asks for."""
@@ -51,9 +84,47 @@ class Mirror:
         st.steps[0] = int(tel.step)
         return st
 
+    def view(self, flight: int, at: float | None = None) -> Batch:
+        """The mirror's view of a flight (``at``: as it was at that information time)."""
+        return Batch.stack([self.perception.view(flight, at=at, forecast=self.pattern)])
+
     def decision_input(self, tel):
         """(observation (1, D), mask (1, C+1), perception time) for a telemetry's decision."""
-        view = Batch.stack([self.perception.view(tel.flight)])
+        view = self.view(tel.flight)
         st = self.predicted_state(tel)
         tg = evaluate_targets(view, st)
         return observe(view, st, tg), action_mask(tg), self.perception.newest(tel.flight)
+
+    def encode_demo(self, flight: int, actions, times, energies, served):
+        """A demonstration flight's decisions in the mirror's view -> (obs (T, D), masks (T, C+1)).
+        Each decision is encoded on the flight as the twin would have seen it then; the expert's
+        action is allowed in its mask (the expert knew it was feasible)."""
+        C = self.n_clusters
+        st = State.start([0], C)
+        obs, masks = [], []
+        for i, a in enumerate(actions):
+            st.t[0], st.e[0], st.steps[0] = float(times[i]), float(energies[i]), i
+            view = self.view(flight, at=float(self.schedule.info(np.array([times[i]]))[0]))
+            tg = evaluate_targets(view, st)
+            mask = action_mask(tg)[0]
+            mask[int(a)] = True
+            obs.append(observe(view, st, tg)[0])
+            masks.append(mask)
+            if a > 0:
+                st.node[0] = int(a)
+                st.visited[0, int(a) - 1] = True
+                st.served[0, int(a) - 1] = float(served[i])
+        return np.asarray(obs, np.float32), np.asarray(masks, bool)
+
+    def world_model(self):
+        """The twin's model of the world for its synthetic training flights: the scenario (its
+        map, users, radio, DBS, wind) with the learned request pattern in place of the scenario
+        file's (None until one is learned)."""
+        pat = self.pattern
+        if pat is None:
+            return None
+        T = self.sc.dbs.horizon_s
+        users = {"peak_pattern": "recurring", "peak_times_s": [float(np.clip(m, 0.0, T)) for m in pat.mu],
+                 "peak_jitter_s": float(np.mean(pat.jitter)), "peak_spread_s": float(np.mean(pat.spread)),
+                 "announce_lead_s": float(pat.lead)}
+        return self.sc.with_overrides(users=users)

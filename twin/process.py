@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 
+import numpy as np
+
 from bridge import keys
 from bridge.auth import KeyRing
 from bridge.control import ControlAgent
@@ -48,9 +50,13 @@ from .store import DemoStore
 log = logging.getLogger("twin")
 
 
-def demo_record(msg: Demonstration) -> dict:
-    return {"dbs": msg.dbs, "flight": msg.flight, "world_seed": msg.world_seed, "obs": msg.observations,
-            "actions": msg.actions, "masks": msg.masks, "seed": msg.world_seed}
+def demo_record(msg: Demonstration, obs=None, masks=None) -> dict:
+    """The stored record of a demonstration: the decisions as the twin encoded them (``obs``,
+    ``masks``; default the DBS's own encoding) and the states they were made in."""
+    return {"dbs": msg.dbs, "flight": msg.flight, "world_seed": msg.world_seed,
+            "obs": msg.observations if obs is None else np.asarray(obs, float).tolist(),
+            "actions": msg.actions, "masks": msg.masks if masks is None else np.asarray(masks, int).tolist(),
+            "times": msg.times, "energies": msg.energies, "served": msg.served, "seed": msg.world_seed}
 
 
 def record_demo(rec: dict) -> Demo:
@@ -64,11 +70,16 @@ class TwinProcess:
                  epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
                  dbs: int = 0, keys_: KeyRing | None = None,
-                 on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None):
+                 on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
+                 pattern_window: int = 32, world_every: int = 8):
         """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
         ``on_physical(alive, instance)``: the physical process came or went (authenticated).
         ``seq_start``: the first actuation sequence number (default: above the persisted one and
-        the wall clock in microseconds, so no receiver takes a restarted twin's for replays)."""
+        the wall clock in microseconds, so no receiver takes a restarted twin's for replays).
+        ``pattern_window``: the predictor learns from the last that many flights;
+        ``world_every``: the synthetic training worlds are made again from the learned pattern
+        after that many more flights."""
+        self.world_every = world_every
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -93,10 +104,17 @@ class TwinProcess:
         # the presence (token and hellos) starts last, once every subscription is in place
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False,
                                     keyring=ring)
-        self.mirror = Mirror(sc)
+        self.mirror = Mirror(sc, pattern_window=pattern_window)
+        self.settle_s = 10.0  # a demonstration is encoded once its flight's archive has arrived
+        self._demo_queue: list[tuple[float, Demonstration]] = []
+        self._world_at = -1  # flights the predictor had when the training worlds were last made
         self.limits = limits
         self.store = DemoStore(self.state_dir / "demos.bin", check=self._record_ok, warn=echo)
-        self.trainer = GailTrainer(sc, config or GAILConfig(), seed=seed)
+        from learning.vec_env import Perception as Seen
+
+        # trained as it flies: on what the backhaul brings (and, once learned, the forecast)
+        self.trainer = GailTrainer(sc, config or GAILConfig(), seed=seed,
+                                   perception=Seen.through(sc, link_spec(sc, "backhaul", "up")))
         self.counters = Counter()
         self._pending: dict[tuple[int, int], Telemetry] = {}
         self._answered: set = set()
@@ -211,16 +229,54 @@ class TwinProcess:
     def _on_demo(self, key: str, msg: Any) -> None:
         if not isinstance(msg, Demonstration):
             return
-        rec = demo_record(msg)
-        try:
-            demo = record_demo(rec)
-        except ValueError:
-            self.counters["bad_demos"] += 1
+        with self._lock:  # encoded once the flight's archive has arrived (see encode_demos)
+            self._demo_queue.append((float(msg.t), msg))
+
+    def encode_demos(self, now: float, force: bool = False) -> int:
+        """Encode the queued demonstrations whose flight's reports have had ``settle_s`` to
+        arrive: the predictor first learns every one of their flights, then each decision is
+        encoded in the mirror's view (:meth:`Mirror.encode_demo`), stored and trained on; the
+        training worlds follow the learned pattern.  Returns how many were added."""
+        with self._lock:
+            ripe = [force or now - t >= self.settle_s for t, _ in self._demo_queue]
+            due = [m for (t, m), r in zip(self._demo_queue, ripe) if r]
+            self._demo_queue = [q for q, r in zip(self._demo_queue, ripe) if not r]
+        if not due:
+            return 0
+        for msg in due:
+            self.mirror.learn_flight(msg.flight)
+        self._update_world()
+        added = 0
+        for msg in due:
+            if len(msg.times) != len(msg.actions):  # a DBS that does not say its states: its own encoding
+                obs, masks = None, None
+            else:
+                obs, masks = self.mirror.encode_demo(msg.flight, msg.actions, msg.times, msg.energies, msg.served)
+            rec = demo_record(msg, obs, masks)
+            try:
+                demo = record_demo(rec)
+            except ValueError:
+                self.counters["bad_demos"] += 1
+                continue
+            if self.store.append(rec):
+                self.trainer.add_demonstrations([demo])
+                self.counters["demos"] += 1
+                added += 1
+                self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
+        return added
+
+    def _update_world(self) -> None:
+        """Make the synthetic training worlds again from the learned pattern, the first time
+        there is one and after ``world_every`` more flights (so a moved pattern is followed)."""
+        n = len(self.mirror.learner)
+        model = self.mirror.world_model()
+        if model is None or (self._world_at >= 0 and n - self._world_at < self.world_every):
             return
-        if self.store.append(rec):
-            self.trainer.add_demonstrations([demo])
-            self.counters["demos"] += 1
-            self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
+        from learning.vec_env import Perception as Seen
+
+        self._world_at = n
+        seen = Seen.through(model, link_spec(model, "backhaul", "up"), forecast=self.mirror.pattern)
+        self.trainer.set_world(model, seen)
 
     # ------------------------------------------------------------------ acting
     @property
@@ -239,7 +295,7 @@ class TwinProcess:
         for (flight, step), tel in pending:
             if (flight, step) in self._answered:
                 continue
-            self.mirror.perception.forget_before(flight)
+            self.mirror.forget_before(flight - 1)  # the last flight's demonstration may still be queued
             obs, mask, perceived_t = self.mirror.decision_input(tel)
             a = int(self.trainer.policy_act(obs, mask)[0])
             msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
@@ -285,7 +341,8 @@ class TwinProcess:
 
         Training is due every ``train_every_s``; the first time enough demonstrations are
         there, and none arrived for ``quiet_s`` scenario seconds (a batch of historical flights
-        is in), it runs up to ``warmup_epochs`` at once."""
+        is in), it runs up to ``warmup_epochs`` at once.  Demonstrations are encoded first."""
+        self.encode_demos(t)
         if (len(self.trainer.demos) >= self.min_demos and self.trainer.epoch < self.warmup_epochs
                 and t - self._last_demo_t >= self.quiet_s):
             self._last_train_t = t
@@ -313,6 +370,7 @@ class TwinProcess:
                 elif idle_exit_s is not None and time.monotonic() - last > idle_exit_s:
                     break
             else:
+                self.encode_demos(self.clock.now())
                 self.actuate()
                 time.sleep(0.02)
         if self._thread is not None:
