@@ -4,8 +4,9 @@
 
     learning train ppo|gail --scenario FILE --out DIR [--epochs N] [--seed S] [--resume]
                             [--demos N] [--eval-seeds N] [--eval-every K] [--shuffle-demos]
+                            [--perception truth|live|delayed|erroneous]
     learning evaluate --scenario FILE --policy FILE|planner|greedy|random --seeds N
-                      [--perception truth|delayed|erroneous] [--json]
+                      [--perception truth|live|delayed|erroneous] [--json]
     learning solve --scenario FILE --seed S [--json]
 
 ``train`` writes into DIR: ``config.json`` (the run: resolved hyperparameters, seeds and
@@ -149,9 +150,9 @@ def _trim_metrics(path: Path, fields: list[str], epoch: int) -> tuple[float, flo
     return (0.0 if math.isnan(wall) else wall), (evals[-1] if evals else float("nan"))
 
 
-def _demonstrations(sc, n: int, chunk: int = 200) -> list:
-    """``expert_demos(sc, n=n)``, flown ``chunk`` worlds at a time under a progress bar (each
-    flight is its own world's: the result is the same)."""
+def _demonstrations(sc, n: int, chunk: int = 200, perception=None) -> list:
+    """``expert_demos(sc, n=n, perception=...)``, flown ``chunk`` worlds at a time under a
+    progress bar (each flight is its own world's: the result is the same)."""
     from .experts import expert_demos
     from .vec_env import demo_seeds
 
@@ -160,7 +161,7 @@ def _demonstrations(sc, n: int, chunk: int = 200) -> list:
     bar = _progress(n, 0, "demonstrations", "flight")
     try:
         for s in range(0, n, chunk):
-            demos += expert_demos(sc, seeds=seeds[s:s + chunk])
+            demos += expert_demos(sc, seeds=seeds[s:s + chunk], perception=perception)
             bar.update(len(seeds[s:s + chunk]))
     finally:
         bar.close()
@@ -174,7 +175,7 @@ def cmd_train(args) -> int:
     from .experts import shuffled_actions
     from .gail import GAILConfig, GailTrainer
     from .ppo import PPOConfig, PPOTrainer
-    from .vec_env import DEMO_OFFSET, EVAL_OFFSET
+    from .vec_env import DEMO_OFFSET, EVAL_OFFSET, Perception
 
     sc_phys = _load_physical(args.scenario, "training and scoring need the intent table")
     sc_twin = load(args.scenario, role="twin") if args.algo == "gail" else None
@@ -191,12 +192,13 @@ def cmd_train(args) -> int:
     over = {k: v for k, v in (("epochs", args.epochs), ("train_worlds", args.train_worlds),
                               ("steps_per_epoch", args.steps_per_epoch)) if v is not None}
     ppo_cfg = dataclasses.replace(ppo_cfg, **over)
+    seen = Perception.named(sc_phys, args.perception)  # trained, and scored, on the view it will fly on
     if args.algo == "ppo":
         cfg = ppo_cfg
-        trainer = PPOTrainer(sc_phys, cfg, seed=args.seed)
+        trainer = PPOTrainer(sc_phys, cfg, seed=args.seed, perception=seen)
     else:
         cfg = GAILConfig(ppo=ppo_cfg, reward=args.reward)
-        trainer = GailTrainer(sc_twin, cfg, seed=args.seed)
+        trainer = GailTrainer(sc_twin, cfg, seed=args.seed, perception=seen)
     epochs = ppo_cfg.epochs
     if state is not None:
         trainer.load_state_dict(state)
@@ -204,7 +206,7 @@ def cmd_train(args) -> int:
         print(f"resumed from {ckpt} at epoch {trainer.epoch}", file=sys.stderr)
     elif args.algo == "gail":
         t0 = time.time()
-        demos = _demonstrations(sc_phys, args.demos)
+        demos = _demonstrations(sc_phys, args.demos, perception=seen)
         if args.shuffle_demos:
             demos = shuffled_actions(demos, np.random.default_rng(args.seed))
         trainer.add_demonstrations(demos)
@@ -212,12 +214,13 @@ def cmd_train(args) -> int:
               f"in {time.time() - t0:.1f} s", file=sys.stderr)
     run = {"algo": args.algo, "scenario": str(args.scenario), "seed": args.seed, "config": dataclasses.asdict(cfg),
            "demos": args.demos if args.algo == "gail" else 0, "shuffled_demos": bool(args.shuffle_demos),
+           "perception": args.perception,
            "eval_seeds": [int(sc_phys.scenario.seed + EVAL_OFFSET), int(sc_phys.scenario.seed + EVAL_OFFSET +
                                                                     args.eval_seeds)],
            "train_seed_offset": TRAIN_OFFSET, "demo_seed_offset": DEMO_OFFSET,
            "torch": torch.__version__}
     (out / "config.json").write_text(json.dumps(run, indent=2))
-    pool = eval_pool(sc_phys, args.eval_seeds)
+    pool = eval_pool(sc_phys, args.eval_seeds, seen)
     metrics_path = out / "metrics.csv"
     fields = ["epoch", "wall_s", "eval_utility"] + (
         ["train_utility", "episodes"] if args.algo == "ppo" else
@@ -278,8 +281,7 @@ def cmd_evaluate(args) -> int:
             policy = load_torchscript(p, n_clusters=sc.clusters.count)
         except PolicyFileError as exc:
             raise UsageError(f"--policy {exc}") from None
-    perc = {"truth": Perception(), "delayed": Perception.delayed(sc), "erroneous": Perception.erroneous(sc)}[
-        args.perception]
+    perc = Perception.named(sc, args.perception)
     seeds = eval_seeds(sc, args.seeds)
     t0 = time.time()
     bar = _progress(args.seeds, 0, "evaluate", "world")
@@ -326,6 +328,8 @@ def cmd_solve(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .vec_env import Perception
+
     ap = Parser(prog="learning", description="Train, evaluate and solve the DBS task: PPO with the intent, "
                                               "GAIL from expert demonstrations, scored on held-out worlds.")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="{train,evaluate,solve}")
@@ -355,6 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
                    default=None, metavar="N", help="training worlds the episodes are drawn from (default 4096)")
     t.add_argument("--steps-per-epoch", type=positive_int, default=None, metavar="N",
                    help="environment steps per epoch (default: the paper's 4000)")
+    t.add_argument("--perception", choices=list(Perception.NAMED), default="truth",
+                   help="the view it decides on, in training and scoring (train as you fly): truth, live (a "
+                        "perfect sensing link), delayed (the scenario's sensing link), erroneous (its value "
+                        "noise); GAIL's demonstrations are encoded in it too (default truth)")
     t.add_argument("--reward", choices=["logit", "positive"], default="positive",
                    help="GAIL reward: positive = -log(1 - D) (default), logit = log D - log(1 - D)")
     t.set_defaults(fn=cmd_train)
@@ -366,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a TorchScript policy file (a run's policy.pt), or the baseline planner, greedy or random")
     e.add_argument("--seeds", type=_at_most(positive_int, EVAL_WORLDS, _EVAL_WHY), default=200, metavar="N",
                    help="held-out worlds to score (default 200)")
-    e.add_argument("--perception", choices=["truth", "delayed", "erroneous"], default="truth",
+    e.add_argument("--perception", choices=list(Perception.NAMED), default="truth",
                    help="what the policy decides on: the truth, the scenario's delayed reports or its noisy "
                         "ones (default truth)")
     e.add_argument("--rng-seed", type=nonneg_int, default=0, metavar="S",

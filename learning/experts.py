@@ -55,45 +55,50 @@ class Demo:
 
 
 def record_flights(view, truth, sequences, b) -> list[Demo]:
-    """Fly cluster sequences (0-based) from launch on worlds ``b`` of ``truth``, deciding and
-    encoding on ``view``; record (obs, action, mask) per decision including the final home.
-    A planned cluster the view says is infeasible is skipped (as the DBS would)."""
+    """Fly cluster sequences (0-based) from launch on worlds ``b`` of ``truth``, encoding each
+    decision on ``view``; record (obs, action, mask) per decision including the final home.
+    A planned cluster that is infeasible in the truth is skipped (as the DBS would).  On a view
+    other than the truth the expert's action is allowed in its mask (the expert knew it was
+    feasible), as the live mirror encodes a demonstration."""
     b = np.asarray(b, dtype=np.int64)
     n = len(b)
     state = State.start(b, truth.n_clusters)
     queues = [list(s) for s in sequences]
     rec_o, rec_a, rec_m = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
     while not state.done.all():
-        tg = evaluate_targets(view, state)
+        tg_t = evaluate_targets(truth, state)
+        tg = tg_t if view is truth else evaluate_targets(view, state)
         mask = action_mask(tg)
         obs = observe(view, state, tg)
         act = np.zeros(n, np.int64)
         for i in np.flatnonzero(~state.done):
             q = queues[i]
-            while q and not tg.feasible[i, q[0]]:
+            while q and not tg_t.feasible[i, q[0]]:
                 q.pop(0)
             act[i] = q.pop(0) + 1 if q else 0
+            mask[i, act[i]] = True
             rec_o[i].append(obs[i])
             rec_a[i].append(act[i])
             rec_m[i].append(mask[i])
-        tg_t = tg if view is truth else evaluate_targets(truth, state)
         state, _, _ = step(truth, state, act, tg_t)
     return [Demo(np.array(rec_o[i], np.float32), np.array(rec_a[i], np.int64), np.array(rec_m[i], bool))
             for i in range(n)]
 
 
-def expert_demos(scenario, seeds=None, n: int | None = None) -> list[Demo]:
+def expert_demos(scenario, seeds=None, n: int | None = None, perception: Perception | None = None) -> list[Demo]:
     """The planner's optimal flights (true intent, perfect knowledge) on worlds ``seeds``
-    (default: the first ``n`` demonstration-range seeds).  Needs a physical-role scenario."""
+    (default: the first ``n`` demonstration-range seeds), each decision encoded as
+    ``perception`` sees that world then (default: the truth; the twin's view for a twin trained
+    as it flies).  Needs a physical-role scenario."""
     if scenario.intent is None:
         raise ValueError("experts fly with the true intent: load the scenario in the physical role")
     if seeds is None:
         if n is None:
             raise ValueError("give seeds or n")
         seeds = demo_seeds(scenario, n)
-    pool = WorldPool(scenario, seeds, Perception(), scenario.intent.weights)
+    pool = WorldPool(scenario, seeds, perception or Perception(), scenario.intent.weights)
     seqs = [list(solve(pool.truth, pool.weights, b=i).sequence) for i in range(len(pool))]
-    demos = record_flights(pool.truth, pool.truth, seqs, np.arange(len(pool)))
+    demos = record_flights(pool.view, pool.truth, seqs, np.arange(len(pool)))
     return [Demo(d.obs, d.actions, d.masks, int(s)) for d, s in zip(demos, pool.seeds)]
 
 

@@ -27,7 +27,7 @@ ranges far above them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -89,6 +89,9 @@ class Perception:
     report_interval_s: float = 60.0
     history_s: float = 1800.0
     forecast: Any = None
+    """A :class:`physical.forecast.Pattern`, or ``"world"``: each world's own (synthetic worlds,
+    whose generator knows the pattern it drew)."""
+    _scenario: Any = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         if self.kind not in ("truth", "link", "snapshot"):
@@ -105,7 +108,26 @@ class Perception:
         noise = spec.noise_map
         return cls("link", spec.delay, max(noise.get("wind_u", 0.0), noise.get("wind_v", 0.0)),
                    noise.get("request_times", 0.0), noise_seed, spec.contact_period, spec.contact_window,
-                   scenario.live.report_interval_s, scenario.wind.history_s, forecast)
+                   scenario.live.report_interval_s, scenario.wind.history_s, forecast,
+                   scenario if forecast == "world" else None)
+
+    NAMED = ("truth", "live", "delayed", "erroneous")
+    """The views :meth:`named` gives, by the onboard method that decides on each."""
+
+    @classmethod
+    def named(cls, scenario, kind: str) -> "Perception":
+        """The onboard view of a method: ``truth`` everything, ``live`` what a perfect sensing
+        link brings (current reports), ``delayed`` the scenario's own sensing link,
+        ``erroneous`` current reports with the scenario's value noise."""
+        if kind == "truth":
+            return cls()
+        if kind == "live":
+            return cls.through(scenario)
+        if kind == "delayed":
+            return cls.delayed(scenario)
+        if kind == "erroneous":
+            return cls.erroneous(scenario)
+        raise ValueError(f"unknown perception {kind!r} (one of {', '.join(cls.NAMED)})")
 
     @classmethod
     def delayed(cls, scenario, noise_seed: int = 0) -> "Perception":
@@ -156,7 +178,14 @@ class Perception:
         base = Batch.stack([self.view(w) for w in worlds]) if noisy or truth is None else truth
         from physical.core import ForecastTable
 
-        fc = None if self.forecast is None else ForecastTable.of(self.forecast, len(worlds))
+        if self.forecast is None:
+            fc = None
+        elif isinstance(self.forecast, str):  # "world": the pattern each world was drawn from
+            from physical.forecast import Pattern
+
+            fc = ForecastTable.stack([Pattern.of_world(self._scenario, w) for w in worlds], worlds[0].n_clusters)
+        else:
+            fc = ForecastTable.of(self.forecast, len(worlds))
         return base.perceived(self.schedule(), fc)
 
 

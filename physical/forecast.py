@@ -44,6 +44,13 @@ class Pattern:
     lead: float
 
     @classmethod
+    def of_world(cls, sc, world) -> "Pattern":
+        """The pattern a world was drawn from (its typical peaks; what the generator of a
+        synthetic world knows of it)."""
+        p = cls.of_scenario(sc)
+        return cls(np.asarray(world.typical, float), p.jitter, p.spread, p.users, p.lead)
+
+    @classmethod
     def of_scenario(cls, sc) -> "Pattern":
         """The pattern a scenario defines (what a perfect predictor would have learned)."""
         from .world import typical_peaks

@@ -43,6 +43,14 @@ def information_time(t, spec, report_interval_s: float, history_s: float):
     return np.maximum(-history_s + step * report_interval_s, -history_s)
 
 
+def report_time(announce_t, report_interval_s: float, history_s: float):
+    """The time of the report that first names a request announced at ``announce_t`` (array):
+    the next report at or after it, reports being made every ``report_interval_s`` from
+    ``-history_s`` (a request announced earlier is in the first)."""
+    a = np.asarray(announce_t, dtype=float)
+    return np.maximum(np.ceil((a + history_s) / report_interval_s) * report_interval_s - history_s, -history_s)
+
+
 @dataclass(frozen=True)
 class Schedule:
     """When an observer's information is from, as a function of decision time: the reports of

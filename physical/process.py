@@ -285,7 +285,7 @@ class PhysicalProcess:
         for a historical flight (``decision_times``), the wind stations at the twin's
         information time of each of the flight's decisions, so it can see the flight as it
         would have seen it live.  None of this reaches the DBS's own perception."""
-        from .perception import Schedule
+        from .perception import Schedule, report_time
 
         interval, history = self.sc.live.report_interval_s, self.sc.wind.history_s
         if decision_times is not None:
@@ -298,7 +298,7 @@ class PhysicalProcess:
                     self.back.send(keys.backhaul(self.fleet, "wind"), self.stamp(WindReport(
                         station=sidx, x=float(xy[sidx, 0]), y=float(xy[sidx, 1]), wind_u=float(w[sidx, 0]),
                         wind_v=float(w[sidx, 1]), flight=flight, t_local=r)))
-        heard = np.maximum(np.ceil((world.announce_t + history) / interval) * interval - history, -history)
+        heard = report_time(world.announce_t, interval, history)
         new = world.announce_t > since
         for r in np.unique(heard[new]):
             for c in np.unique(world.user_cluster[new & (heard == r)]):

@@ -93,6 +93,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
                            t=int, lo=0),
         "peak_jitter_s": _f(0.0, "Recurring pattern: std of a cluster's peak around its typical time, per "
                             "realisation", "s", 0.0, 1e6),
+        "pattern_spread_s": _f(0.0, "Recurring pattern: std of a per-realisation offset of each cluster's typical "
+                               "time itself (0: one pattern for all; the twin's synthetic worlds vary it, so its "
+                               "policy learns to follow the forecast rather than one pattern)", "s", 0.0, 1e6),
     },
     "radio": {
         "altitude_m": _f(50.0, "DBS altitude H (Table I)", "m", 1.0, 10_000.0),

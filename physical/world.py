@@ -188,6 +188,7 @@ class World:
     wind: WindField
     weights: np.ndarray | None
     peaks: np.ndarray  # (C,) request peak time per cluster (before events)
+    typical: np.ndarray = None  # (C,) recurring pattern: this realisation's typical peak times
 
     @property
     def n_clusters(self) -> int:
@@ -227,7 +228,7 @@ def typical_peaks(sc: Scenario) -> np.ndarray:
 #: e.g. ``users.announce_lead_s = 0``, which skips its draw, changes nothing else); append
 #: new components at the end to keep the earlier streams
 WORLD_STREAMS = ("assignment", "placement", "bits", "peaks", "request_times", "leads", "excess_los",
-                 "excess_nlos", "wind")
+                 "excess_nlos", "wind", "pattern")
 
 
 def world_streams(seed: int) -> dict[str, np.random.Generator]:
@@ -252,10 +253,16 @@ def make_world(sc: Scenario, seed: int) -> World:
     bits = sc.users.request_bits * (np.exp(rng["bits"].normal(-0.5 * sigma_b**2, sigma_b, size=U))
                                     if sigma_b > 0 else np.ones(U))
     if sc.users.peak_pattern == "recurring":  # the cluster's typical time, jittered per flight
-        peaks = typical_peaks(sc) + rng["peaks"].normal(0.0, sc.users.peak_jitter_s, size=C)
+        typical = typical_peaks(sc) + (rng["pattern"].normal(0.0, sc.users.pattern_spread_s, size=C)
+                                       if sc.users.pattern_spread_s > 0 else 0.0)
+        peaks = typical + rng["peaks"].normal(0.0, sc.users.peak_jitter_s, size=C)
     else:
         peaks = rng["peaks"].uniform(0.1 * T, 0.9 * T, size=C)
+        typical = np.full(C, 0.5 * T)
     req_t = peaks[user_cluster] + rng["request_times"].normal(0.0, sc.users.peak_spread_s, size=U)
+    for ev in sc.events:  # a shift from launch on moves the cluster's whole pattern
+        if ev.kind == "request_shift" and ev.t_s <= 0.0:
+            typical = np.asarray(typical, float) + np.where(np.isin(np.arange(C), ev.clusters), ev.peak_shift_s, 0.0)
     for ev in sc.events:
         if ev.kind == "request_shift":
             hit = np.isin(user_cluster, ev.clusters) & (req_t >= ev.t_s)
@@ -275,7 +282,7 @@ def make_world(sc: Scenario, seed: int) -> World:
     wind = _wind_field(sc, rng["wind"])
     weights = None if sc.intent is None else np.asarray(sc.intent.weights, dtype=float)
     return World(int(seed), p, np.asarray(sc.area.origin_m, dtype=float), centers, user_cluster, user_xy, bits,
-                 req_t, announce, bits / rates, wind, weights, peaks)
+                 req_t, announce, bits / rates, wind, weights, peaks, np.asarray(typical, float))
 
 
 @dataclass(frozen=True)

@@ -247,3 +247,22 @@ def test_sigkill_then_resume_keeps_each_epoch_once(tmp_path):
     assert wall[e_ckpt] >= wall[e_ckpt - 1] > 0
     assert sorted(q.name for q in out.iterdir()) == ["checkpoint.pt", "config.json", "hyperparameters.json",
                                                       "metrics.csv", "policy.pt"]
+
+
+def test_train_as_you_fly_trains_and_scores_on_the_view_named(tmp_path):
+    """``--perception delayed`` on the DT scenario: the policy is trained and scored on the
+    sensing link's view (contact windows), so its last held-out score is what ``evaluate
+    --perception delayed`` gives on the same worlds, not the truth's score; and the run says so."""
+    dt = ROOT / "scenarios" / "paper_dt.toml"
+    r = learning("train", "ppo", "--scenario", dt, "--out", tmp_path, "--epochs", "2", "--eval-every", "2",
+                 "--perception", "delayed", *TINY)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "config.json").read_text())["perception"] == "delayed"
+    last = float(_rows(tmp_path / "metrics.csv")[-1]["eval_utility"])
+    def score(policy, p, n):
+        return json.loads(learning("evaluate", "--scenario", dt, "--policy", policy, "--seeds", n,
+                                   "--perception", p, "--json").stdout)["mean"]
+
+    assert score(tmp_path / "policy.pt", "delayed", 4) == pytest.approx(last, abs=1e-12)
+    # the views differ: the planner on the sensing link's view knows less than on the truth
+    assert score("planner", "delayed", 20) < score("planner", "truth", 20)

@@ -114,15 +114,12 @@ def test_the_predictor_learns_the_pattern_and_beats_persistence(sc):
     """The twin's predictor, fed only past flights' requests (as heard over the link), learns
     each cluster's typical peak, and on held-out flights forecasts how many requests a visit
     would serve better than persistence (the requests announced so far only)."""
+    from twin.offline import flight_log
     from twin.predictor import PatternLearner
 
     learner = PatternLearner(sc.clusters.count, window=64, report_interval_s=60.0)
-    for s in range(10_000, 10_060):
-        w = make_world(sc, s)
-        heard = np.ceil(w.announce_t / 60.0) * 60.0
-        learner.add_flight({k: [(float(t), float(h)) for t, h in zip(w.request_t[w.user_cluster == k],
-                                                                    heard[w.user_cluster == k])]
-                            for k in range(sc.clusters.count)})
+    for s in range(10_000, 10_060):  # each flight's requests as heard over the link (at the next report)
+        learner.add_flight(flight_log(make_world(sc, s), 60.0, sc.wind.history_s))
     pat = learner.pattern()
     truth = Pattern.of_scenario(sc)
     assert np.all(np.abs(pat.mu - truth.mu) < 150.0), (pat.mu, truth.mu)

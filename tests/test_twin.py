@@ -222,3 +222,46 @@ def test_mirror_predicts_state_at_decision_time(tmp_path):
     assert vo.wind.at([2500.0, 2500.0], later)[0] == pytest.approx(5.0, abs=0.3)
     obs, mask, pt = m.decision_input(tel)
     assert obs.shape == (1, obs_dim(5)) and mask.shape == (1, 6) and not mask[0, 4] and pt == 1100.0
+
+
+def test_the_learned_pattern_survives_a_restart(tmp_path):
+    """What the predictor learned is in the twin's checkpoint (pattern.json): a twin restarted
+    on the same state directory forecasts with the same pattern and trains in the worlds of it
+    at once, before any new flight; a damaged pattern file is reported, not raised."""
+    from twin.offline import flight_log
+    from twin.process import TwinProcess
+
+    sc_file = write_scenario(tmp_path, fleet="test", extra='\n[users]\npeak_pattern = "recurring"\n')
+    sc_phys, sc_twin = load(sc_file), load(sc_file, role="twin")
+
+    def start():
+        said = []
+        tw = TwinProcess(sc_twin, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "state", lockstep=False,
+                         config=_small_cfg(), seed=0, min_demos=1, echo=said.append)
+        return tw, said
+
+    tw, _ = start()
+    try:
+        for s in range(6):
+            tw.mirror.learner.add_flight(flight_log(make_world(sc_phys, 900 + s), sc_twin.live.report_interval_s,
+                                                    sc_twin.wind.history_s))
+        tw._update_world()
+        learned = tw.mirror.pattern
+        assert learned is not None and tw.trainer.env.pool.perception.forecast == "world"
+        tw.checkpoint()
+    finally:
+        tw.close()
+    again, _ = start()
+    try:
+        assert len(again.mirror.learner) == 6
+        for a, b in zip(dataclasses.astuple(again.mirror.pattern), dataclasses.astuple(learned)):
+            assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert again.trainer.env.pool.perception.forecast == "world"  # the learned worlds, not the scenario's
+    finally:
+        again.close()
+    (tmp_path / "state" / "ckpt" / "pattern.json").write_text('{"clusters": 5, "flights": [[1]]}')
+    damaged, said = start()
+    try:
+        assert damaged.mirror.pattern is None and any("not restored" in s for s in said)
+    finally:
+        damaged.close()

@@ -40,7 +40,7 @@ class Mirror:
         self.schedule = Schedule.of_link(sc, "backhaul")
         self.learner = PatternLearner(self.n_clusters, window=pattern_window,
                                       report_interval_s=sc.live.report_interval_s)
-        self._learned: set[int] = set()
+        self.learned: set[int] = set()
 
     def on_wind(self, msg) -> None:
         self.perception.add_wind(msg.flight, msg.station, msg.t_local, msg.wind_u, msg.wind_v)
@@ -56,11 +56,11 @@ class Mirror:
 
     def learn_flight(self, flight: int) -> None:
         """Give the predictor a finished flight's requests (once)."""
-        if flight in self._learned:
+        if flight in self.learned:
             return
         log = self.perception.flight_log(flight)
         if log:
-            self._learned.add(flight)
+            self.learned.add(flight)
             self.learner.add_flight(log)
 
     def forget_before(self, flight: int) -> None:
@@ -117,14 +117,36 @@ class Mirror:
         return np.asarray(obs, np.float32), np.asarray(masks, bool)
 
     def world_model(self):
-        """The twin's model of the world for its synthetic training flights: the scenario (its
-        map, users, radio, DBS, wind) with the learned request pattern in place of the scenario
-        file's (None until one is learned)."""
-        pat = self.pattern
-        if pat is None:
-            return None
-        T = self.sc.dbs.horizon_s
-        users = {"peak_pattern": "recurring", "peak_times_s": [float(np.clip(m, 0.0, T)) for m in pat.mu],
-                 "peak_jitter_s": float(np.mean(pat.jitter)), "peak_spread_s": float(np.mean(pat.spread)),
-                 "announce_lead_s": float(pat.lead)}
-        return self.sc.with_overrides(users=users)
+        """The twin's model of the world (:func:`world_model` of the learned pattern); None until
+        a pattern is learned."""
+        return world_model(self.sc, self.pattern)
+
+
+def world_model(sc, pat):
+    """The twin's model of the world for its synthetic training flights: scenario ``sc`` (its
+    map, users, radio, DBS, wind; twin role) with the learned request pattern ``pat`` in place of
+    the scenario file's, each synthetic world's pattern drawn around it
+    (``users.pattern_spread_s``: twice the learned jitter, at least 10 minutes), so that a policy
+    trained there follows the forecast rather than one pattern (its views forecast with each
+    world's own pattern; live, with the learned one).  None if ``pat`` is None."""
+    if pat is None:
+        return None
+    T = sc.dbs.horizon_s
+    jitter = float(np.mean(pat.jitter))
+    users = {"peak_pattern": "recurring", "peak_times_s": [float(np.clip(m, 0.0, T)) for m in pat.mu],
+             "peak_jitter_s": jitter, "peak_spread_s": float(np.mean(pat.spread)),
+             "announce_lead_s": float(pat.lead), "pattern_spread_s": max(2.0 * jitter, 600.0)}
+    return sc.with_overrides(users=users)
+
+
+def training_world(sc, pat):
+    """Where the twin trains: ``(world model, perception)``, the synthetic worlds of
+    :func:`world_model` seen through the backhaul, each forecast with its own pattern; None if
+    ``pat`` is None."""
+    from learning.vec_env import Perception as Seen
+    from physical.process import link_spec
+
+    model = world_model(sc, pat)
+    if model is None:
+        return None
+    return model, Seen.through(model, link_spec(model, "backhaul", "up"), forecast="world")

@@ -91,5 +91,23 @@ class PatternLearner:
             self._cached = pat
         return pat
 
+    # -- persistence (the twin's checkpoint keeps what it learned: nothing lost when it dies) --
+    def state(self) -> dict:
+        """The flights it learns from, as plain lists (JSON)."""
+        with self._lock:
+            return {"clusters": self.C, "window": self.window, "report_interval_s": self.report_interval_s,
+                    "flights": [[[t.tolist(), lead.tolist()] for t, lead in per] for per in self._flights]}
+
+    def load_state(self, st: dict) -> None:
+        """Take the flights of :meth:`state` (of the same cluster count), replacing its own."""
+        if int(st.get("clusters", -1)) != self.C:
+            raise ValueError(f"a pattern of {st.get('clusters')} clusters, not {self.C}")
+        flights = [[(np.asarray(t, float), np.asarray(lead, float)) for t, lead in per] for per in st["flights"]]
+        if any(len(per) != self.C or any(len(t) != len(lead) for t, lead in per) for per in flights):
+            raise ValueError("a malformed pattern state")
+        with self._lock:
+            self._flights = deque(flights, maxlen=self.window)
+            self._cached = None
+
 
 __all__ = ["PatternLearner", "MIN_FLIGHTS"]

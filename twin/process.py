@@ -20,6 +20,7 @@ State directory: ``demos.bin`` (the store), ``ckpt/`` (trainer checkpoint, polic
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import os
@@ -183,6 +184,15 @@ class TwinProcess:
             self.trainer.load(ck)
             n_ck = len(self.trainer.demos)
             self.echo(f"twin: restored checkpoint at epoch {self.trainer.epoch} ({n_ck} demonstrations in it)")
+            if (ck / "pattern.json").exists():  # what the predictor had learned, and the worlds it trained in
+                try:
+                    st = json.loads((ck / "pattern.json").read_text())
+                    self.mirror.learner.load_state(st)
+                    self.mirror.learned = {int(f) for f in st.get("learned", [])}
+                except (ValueError, KeyError, TypeError) as e:
+                    self.echo(f"twin: {ck / 'pattern.json'}: not restored ({e})")
+                self._world_at = -1
+                self._update_world()
         recs = self.store.records
         if len(recs) > n_ck:
             self.trainer.add_demonstrations([record_demo(r) for r in recs[n_ck:]])
@@ -207,6 +217,8 @@ class TwinProcess:
         shutil.rmtree(new, ignore_errors=True)
         self.trainer.save(new)
         self.trainer.export_torchscript(new / "policy.pt")
+        (new / "pattern.json").write_text(json.dumps({**self.mirror.learner.state(),
+                                                      "learned": sorted(self.mirror.learned)}))
         shutil.rmtree(old, ignore_errors=True)
         if cur.exists():
             os.replace(cur, old)
@@ -268,15 +280,14 @@ class TwinProcess:
     def _update_world(self) -> None:
         """Make the synthetic training worlds again from the learned pattern, the first time
         there is one and after ``world_every`` more flights (so a moved pattern is followed)."""
-        n = len(self.mirror.learner)
-        model = self.mirror.world_model()
-        if model is None or (self._world_at >= 0 and n - self._world_at < self.world_every):
-            return
-        from learning.vec_env import Perception as Seen
+        from .mirror import training_world
 
+        n = len(self.mirror.learner)
+        world = training_world(self.sc, self.mirror.pattern)
+        if world is None or (self._world_at >= 0 and n - self._world_at < self.world_every):
+            return
         self._world_at = n
-        seen = Seen.through(model, link_spec(model, "backhaul", "up"), forecast=self.mirror.pattern)
-        self.trainer.set_world(model, seen)
+        self.trainer.set_world(*world)
 
     # ------------------------------------------------------------------ acting
     @property
