@@ -1,4 +1,4 @@
-"""``python -m experiments all|fig1..fig8|report [--quick | --size S] [--out DIR]``
+"""``python -m experiments all|fig1..fig8|regime|report [--quick | --size S] [--scenario SET] [--out DIR]``
 
 Runs the paper's evaluation through the live system and writes ``results/<run>/report.md``
 (the claims table first), with one directory per figure holding its CSV, PNG and numbers.
@@ -7,7 +7,9 @@ Runs the paper's evaluation through the live system and writes ``results/<run>/r
 Figures: fig1 trajectory snapshot; fig2 training across a change (writes Fig. 2, the request
 shift, and Fig. 2b, the intent change); fig3 utility CDF; fig4 convergence; fig5 utility vs
 number of clusters (writes Fig. 7 too: fig7 is the same run); fig6 reliability vs changed
-clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss).  Sizes: quick (a
+clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss); regime the map of
+where the twin pays off (proposed over PPO delayed / erroneous vs the onboard view's staleness,
+the noise and the announcement lead).  Sizes: quick (a
 few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
 figure time on two cores).
 
@@ -25,8 +27,9 @@ import time
 from pathlib import Path
 
 FIGS = {"fig1": "fig_trajectory", "fig2": "fig_shift", "fig3": "fig_cdf", "fig4": "fig_convergence",
-        "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links"}
-ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5"]  # fig5 also writes fig7
+        "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links",
+        "regime": "regime"}
+ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5", "regime"]  # fig5 also writes fig7
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,10 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = Parser(prog="python -m experiments", description=doc[1] + "\n\n" + doc[2],
                 epilog=doc[3], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", nargs="+", help="all, report, or figures fig1..fig8")
+    ap.add_argument("what", nargs="+", help="all, report, regime, or figures fig1..fig8")
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
-    ap.add_argument("--out", default=None, metavar="DIR", help="run directory (default results/<size>)")
+    ap.add_argument("--scenario", default="paper", metavar="SET",
+                    help="the scenarios the figures fly: paper (scenarios/paper.toml, Table I) or paper_dt "
+                         "(scenarios/paper_dt.toml, the digital-twin regime); default paper")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="run directory (default results/<size>, results/<size>_<set> for another --scenario)")
     ap.add_argument("--clusters", default=None, metavar="N,N,...",
                     help="Figs. 5/7 only: sweep these cluster counts of the size's (the others are left to another "
                          "invocation on the same --out, which may run at the same time; a later fig5 without "
@@ -51,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from .common import SIZES
+    from .common import SCENARIO_SETS, SIZES
     from .harness import ROOT, UsageError, ensure_key, log
 
     try:
@@ -70,9 +77,14 @@ def main(argv=None) -> int:
                 what.append("fig5" if w == "fig7" else w)
             else:
                 raise UsageError(f"unknown figure {w!r} (all, report, {', '.join(FIGS)})")
-        out = Path(args.out) if args.out else ROOT / "results" / size
+        if args.scenario not in SCENARIO_SETS:
+            raise UsageError(f"--scenario: unknown scenario set {args.scenario!r} (one of {', '.join(SCENARIO_SETS)})")
+        out = Path(args.out) if args.out else ROOT / "results" / (size if args.scenario == "paper" else f"{size}_{args.scenario}")
         if out.exists() and not out.is_dir():
             raise UsageError(f"--out {out}: not a directory")
+        flown = _run_set(out)
+        if flown is not None and flown != args.scenario:
+            raise UsageError(f"--out {out}: a run of --scenario {flown}, not {args.scenario} (use another --out)")
         if not what:  # only the report: it needs some figure's output to report
             from .report import ORDER
             if not any((out / name / "numbers.json").is_file() for name in ORDER):
@@ -113,7 +125,10 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
     from .common import Context
     from .harness import WORK, log
 
-    ctx = Context(size_obj, out, reuse)
+    from .common import SCENARIO_SETS
+
+    ctx = Context(size_obj, out, reuse, SCENARIO_SETS[args.scenario])
+    _run_set(out, args.scenario)
     wall_file = out / "wall_times.json"
     part = args.clusters is not None  # a part of Fig. 5's sweep only: the figures are drawn by a fig5 without it
     suffix = f" (clusters {','.join(map(str, size_obj.clusters))})" if part else ""
@@ -161,8 +176,10 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
     total = round(time.monotonic() - t_all, 1)
     done = {k: v for k, v in walls.items() if k != "interrupted"}
     ran = f"wall time of this invocation {total:.0f} s" if what else "report rebuilt from the figures' outputs"
-    header = (f"Size **{size}** (`python -m experiments {' '.join(args.what)}"
-              f"{' --quick' if args.quick else f' --size {size}'}`): seeds {list(ctx.size.seeds)}; {ran}; "
+    header = (f"Size **{size}**, scenario set **{args.scenario}** ({ctx.scenarios.what}) "
+              f"(`python -m experiments {' '.join(args.what)}"
+              f"{' --quick' if args.quick else f' --size {size}'}"
+              f"{f' --scenario {args.scenario}' if args.scenario != 'paper' else ''}`): seeds {list(ctx.size.seeds)}; {ran}; "
               f"per figure, the wall time of the run that computed it on this machine (s): " + ", ".join(f"{k} {v:.0f}" for k, v in done.items())
               + f" (sum {sum(done.values()):.0f} s). Sizes: experiments/common.py."
               + (" **The quick size is a smoke test: too few seeds, epochs and flights for its numbers, or the "
@@ -171,6 +188,21 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
     path = report.write(out, header)
     log(f"report: {path}")
     return 0
+
+
+def _run_set(out: Path, name: str | None = None) -> str | None:
+    """The scenario set a run directory flies (``run.json``; None for a new one, "paper" for
+    runs that kept none); with ``name``, record it."""
+    import json
+
+    f = out / "run.json"
+    if name is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps({"scenario": name}) + "\n")
+        return name
+    if f.is_file():
+        return json.loads(f.read_text()).get("scenario", "paper")
+    return "paper" if (out / "models").is_dir() else None
 
 
 class Stopped(BaseException):

@@ -26,6 +26,47 @@ SHIFT = ROOT / "scenarios" / "shift_requests.toml"
 
 
 @dataclass(frozen=True)
+class ScenarioSet:
+    """The scenarios a run's figures fly: the base (every figure but the cluster sweep), the
+    2..10 cluster sweep's base, and the base after Fig. 2's environment change."""
+
+    name: str
+    base: Path
+    clusters: Path
+    shift: Path
+    what: str
+    offline_views: bool = False
+    """Fig. 2's learners each train on their live view (PPO its onboard view ``shift_ppo``, the
+    twin the backhaul plus its learned pattern's forecast); False: both on the truth."""
+    shift_ppo: str = "truth"
+    """The perception (:func:`harness.perception_of`) of Fig. 2's PPO."""
+    change_t_s: float = 600.0
+    """Fig. 6: the time the changed clusters' requests move (0: their pattern moves)."""
+
+
+SCENARIO_SETS = {
+    "paper": ScenarioSet("paper", PAPER, CLUSTERS10, SHIFT,
+                         "scenarios/paper.toml: Table I, per-flight request peaks, sensing 900 s late"),
+    "paper_dt": ScenarioSet("paper_dt", ROOT / "scenarios" / "paper_dt.toml", ROOT / "scenarios" / "clusters10_dt.toml",
+                            ROOT / "scenarios" / "shift_pattern_dt.toml",
+                            "scenarios/paper_dt.toml: recurring request patterns, short leads and lifetimes, "
+                            "sensing in contact windows", offline_views=True, shift_ppo="delayed", change_t_s=0.0),
+}
+
+
+def scenario_of(nums: dict) -> Path:
+    """The base scenario a figure's ``numbers.json`` was flown on (``"scenario"``, relative to
+    the repository; runs that kept none flew scenarios/paper.toml)."""
+    return ROOT / nums.get("scenario", "scenarios/paper.toml")
+
+
+def scenario_key(path: Path) -> str:
+    """``path`` as :func:`scenario_of` reads it back."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+@dataclass(frozen=True)
 class Size:
     name: str
     seeds: tuple = (0, 1, 2)
@@ -62,6 +103,16 @@ class Size:
     delays: tuple = (0.0, 300.0, 600.0, 900.0, 1800.0)
     noises: tuple = (0.0, 0.5, 1.0, 2.0, 3.0)
     air_losses: tuple = (0.0, 0.2, 0.5, 0.8, 1.0)
+    regime_leads: tuple = (60.0, 120.0, 300.0, 900.0)
+    """The regime map's announcement leads (s)."""
+    regime_periods: tuple = (0.0, 300.0, 900.0, 1800.0)
+    """... its sensing contact periods (s; 0: always connected)."""
+    regime_window: float = 60.0
+    """... the contact window in each period (s)."""
+    regime_noises: tuple = (0.0, 0.5, 1.0, 2.0)
+    """... its sensing noise levels (multiples of the scenario's [perception] sigmas)."""
+    regime_flights: int = 40
+    regime_seeds: tuple = (0, 1)
 
 
 SIZES = {
@@ -70,14 +121,17 @@ SIZES = {
                   twin_epochs=4, twin_steps=800, twin_worlds=128, historical=24, eval_every=2, eval_seeds=30,
                   cdf_flights=24, flights=3, shift_pre=3, shift_post=3, shift_demos=24, clusters=(2, 6, 10), cluster_flights=3,
                   live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=3, sweep_demos=24, portions=(0.0, 0.6, 1.0),
-                  delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0)),
+                  delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0), regime_leads=(120.0, 900.0),
+                  regime_periods=(1800.0,), regime_noises=(2.0,), regime_flights=3, regime_seeds=(0,)),
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
                    eval_seeds=200, cdf_flights=500, flights=30, shift_pre=25, shift_post=20, shift_demos=150,
                    clusters=(2, 4, 6, 8, 10), live_seeds=(0, 1, 2), sweep_seeds=(0, 1, 2), sweep_epochs=25,
                    cluster_flights=10, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
-                   noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0)),
+                   noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0), regime_leads=(60.0, 300.0, 900.0),
+                   regime_periods=(0.0, 900.0, 1800.0), regime_noises=(0.0, 1.0, 2.0), regime_flights=30,
+                   regime_seeds=(0,)),
     "full": Size("full", ppo=TrainSpec(epochs=150, eval_every=5, eval_seeds=200), twin_epochs=150),
 }
 
@@ -97,8 +151,10 @@ def allow_scenarios_under(directory: Path) -> None:
 class Context:
     """One run: ``results/<run>/``, the size, and a cache of trained models."""
 
-    def __init__(self, size: Size, out: Path, reuse: Path | None = None):
+    def __init__(self, size: Size, out: Path, reuse: Path | None = None, scenarios: ScenarioSet | None = None):
         self.size, self.out = size, Path(out)
+        self.scenarios = scenarios or SCENARIO_SETS["paper"]
+        self.base = self.scenarios.base
         self.out.mkdir(parents=True, exist_ok=True)
         allow_scenarios_under(self.out)  # the run's own scenario files extend one another
         self.models = self.out / "models"
@@ -107,21 +163,24 @@ class Context:
         self.numbers: dict[str, dict] = {}
 
     # -------------------------------------------------------------- models
-    def ppo(self, seed: int, scenario: Path = PAPER, tag: str = "paper", spec: TrainSpec | None = None) -> dict:
-        """A PPO policy (trained once per run and cached): ``{"policy", "curve", ...}``."""
+    def ppo(self, seed: int, scenario: Path | None = None, tag: str = "paper", spec: TrainSpec | None = None,
+            perception: str = "live") -> dict:
+        """A PPO policy trained on ``perception`` (what its method's sensing link brings live:
+        :data:`harness.METHOD_PERCEPTION`), once per run and cached: ``{"policy", "curve", ...}``."""
+        scenario = scenario or self.base
         spec = spec or self.size.ppo
-        d = self.models / f"ppo_{tag}_s{seed}"
-        request = _request(scenario, seed=seed, **asdict(spec))
+        d = self.models / f"ppo_{tag}_{perception}_s{seed}"
+        request = _request(scenario, seed=seed, perception=perception, **asdict(spec))
         kept = self._kept(d, request)
         if kept is not None:
             return kept
         shutil.rmtree(d, ignore_errors=True)  # another request's model (or a torn one): train afresh
-        r = train("ppo", scenario, d, seed, spec, progress=f"[{tag}] ")
+        r = train("ppo", scenario, d, seed, spec, progress=f"[{tag} {perception}] ", perception=perception)
         r["request"] = request
         (d / "meta.json").write_text(json.dumps(r))
         return r
 
-    def twin(self, seed: int, scenario: Path = PAPER, tag: str = "paper", epochs: int | None = None,
+    def twin(self, seed: int, scenario: Path | None = None, tag: str = "paper", epochs: int | None = None,
              historical: int | None = None, eval_every: int | None = None) -> dict:
         """The twin trained *live*: the DBS publishes ``historical`` expert flights over `air`,
         the twin stores them and trains ``twin_epochs`` GAIL epochs inside the lockstep
@@ -131,6 +190,7 @@ class Context:
         from learning.evaluate import eval_pool, evaluate_act
         from physical.scenario import load
 
+        scenario = scenario or self.base
         d = self.models / f"twin_{tag}_s{seed}"
         meta = d / "meta.json"
         sz = self.size
@@ -142,19 +202,28 @@ class Context:
         kept = self._kept(d, request)
         if kept is not None:
             return kept
-        pool = eval_pool(load(scenario, role="physical"), sz.eval_seeds)
+        sc_phys = load(scenario, role="physical")
         curve = []
+
+        def held_out(tw):
+            """The twin's policy on the held-out worlds, seen as the twin sees (the backhaul,
+            and its forecast with the pattern it has learned so far)."""
+            from learning.vec_env import Perception
+            from physical.process import link_spec
+
+            seen = Perception.through(sc_phys, link_spec(sc_phys, "backhaul", "up"), forecast=tw.mirror.pattern)
+            return float(evaluate_act(tw.trainer.policy_act, eval_pool(sc_phys, sz.eval_seeds, seen)).mean())
 
         def instrument(tw):
             orig = tw.trainer.train_epoch
             if not curve:
-                curve.append((0, float(evaluate_act(tw.trainer.policy_act, pool).mean())))
+                curve.append((0, held_out(tw)))
 
             def train_epoch():
                 m = orig()
                 e = tw.trainer.epoch
                 if e % every == 0 or e == n_ep:
-                    curve.append((e, float(evaluate_act(tw.trainer.policy_act, pool).mean())))
+                    curve.append((e, held_out(tw)))
                     log(f"[{tag}] twin seed {seed}: epoch {e}/{n_ep} ({len(tw.trainer.demos)} demos "
                         f"over the link) held-out utility {curve[-1][1]:.4f}")
                 return m
@@ -352,7 +421,7 @@ def legend_below(fig, axes, note: str | None = None, ncol: int | None = None) ->
     seen = dict(sorted(seen.items(), key=lambda kv: rank[kv[0]]))
     width = int(fig.get_figwidth() * 15)
     title = "\n".join(textwrap.wrap(note, width)) if note else None
-    fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=ncol or min(len(seen), 3),
+    fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncol=ncol or max(1, min(len(seen), 3)),
                fontsize=8, frameon=False, title=title, title_fontsize=7.5)
 
 
@@ -367,28 +436,36 @@ def require(cond: bool, msg: str) -> None:
         raise UsageError(msg)
 
 
-def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: Path = PAPER,
+def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: Path | None = None,
                      methods=None, world_block: int | None = None, extra_tables: dict | None = None,
                      events: list | None = None, delay: float | None = None, noise: float | None = None,
-                     ppo_tag: str = "paper", twin_tag: str = "paper", twin_info: dict | None = None,
+                     ppo_tag: str | None = None, twin_tag: str | None = None, twin_info: dict | None = None,
                      ppo_info: dict | None = None) -> dict:
     """Every method (default: all five) on the same ``flights`` live worlds with the models of
-    training seed ``seed``.  ``world_block`` shifts the world seeds (distinct realisations per
-    block).  Returns ``{method: result dict}`` (see :func:`harness.run_method`)."""
-    from .harness import METHODS, run_method
+    training seed ``seed``; each onboard method's PPO was trained on the view its sensing link
+    gives it (:data:`harness.METHOD_PERCEPTION`; ``ppo_info``: {method: model} given instead).
+    ``world_block`` shifts the world seeds (distinct realisations per block).  Models trained
+    here are named by ``ppo_tag`` / ``twin_tag`` (default: "paper" on the run's base scenario,
+    else the scenario file's name).  Returns ``{method: result dict}`` (see
+    :func:`harness.run_method`)."""
+    from .harness import METHOD_PERCEPTION, METHODS, run_method
 
+    scenario = scenario or ctx.base
+    own = "paper" if Path(scenario).resolve() == Path(ctx.base).resolve() else Path(scenario).stem
+    ppo_tag, twin_tag = ppo_tag or own, twin_tag or own
     methods = methods or METHODS
     tables = dict(extra_tables or {})
     if world_block is not None:
         tables["live"] = {**tables.get("live", {}), "world_seed_offset": 3_000_000 + 100_000 * world_block}
-    ppo = ppo_info or ctx.ppo(seed, scenario, ppo_tag)
+    ppo = {m: (ppo_info or {}).get(m) or ctx.ppo(seed, scenario, ppo_tag, perception=METHOD_PERCEPTION[m])
+           for m in methods if m in METHOD_PERCEPTION}
     tw = None
     if "proposed" in methods:
         tw = twin_info or ctx.twin(seed, scenario, twin_tag)
     out = {}
     for m in methods:
         d = ctx.out / "live" / tag / f"s{seed}" / m
-        r = run_method(m, scenario, d, flights, ppo_policy=ppo["policy"],
+        r = run_method(m, scenario, d, flights, ppo_policy=ppo[m]["policy"] if m in ppo else None,
                        twin=ctx.twin_eval_options(tw, seed) if m == "proposed" else None,
                        delay=delay, noise=noise, extra_tables=tables, events=events)
         out[m] = r

@@ -61,10 +61,44 @@ def run(ctx: Context) -> dict:
         lines.append(f"| {LABELS[m]} | {fmt_ci(q['mean'])} | {fmt_ci(q['p_gt_0.8'])} | "
                      f"{fmt_ci(q['p_ratio_gt_0.8'])} | {fmt_ci(q['mean_ratio_to_brute_force'])} | "
                      f"{q['twin_decisions']} / {q['onboard_decisions']} |")
+    nums["live_vs_held_out"] = gap = live_vs_held_out(ctx, res)
+    lines += ["", "**Live vs held-out, paired on the live worlds**: each policy flown offline on the worlds it flew "
+              "live, seen as it sees live (its training view: PPO its sensing link's, the twin the backhaul and "
+              "its learned forecast); live / offline, ratio of means [95% bootstrap over flights]. Live, the "
+              "proposed method's twin learns on (its pattern from each flight) and its DBS falls back to PPO "
+              "delayed where an actuation comes late.", "",
+              "| method | live | offline, same worlds | live / offline |", "|---|---|---|---|"]
+    lines += [f"| {LABELS[m]} | {g['live']:.3f} | {g['offline']:.3f} | {fmt_ci(g['ratio'])} |" for m, g in gap.items()]
     lines += ["", f"Data: `{NAME}/utilities.csv`.", ""]
     ctx.record(NAME, nums, "\n".join(lines))
     draw(d)
     return nums
+
+
+def live_vs_held_out(ctx: Context, res: dict) -> dict:
+    """Each learned method's live utility beside the same policy's offline utility on the same
+    worlds (:func:`harness.held_out_on`): ``{method: {live, offline, ratio (paired)}}``."""
+    from physical.scenario import load
+
+    from .harness import METHOD_PERCEPTION, held_out_on, paired_ratio, perception_of, twin_view
+
+    sc = load(ctx.base, role="physical")
+    out = {}
+    for m in ("ppo", "ppo_delayed", "ppo_erroneous", "proposed"):
+        live, off = [], []
+        for s in ctx.size.seeds:
+            seeds = res[s][m]["world_seeds"]
+            if m == "proposed":
+                ck = Path(ctx.twin(s)["ckpt_dir"])
+                u = held_out_on(ctx.base, seeds, ck / "policy.pt", twin_view(ctx.base, ck))
+            else:
+                u = held_out_on(ctx.base, seeds, ctx.ppo(s, perception=METHOD_PERCEPTION[m])["policy"],
+                                perception_of(sc, METHOD_PERCEPTION[m]))
+            live.append(np.asarray(res[s][m]["utilities"], float))
+            off.append(u)
+        live, off = np.concatenate(live), np.concatenate(off)
+        out[m] = {"live": float(live.mean()), "offline": float(off.mean()), "ratio": paired_ratio(live, off)}
+    return out
 
 
 def draw(d: Path, size=None) -> Path:

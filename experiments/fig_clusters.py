@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (CLUSTERS10, Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below,
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below,
                      plt, read_csv, save, write_csv, write_flights_csv)
-from .harness import (LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci,
+from .harness import (LABELS, METHOD_PERCEPTION, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci,
                       write_scenario)
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
@@ -23,9 +23,12 @@ NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
 def variant(ctx: Context, n: int):
     from physical.scenario import load
 
-    w = load(CLUSTERS10).intent.weights[:n]
-    return write_scenario(ctx.out / "scenarios" / f"clusters{n}.toml", CLUSTERS10,
-                          {"scenario": {"name": f"clusters{n}"}, "clusters": {"count": n},
+    base = ctx.scenarios.clusters
+    w = load(base).intent.weights[:n]
+    peaks = load(base).users.peak_times_s[:n]
+    users = {"users": {"peak_times_s": list(peaks)}} if peaks else {}
+    return write_scenario(ctx.out / "scenarios" / f"clusters{n}.toml", base,
+                          {"scenario": {"name": f"clusters{n}"}, "clusters": {"count": n}, **users,
                            "physical.intent": {"weights": list(w)}})
 
 
@@ -40,12 +43,14 @@ def sweep(ctx: Context) -> dict:
         spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
         for s in sz.sweep_seeds:
             log(f"[clusters] n = {n}, seed {s}")
-            ppo = ctx.ppo(s, path, f"c{n}", spec)
+            ppo = {m: ctx.ppo(s, path, f"c{n}", spec, perception=METHOD_PERCEPTION[m])
+                   for m in ("ppo", "ppo_delayed", "ppo_erroneous")}
+            ppo["proposed"] = ppo["ppo_delayed"]  # the fallback flies on the scenario's sensing link
             tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos,
                           eval_every=sz.sweep_eval_every)
             live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
                                     ppo_info=ppo, twin_info=tw)
-            out[(n, s)] = {"ppo_curve": ppo["curve"], "twin_curve": tw["curve"], "live": live}
+            out[(n, s)] = {"ppo_curve": ppo["ppo"]["curve"], "twin_curve": tw["curve"], "live": live}
             points.update()
     points.close()
     return out

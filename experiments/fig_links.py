@@ -21,8 +21,8 @@ def _sweep(ctx, kind, values):
     for v, s in progress_bar([(v, s) for v in values for s in sz.live_seeds], desc=f"{NAME} {kind}", unit="point"):
         if kind == "delay":
             r = evaluate_methods(ctx, f"links/delay{v:g}", s, sz.flights, world_block=s, delay=v,
-                                 methods=("brute_force", "ppo", "proposed"))
-            r["ppo_delayed"], r["ppo_erroneous"] = r["ppo"], None
+                                 methods=("brute_force", "ppo_delayed", "proposed"))
+            r["ppo"], r["ppo_erroneous"] = None, None
         elif kind == "noise":
             r = evaluate_methods(ctx, f"links/noise{v:g}", s, sz.flights, world_block=s, noise=v,
                                  methods=("brute_force", "ppo_erroneous", "proposed"),
@@ -38,9 +38,7 @@ def _sweep(ctx, kind, values):
 def _noise(ctx, k):
     from physical.scenario import load
 
-    from .common import PAPER
-
-    p = load(PAPER).perception
+    p = load(ctx.base).perception
     return {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k, "request_times": p.request_time_noise_s * k}
 
 
@@ -51,20 +49,17 @@ def run(ctx: Context) -> dict:
     nums, rows, flights = {}, [], {}
     lines = [f"## Beyond the paper: utility vs link faults (seeds {list(sz.live_seeds)}, {sz.flights} live flights per "
              "point and method)", "", f"![links]({NAME}/fig8_links.png)", "",
-             "In the delay sweep the onboard PPO flies with that `sensing` delay (so 'PPO' and 'PPO delayed' are "
-             "one curve); in the noise sweep with that noise and no delay; the proposed method keeps the twin and "
+             "In the delay sweep PPO delayed (trained on the scenario's own sensing view) flies with that `sensing` "
+             "delay; in the noise sweep PPO erroneous with that noise and no delay; the proposed method keeps the twin and "
              "its `sensing` link (fallback only) gets the same fault. In the `air` loss sweep only the proposed "
              "method uses `air` (the twin's actuations), so the onboard baselines do not change with it. Values: "
              "delay in s, noise in multiples of the scenario's sigmas (`perception.wind_noise_mps`, "
              "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
     for kind, vals in sweeps.items():
         res = _sweep(ctx, kind, vals)
-        flights.update({(kind, v, s): {m: x for m, x in r.items() if not (kind == "delay" and m == "ppo_delayed")}
-                        for (v, s), r in res.items()})  # the delay sweep's PPO is PPO delayed: one row each
+        flights.update({(kind, v, s): {m: x for m, x in r.items() if x is not None} for (v, s), r in res.items()})
         nums[kind] = {}
         shown = [m for m in METHODS if res[(vals[0], sz.live_seeds[0])].get(m) is not None]
-        if kind == "delay":
-            shown = [m for m in shown if m != "ppo_delayed"]
         for m in shown:
             mc = {v: seed_ci([res[(v, s)][m]["utilities"] for s in sz.live_seeds]) for v in vals}
             nums[kind][m] = {str(v): x for v, x in mc.items()}
@@ -81,7 +76,7 @@ def run(ctx: Context) -> dict:
     return nums
 
 
-TITLES = {"delay": "(a) sensing delay: PPO flies with it",
+TITLES = {"delay": "(a) sensing delay: PPO delayed flies with it",
           "noise": "(b) sensing noise: PPO erroneous flies with it",
           "air_loss": "(c) air loss: only the proposed method uses air"}
 XLABELS = {"delay": "sensing delay (s)", "noise": "noise (x scenario sigmas)", "air_loss": "air loss rate"}
@@ -106,6 +101,5 @@ def draw(d: Path, size) -> Path:
         ax.set_title(TITLES[kind], fontsize=9.5)
     legend_below(fig, axes, ncol=5, note=(
         f"Bars: {ci_note(seeds, flights)}. Points at one value are spread sideways so that every interval "
-        "shows. In (a) the PPO curve is PPO delayed by that value (at 0 s: PPO); the onboard baselines do not "
-        "use air, so in (c) they are flat by construction."))
+        "shows. The onboard baselines do not use air, so in (c) they are flat by construction."))
     return save(fig, d / "fig8_links.png")

@@ -1,8 +1,9 @@
 """Fig. 6 (paper "Reliability"): live utility of every method as the portion of clusters whose
-properties changed grows from 0 to 100%.  Models are trained on the unchanged
-``scenarios/paper.toml``; in the flown worlds the request peak of the first round(p K) clusters
-moves ``PEAK_SHIFT_S`` later from ``SHIFT_T_S`` on (a ``request_shift`` event), which the
-onboard controller perceives through `sensing` and the twin through `backhaul`."""
+properties changed grows from 0 to 100%.  Models are trained on the run's unchanged base
+scenario; in the flown worlds the request peak of the first round(p K) clusters moves
+``PEAK_SHIFT_S`` later from ``ScenarioSet.change_t_s`` on (a ``request_shift`` event; from 0
+on, the recurring pattern itself moves), which the onboard controller perceives through
+`sensing` and the twin through `backhaul`."""
 
 from __future__ import annotations
 
@@ -11,23 +12,24 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (PAPER, Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt,
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt,
                      read_csv, save, write_csv, write_flights_csv)
 from .harness import LABELS, METHODS, fmt_ci, fmt_pct, progress_bar, seed_ci
 
 NAME = "fig6_reliability"
-SHIFT_T_S, PEAK_SHIFT_S = 600.0, 1200.0
+PEAK_SHIFT_S = 1200.0
 
 
 def run(ctx: Context) -> dict:
     from physical.scenario import load
 
     sz = ctx.size
-    K = load(PAPER).clusters.count
+    K = load(ctx.base).clusters.count
+    t_change = ctx.scenarios.change_t_s
     res = {}
     for p, s in progress_bar([(p, s) for p in sz.portions for s in sz.live_seeds], desc=NAME, unit="point"):
         k = int(round(p * K))
-        ev = [{"kind": "request_shift", "t_s": SHIFT_T_S, "clusters": list(range(k)), "peak_shift_s": PEAK_SHIFT_S}] \
+        ev = [{"kind": "request_shift", "t_s": t_change, "clusters": list(range(k)), "peak_shift_s": PEAK_SHIFT_S}] \
             if k else None
         res[(p, s)] = evaluate_methods(ctx, f"reliability/p{int(p * 100)}", s, sz.flights, world_block=s, events=ev)
     d = ctx.fig_dir(NAME)
@@ -43,7 +45,8 @@ def run(ctx: Context) -> dict:
             "delayed_below_proposed": float(np.mean([1 - mean["ppo_delayed"][p][0] / max(mean["proposed"][p][0], 1e-9)
                                                      for p in sz.portions]))}
     lines = [f"## Fig. 6: reliability vs portion of changed clusters (seeds {list(sz.live_seeds)}, {sz.flights} live "
-             f"flights per point and method; peaks moved {PEAK_SHIFT_S:g} s from t = {SHIFT_T_S:g} s)", "",
+             f"flights per point and method; peaks moved {PEAK_SHIFT_S:g} s "
+             + (f"from t = {t_change:g} s)" if t_change > 0 else "from launch on: the pattern moved)"), "",
              f"![reliability]({NAME}/fig6_reliability.png)", "",
              "| changed | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {100 * p:.0f}% | " + " | ".join(fmt_ci(mean[m][p]) for m in METHODS) + " |" for p in sz.portions]

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import PAPER, REFERENCE, SHIFT, STYLE, Context, _request, legend_below, plt, read_csv, save, write_csv
+from .common import REFERENCE, STYLE, Context, _request, legend_below, plt, read_csv, save, write_csv
 from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, progress_bar, write_json
 
 NAME = "fig2_shift"
@@ -48,14 +48,16 @@ def intent_after(sc):
     return sc.with_intent(list(np.roll(np.asarray(sc.intent.weights, float), -1)))
 
 
-def scenarios(kind: str):
-    """(before, after) physical-role scenarios and the twin-role scenario after the change."""
+def scenarios(ctx: Context, kind: str):
+    """(before, after) physical-role scenarios of the run's scenario set (its base, and its
+    changed one: ``ctx.scenarios.shift``) and the twin-role scenario after the change."""
     from physical.scenario import load
 
+    base, shift = ctx.scenarios.base, ctx.scenarios.shift
     if kind == "requests":
-        return load(PAPER), load(SHIFT), load(SHIFT, role="twin")
-    before = load(PAPER)
-    return before, intent_after(before), load(PAPER, role="twin")  # the world itself does not change
+        return load(base), load(shift), load(shift, role="twin")
+    before = load(base)
+    return before, intent_after(before), load(base, role="twin")  # the world itself does not change
 
 
 LEARNERS = {"ppo": "ppo", "proposed": "gail", "proposed_window": "gail", "proposed_detect": "gail"}
@@ -63,27 +65,78 @@ LEARNERS = {"ppo": "ppo", "proposed": "gail", "proposed_window": "gail", "propos
 demonstrations that arrive at the change."""
 
 
+class Sight:
+    """How a learner of Fig. 2 sees its worlds.  Where the run's scenario set trains each
+    learner on its live view (``ScenarioSet.offline_views``), PPO decides on its onboard view
+    (the scenario's sensing link, ``ScenarioSet.shift_ppo``) and the twin on the backhaul plus
+    the forecast of the pattern it learned from the demonstrations' flights
+    (:class:`twin.offline.OfflineTwin`: it watches the flights before the change, and the
+    demonstrations' flights after it), and trains in synthetic worlds of that pattern.
+    Otherwise both see the truth (the paper set, as the paper's Fig. 2)."""
+
+    def __init__(self, ctx: Context, algo: str):
+        from learning.vec_env import demo_seeds
+        from physical.scenario import load
+
+        self.ctx, self.ppo, self.on = ctx, LEARNERS[algo] == "ppo", ctx.scenarios.offline_views
+        self.twin = None
+        if self.on and not self.ppo:
+            from twin.offline import OfflineTwin
+
+            sc = load(ctx.scenarios.base)
+            self.twin = OfflineTwin(sc, load(ctx.scenarios.base, role="twin"))
+            self.twin.watch(demo_seeds(sc, ctx.size.shift_demos))
+
+    def of(self, sc):
+        """The perception on worlds of ``sc`` (None: the truth)."""
+        from .harness import perception_of
+
+        if not self.on:
+            return None
+        return perception_of(sc, self.ctx.scenarios.shift_ppo) if self.ppo else self.twin.view(sc)
+
+    def demos(self, sc):
+        """The ``shift_demos`` demonstrations flown in ``sc``, as the twin sees them."""
+        from learning.experts import expert_demos
+        from learning.vec_env import demo_seeds
+
+        n = self.ctx.size.shift_demos
+        if self.twin is None:
+            return expert_demos(sc, n=n)
+        if sc.scenario.name != self.twin.sc.scenario.name:  # the twin watches new flights before it encodes them
+            self.twin.sc = sc
+            self.twin.watch(demo_seeds(sc, n))
+        return self.twin.demos(n=n)
+
+
 def _trainer(algo: str, seed: int, ctx: Context):
     """A fresh trainer of ``algo`` on the world before the change (the twin's with the
-    ``shift_demos`` demonstrations of the current intent added by the caller)."""
+    ``shift_demos`` demonstrations of the current intent added by the caller) and its
+    :class:`Sight`."""
     from learning.gail import GAILConfig, GailTrainer
     from learning.ppo import PPOConfig, PPOTrainer
     from physical.scenario import load
 
     sz = ctx.size
+    sight = Sight(ctx, algo)
+    base = ctx.scenarios.base
     cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
                               train_worlds=sz.ppo.train_worlds)
     if LEARNERS[algo] == "ppo":
-        return PPOTrainer(load(PAPER), cfg, seed=seed)
+        return PPOTrainer(load(base), cfg, seed=seed, perception=sight.of(load(base))), sight
     window = sz.shift_demos if algo == "proposed_window" else 0
-    return GailTrainer(load(PAPER, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
-                                                            detect_change=algo == "proposed_detect"), seed=seed)
+    tr = GailTrainer(load(base, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
+                                                         detect_change=algo == "proposed_detect"), seed=seed)
+    if sight.twin is not None:
+        sight.twin.train_in_world(tr)
+    return tr, sight
 
 
 def _settings(ctx: Context, seed: int) -> dict:
     sz = ctx.size
     return {"seed": seed, "shift_pre": sz.shift_pre, "shift_demos": sz.shift_demos, "eval_seeds": sz.eval_seeds,
-            "steps_per_epoch": sz.ppo.steps_per_epoch, "train_worlds": sz.ppo.train_worlds}
+            "steps_per_epoch": sz.ppo.steps_per_epoch, "train_worlds": sz.ppo.train_worlds,
+            "views": ctx.scenarios.offline_views, "ppo_view": ctx.scenarios.shift_ppo}
 
 
 def _before_dir(ctx: Context, learner: str, seed: int):
@@ -97,12 +150,12 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
     (``models/shift_before_<learner>_s<seed>/ckpt``).  ``{"curve": held-out utility per epoch
     before the change}``."""
     from learning.evaluate import eval_pool, evaluate_act
-    from learning.experts import expert_demos
     from physical.scenario import load
 
     sz = ctx.size
     d = _before_dir(ctx, learner, seed)
-    request = _request(PAPER, learner=learner, **_settings(ctx, seed))
+    base = ctx.scenarios.base
+    request = _request(base, learner=learner, **_settings(ctx, seed))
     kept = ctx._kept(d, request)
     if kept is not None:
         return {**kept, "curve": [(int(e), float(u)) for e, u in kept["curve"]]}
@@ -111,10 +164,10 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
     # the twin's epochs before the change are the same with or without the change test (its
     # first batch of demonstrations has nothing to be compared with): train them with it, so
     # that the checkpoint knows those demonstrations were tested, and the other variants ignore that
-    tr = _trainer("ppo" if learner == "ppo" else "proposed_detect", seed, ctx)
+    tr, sight = _trainer("ppo" if learner == "ppo" else "proposed_detect", seed, ctx)
     if learner == "gail":
-        tr.add_demonstrations(expert_demos(load(PAPER), n=sz.shift_demos))
-    pool = eval_pool(load(PAPER), sz.eval_seeds)
+        tr.add_demonstrations(sight.demos(load(base)))
+    pool = eval_pool(load(base), sz.eval_seeds, sight.of(load(base)))
     out = []
     for e in progress_bar(range(sz.shift_pre), desc=f"{learner} seed {seed}, before the change", unit="epoch"):
         out.append((e, float(evaluate_act(tr.policy_act, pool).mean())))
@@ -127,20 +180,24 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
     return res
 
 
-def change(tr, algo: str, kind: str, ctx: Context):
+def change(tr, sight: Sight, algo: str, kind: str, ctx: Context):
     """The change, for a trainer of ``algo``: PPO's training worlds become the changed
-    environment's; the twin's synthetic worlds become the changed (twin-role) ones and it
+    environment's; the twin's synthetic worlds become the changed (twin-role) ones (or, where
+    it learns the pattern, its model of the world after watching the new flights) and it
     receives ``shift_demos`` demonstrations flown in the changed environment.  Returns the
     changed environment (physical role, to evaluate on)."""
-    from learning.experts import expert_demos
     from learning.vec_env import WorldPool, train_seeds
 
-    _, after, twin_after = scenarios(kind)
+    _, after, twin_after = scenarios(ctx, kind)
     if LEARNERS[algo] == "ppo":
-        tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), None, after.intent.weights))
+        tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), sight.of(after), after.intent.weights))
     else:
-        tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
-        tr.add_demonstrations(expert_demos(after, n=ctx.size.shift_demos))
+        demos = sight.demos(after)
+        if sight.twin is not None:
+            sight.twin.train_in_world(tr)
+        else:
+            tr.env.set_pool(WorldPool(twin_after, train_seeds(twin_after, tr.cfg.ppo.train_worlds), None, None))
+        tr.add_demonstrations(demos)
     tr.env.reset()
     return after
 
@@ -157,15 +214,17 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
 
     sz = ctx.size
     d = ctx.models / f"shift_{kind}_{algo}_s{seed}"
-    after_text = SHIFT.read_text() if kind == "requests" else "weights rolled by one cluster"  # what the change is
-    request = _request(PAPER, algo=algo, kind=kind, after=after_text, shift_post=sz.shift_post, **_settings(ctx, seed))
+    after_text = ctx.scenarios.shift.read_text() if kind == "requests" else "weights rolled by one cluster"
+    request = _request(ctx.scenarios.base, algo=algo, kind=kind, after=after_text, shift_post=sz.shift_post,
+                       **_settings(ctx, seed))
     kept = ctx._kept(d, request)
     if kept is None:
         pre = before_change(LEARNERS[algo], seed, ctx)
         did_work()
-        tr = _trainer(algo, seed, ctx)
+        tr, sight = _trainer(algo, seed, ctx)
         tr.load(_before_dir(ctx, LEARNERS[algo], seed) / "ckpt")  # the model, optimisers, generators and (GAIL) demonstrations at the change
-        pool = eval_pool(change(tr, algo, kind, ctx), sz.eval_seeds)
+        after = change(tr, sight, algo, kind, ctx)
+        pool = eval_pool(after, sz.eval_seeds, sight.of(after))
         out = list(pre["curve"])
         for e in progress_bar(range(sz.shift_pre, sz.shift_pre + sz.shift_post + 1), desc=f"{kind}: {algo} seed {seed}",
                               unit="epoch"):
@@ -185,7 +244,7 @@ def planner_levels(ctx: Context, kind: str = "requests") -> dict:
     """The exact planner's mean utility on the held-out worlds before and after the change."""
     from learning.evaluate import eval_pool, evaluate_baseline
 
-    before, after, _ = scenarios(kind)
+    before, after, _ = scenarios(ctx, kind)
     return {k: float(evaluate_baseline("planner", eval_pool(sc, ctx.size.eval_seeds)).mean())
             for k, sc in (("before", before), ("after", after))}
 

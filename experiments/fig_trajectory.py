@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import PAPER, REFERENCE, STYLE, Context, evaluate_methods, legend_below, plt, save, write_csv
+from .common import (REFERENCE, STYLE, Context, evaluate_methods, legend_below, plt, save, scenario_key, scenario_of,
+                     write_csv)
 from .harness import LABELS, METHODS, brute_force_plans
 
 NAME = "fig1_trajectory"
@@ -26,13 +27,14 @@ def run(ctx: Context) -> dict:
     res = evaluate_methods(ctx, "trajectory", seed, 1, world_block=0)
     ws = res["ppo"]["world_seeds"][0]
     paths = {m: [a - 1 for a in res[m]["summaries"][0]["nodes"] if a > 0] for m in METHODS if m != "brute_force"}
-    paths["brute_force"] = brute_force_plans(PAPER, [ws])[0]
+    paths["brute_force"] = brute_force_plans(ctx.base, [ws])[0]
     util = {m: float(res[m]["utilities"][0]) for m in METHODS}
     d = ctx.fig_dir(NAME)
-    write_map(d, make_world(load(PAPER, role="physical"), ws))
+    sc = load(ctx.base, role="physical")
+    write_map(d, make_world(sc, ws), sc)
     write_csv(d / "trajectories.csv", ["method", "world_seed", "utility", "clusters_visited"],
               [(m, ws, util[m], " ".join(f"C{k + 1}" for k in paths[m])) for m in METHODS])
-    nums = {"world_seed": ws, "utility": util, "paths": paths}
+    nums = {"world_seed": ws, "utility": util, "paths": paths, "scenario": scenario_key(ctx.base)}
     lines = [f"## Fig. 1: trajectory snapshot (world seed {ws}, training seed {seed})", "",
              f"![trajectories]({NAME}/fig1_trajectory.png)", "", "| method | utility | clusters visited |",
              "|---|---|---|"]
@@ -67,12 +69,10 @@ class Undrawable(Exception):
     """The kept data do not hold what the figure needs (the reason is the message)."""
 
 
-def write_map(d: Path, world) -> Path:
+def write_map(d: Path, world, sc) -> Path:
     """The map of the flown world (``clusters.csv``: centre, weight, users requesting), which
-    the figure is drawn on."""
-    from physical.scenario import load
-
-    w = np.asarray(load(PAPER, role="physical").intent.weights, float)
+    the figure is drawn on; ``sc``: its physical-role scenario (the weights)."""
+    w = np.asarray(sc.intent.weights, float)
     path = d / "clusters.csv"
     write_csv(path, ["cluster", "x_m", "y_m", "weight", "requesting"],
               [(f"C{k + 1}", float(x), float(y), float(w[k]), int(n))
@@ -93,7 +93,7 @@ def flown_map(d: Path, nums: dict) -> Path:
     if path.is_file():
         return path
     ws = int(nums["world_seed"])
-    sc = load(PAPER, role="physical")
+    sc = load(scenario_of(nums), role="physical")
     world = make_world(sc, ws)
     plan = solve(Batch.stack([View.truth(world)]), np.asarray(sc.intent.weights, float))
     kept = nums["paths"]["brute_force"], nums["utility"]["brute_force"]
@@ -104,7 +104,7 @@ def flown_map(d: Path, nums: dict) -> Path:
         raise Undrawable(f"{d}: no clusters.csv, and world {ws} made by this code is not the one flown (brute force "
                          f"there: {route(plan.sequence)}, utility {plan.utility:.6f}; in the run: {route(kept[0])}, "
                          f"{kept[1]:.6f}): the world generator changed since the run")
-    return write_map(d, world)
+    return write_map(d, world, sc)
 
 
 def draw(d: Path, size=None) -> Path:
@@ -116,7 +116,7 @@ def draw(d: Path, size=None) -> Path:
 
     nums = json.loads((d / "numbers.json").read_text())
     ws, util, paths = nums["world_seed"], nums["utility"], nums["paths"]
-    sc = load(PAPER, role="physical")
+    sc = load(scenario_of(nums), role="physical")
     rows = read_csv(flown_map(d, nums))
     centers = np.array([(float(r["x_m"]), float(r["y_m"])) for r in rows])
     w = np.array([float(r["weight"]) for r in rows])

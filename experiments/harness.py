@@ -126,16 +126,24 @@ def write_scenario(path: Path, base: str | Path, tables: dict[str, dict], events
     return path
 
 
+#: the perception (learning.vec_env.Perception kind of :func:`perception_of`) each onboard
+#: method's PPO decides on live, and so is trained on ("train as you fly")
+METHOD_PERCEPTION = {"ppo": "live", "ppo_delayed": "delayed", "ppo_erroneous": "erroneous", "proposed": "delayed"}
+
+
 def sensing_tables(sc, method: str, delay: float | None = None, noise: float | None = None) -> dict:
-    """The ``[links.sensing]`` override of a method.  ``noise`` scales the scenario's value-noise
-    sigmas (1 = the scenario's ``[perception]`` values)."""
+    """The ``[links.sensing]`` override of a method: ``ppo`` a perfect link (no delay, always
+    connected, no noise), ``ppo_erroneous`` the same with the scenario's value noise (scaled by
+    ``noise``; 1 = its ``[perception]`` sigmas), ``ppo_delayed`` and ``proposed`` the scenario's
+    own sensing link (its delay, or ``delay``, and its contact windows)."""
     p = sc.perception
+    perfect = {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
     if method == "ppo":
-        spec = {"delay": 0.0}
+        spec = dict(perfect)
     elif method == "ppo_erroneous":
         k = 1.0 if noise is None else noise
-        spec = {"delay": 0.0, "noise": {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k,
-                                        "request_times": p.request_time_noise_s * k}}
+        spec = {**perfect, "noise": {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k,
+                                     "request_times": p.request_time_noise_s * k}}
     elif method in ("ppo_delayed", "proposed"):
         spec = {"delay": float(sc.sensing_delay_s if delay is None else delay)}
     else:
@@ -143,6 +151,40 @@ def sensing_tables(sc, method: str, delay: float | None = None, noise: float | N
     if delay is not None:
         spec["delay"] = float(delay)
     return {"links.sensing": spec}
+
+
+def perception_of(sc, kind: str):
+    """The offline perception a policy of ``kind`` sees (what the method's sensing link brings
+    live): :meth:`learning.vec_env.Perception.named`."""
+    from learning.vec_env import Perception
+
+    try:
+        return Perception.named(sc, kind)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def held_out_on(scenario: str | Path, seeds, policy: str | Path, perception=None) -> np.ndarray:
+    """The utilities of a TorchScript policy flown offline (learning.evaluate) on the worlds
+    ``seeds`` of a scenario, seen with ``perception`` (a ``learning.vec_env.Perception``): what
+    the same policy scores on the worlds a live run flew, for the live vs held-out gap."""
+    from learning.evaluate import evaluate_act
+    from learning.vec_env import WorldPool
+    from physical.policy_file import load_torchscript
+    from physical.scenario import load
+
+    sc = load(scenario, role="physical")
+    pool = WorldPool(sc, [int(s) for s in seeds], perception, sc.intent.weights)
+    return evaluate_act(load_torchscript(policy, sc.clusters.count), pool)
+
+
+def twin_view(scenario: str | Path, ckpt_dir: str | Path):
+    """The view a live twin restored from ``ckpt_dir`` decides on: the backhaul, and the
+    forecast of the pattern its predictor had learned (twin.offline.OfflineTwin)."""
+    from physical.scenario import load
+    from twin.offline import OfflineTwin
+
+    return OfflineTwin.from_checkpoint(load(scenario, role="physical"), load(scenario, role="twin"), ckpt_dir).view()
 
 
 # ---------------------------------------------------------------------------- the live run
@@ -416,9 +458,11 @@ class TrainSpec:
 
 
 def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec, progress: str = "",
-          on_epoch: Callable[[Any, int], None] | None = None) -> dict:
+          on_epoch: Callable[[Any, int], None] | None = None, perception: str = "truth") -> dict:
     """Train PPO (with the intent) or GAIL (from planner demonstrations, twin role) with the
-    learning package's trainers; evaluate on the held-out worlds every ``eval_every`` epochs.
+    learning package's trainers, deciding on ``perception`` (:func:`perception_of`: trained on
+    the view it will fly on); evaluate on the held-out worlds, seen the same way, every
+    ``eval_every`` epochs.
     Writes ``curve.csv``, ``checkpoint.pt`` and ``policy.pt`` into ``out``.  Returns
     ``{"policy", "ckpt_dir", "curve": [(epoch, utility)], "wall_s"}``."""
     import csv
@@ -436,14 +480,15 @@ def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec
     pcfg = dataclasses.replace(PPOConfig(), epochs=spec.epochs, steps_per_epoch=spec.steps_per_epoch,
                                train_worlds=spec.train_worlds)
     t0 = time.monotonic()
+    seen = perception_of(sc, perception)
     if algo == "ppo":
-        tr = PPOTrainer(sc, pcfg, seed=seed)
+        tr = PPOTrainer(sc, pcfg, seed=seed, perception=seen)
     elif algo == "gail":
         tr = GailTrainer(load(scenario, role="twin"), GAILConfig(ppo=pcfg), seed=seed)
         tr.add_demonstrations(expert_demos(sc, n=spec.demos))
     else:
         raise UsageError(f"unknown algorithm {algo!r}")
-    pool = eval_pool(sc, spec.eval_seeds)
+    pool = eval_pool(sc, spec.eval_seeds, seen)
     curve = [(0, float(evaluate_act(tr.policy_act, pool).mean()))]
     bar = progress_bar(total=spec.epochs, initial=tr.epoch, desc=f"{progress}{algo} seed {seed}", unit="epoch")
     while tr.epoch < spec.epochs:
@@ -514,6 +559,18 @@ def bootstrap_ci(x, fn=np.mean, n: int = 2000, seed: int = 0, level: float = 0.9
     bs = np.array([fn(x[rng.integers(0, len(x), len(x))]) for _ in range(n)])
     a = (1 - level) / 2
     return float(fn(x)), float(np.quantile(bs, a)), float(np.quantile(bs, 1 - a))
+
+
+def paired_ratio(num, den, level: float = 0.95) -> tuple[float, float, float]:
+    """mean(num) / mean(den) over flights flown on the same worlds, with a bootstrap interval
+    resampling the flights (the pairs) together."""
+    num, den = np.asarray(num, float), np.asarray(den, float)
+
+    def ratio(i):
+        i = i.astype(np.int64)
+        return float(num[i].mean() / max(den[i].mean(), 1e-12))
+
+    return bootstrap_ci(np.arange(len(num)), ratio, level=level)
 
 
 def fmt_pct(x: float, sign: bool = False, unit: str = "%") -> str:

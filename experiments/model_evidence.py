@@ -9,6 +9,12 @@ perception costs.
    ``d`` scenario-seconds earlier (announced requests only, wind frozen at that time), and
    flies the first hop in the true world; d in {0, 60, 300, 600, 900}.
 3. Noise: the same with Gaussian value noise on perceived wind and request times.
+4. Through the scenario's links (a recurring request pattern, ``users.peak_pattern =
+   recurring``): the same replanning on what the `sensing` link (the DBS's onboard view) and
+   the `backhaul` link (the twin's view) hold at each hop (their delay and contact windows),
+   each without and with the forecast of the requests not yet announced from the scenario's
+   own pattern (what a perfect predictor would have learned): the value of timely information
+   beside the value of prediction.
 
 Writes ``evidence.csv``, ``staleness.png`` and ``report.md`` under ``--out``.
 """
@@ -35,6 +41,28 @@ from bridge.cliargs import Parser, first_paragraph, positive_int
 def mean_ci(x) -> tuple[float, float]:
     x = np.asarray(x, dtype=float)
     return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x)))
+
+
+def replan_through(sc, world, w, link: str, forecast: bool) -> float:
+    """Replan exactly at every hop on what link ``link`` holds then (physical.perception:
+    the reports by its information time), with the scenario's own pattern forecasting the
+    requests not yet announced if ``forecast``; fly the first hop in the truth."""
+    import dataclasses
+
+    from physical.core import State, step
+    from physical.forecast import Pattern
+    from physical.perception import Schedule
+
+    pat = Pattern.of_scenario(sc) if forecast else None
+    sched = Schedule.of_link(sc, link)
+    truth = Batch.stack([View.truth(world)])
+    st = State.start([0], sc.clusters.count)
+    while not st.done[0]:
+        v = View.snapshot(world, float(sched.info(st.t[:1])[0]))
+        view = Batch.stack([dataclasses.replace(v, forecast=pat) if pat is not None else v])
+        plan = solve(view, w, b=0, start=st)
+        st, _, _ = step(truth, st, np.array([plan.sequence[0] + 1 if len(plan.sequence) else 0]))
+    return float(utility_of(truth, w, st)[0])
 
 
 def main(argv=None) -> int:
@@ -66,6 +94,11 @@ def main(argv=None) -> int:
     for name, d, wn, tn in settings:
         rows[f"replan, {name}"] = np.array([replan_delayed(x, w, d, wn, tn, seed=i) for i, x in enumerate(worlds)])
         print(f"{name}: {rows[f'replan, {name}'].mean():.3f} ({time.time() - t0:.0f} s)", flush=True)
+    if sc.users.peak_pattern == "recurring":
+        for name, fc in (("sensing", False), ("sensing", True), ("backhaul", False), ("backhaul", True)):
+            key = f"replan, {name} link view" + (" + forecast" if fc else "")
+            rows[key] = np.array([replan_through(sc, x, w, name, fc) for x in worlds])
+            print(f"{key}: {rows[key].mean():.3f} ({time.time() - t0:.0f} s)", flush=True)
     with open(out / "evidence.csv", "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["world_seed", *rows])

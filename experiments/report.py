@@ -17,7 +17,7 @@ from .fig_shift import less_loss_text
 from .harness import fmt_ci, fmt_pct
 
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
-         "fig7_scalability", "fig8_links"]
+         "fig7_scalability", "fig8_links", "regime"]
 
 
 def _load(out: Path) -> dict:
@@ -63,9 +63,11 @@ def _growth_why(f7: dict) -> str:
     return " " + "; ".join(out) + "."
 
 
-def claims(n: dict) -> list[tuple[str, str, str, str]]:
+def claims(n: dict, sset: str = "paper") -> list[tuple[str, str, str, str]]:
     """(claim, paper, ours, why) rows; "not run" where the figure is missing.  The "why" text
-    quotes measured numbers of the same run; where it names a cause it says so as a reading."""
+    quotes measured numbers of the same run; where it names a cause it says so as a reading.
+    ``sset``: the run's scenario set (the mechanisms its scenarios have differ)."""
+    dt = sset == "paper_dt"
     rows = []
     na = "not run"
     f2, f3, f4, f5, f6, f7 = (n.get(k) for k in ("fig2_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters",
@@ -78,6 +80,14 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                  "compare: the observation encodes each cluster's pending requests, so a moved peak is seen "
                  "rather than learned (our reading)." if small else
                  "The proposed method also receives demonstrations of the changed world; PPO only its reward.")
+        if dt and not small:
+            carry = ("PPO decides on its onboard view (contact windows, requests known 2 min ahead), which shows "
+                     "little of what is coming, so it flies the pattern it learned in training; when the pattern "
+                     f"moves it is wrong (R {q['r_pre'][0]:.2f} -> plateau {q['plateau_post'][0]:.2f}) until its "
+                     "reward retrains it. The twin's predictor watches the new flights, its forecast moves with "
+                     "them and its policy, trained on varied patterns, reads the forecast (R "
+                     f"{g['r_pre'][0]:.2f} -> plateau {g['plateau_post'][0]:.2f}); what it still loses at the "
+                     "change is the old demonstrations it keeps imitating (our reading).")
         rows.append(("less performance loss across an environment change (area)", "85%",
                      less_loss_text(f2),
                      f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
@@ -121,9 +131,13 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
         loss_e = 1 - sum(mm["ppo_erroneous"][k][0] for k in ks) / max(sum(mm["ppo"][k][0] for k in ks), 1e-9)
         why = (f"A 2.5x gain needs baselines that lose most of their utility to perception. Ours lose "
                f"{fmt_pct(loss_d)} (delayed) and {fmt_pct(loss_e)} (erroneous) against the same policy with perfect "
-               "sensing (means over cluster counts), so the gain over them is bounded by that. Requests are "
-               "announced about 15 min ahead (users.announce_lead_s), a likely reason a late view still "
-               "holds most of them.")
+               "sensing (means over cluster counts), so the gain over them is bounded by that. "
+               + ("Requests are announced 2 min ahead, so even perfect sensing tells little; a twin's edge is "
+                  "its forecast, and an onboard PPO trained on a recurring pattern has learned much of it "
+                  "implicitly: without a change it keeps it (our reading; the regime map says where this "
+                  "changes)." if dt else
+                  "Requests are announced about 15 min ahead (users.announce_lead_s), a likely reason a late "
+                  "view still holds most of them."))
         rows.append(("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
                      f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", why))
         rows.append(("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
@@ -229,23 +243,74 @@ def claims(n: dict) -> list[tuple[str, str, str, str]]:
                      "epochs, not a converged policy." + _growth_why(f7)))
     else:
         rows.append(("2.36x", "2.36x", na, ""))
+    reg = n.get("regime")
+    if reg:
+        parts = []
+        for p in reg["panels"].values():
+            b = p["best"]
+            parts.append(f"{p['baseline'].replace('_', ' ')} {b['ratio'][0]:.2f}x [{b['ratio'][1]:.2f}, "
+                         f"{b['ratio'][2]:.2f}] at (lead, {p['x']}) = ({b['cell']})")
+        rows.append(("where the twin's gain reaches 2.5x (regime map, beyond the paper)", "2.5x (Fig. 5)",
+                     "; ".join(parts),
+                     "The largest live ratio over the map's cells, paired on the same worlds (Regime map section). "
+                     + ("Some cell reaches it." if any(p["reaches_claim"] for p in reg["panels"].values()) else
+                        "No cell reaches it: the gain is bounded by what the onboard view loses and what the "
+                        "twin's view and forecast recover, in every cell of the map.")))
+    if f3 and "live_vs_held_out" in f3:
+        gap = f3["live_vs_held_out"]
+        worst = min(gap, key=lambda k: gap[k]["ratio"][0])
+        rows.append(("live utility within 3% of the same policy offline on the same worlds (train as you fly; "
+                     "not the paper's)", "n/a",
+                     ", ".join(f"{k.replace('_', ' ')} {v['ratio'][0]:.3f}" for k, v in gap.items()),
+                     f"Live / offline, paired on the live worlds (Fig. 3 section); the furthest from 1 is {worst} "
+                     f"[{gap[worst]['ratio'][1]:.3f}, {gap[worst]['ratio'][2]:.3f}]. Every policy was trained on "
+                     "the view it flies on."))
     return rows
+
+
+def _set_of(out: Path) -> str:
+    try:
+        return json.loads((out / "run.json").read_text()).get("scenario", "paper")
+    except (OSError, ValueError):
+        return "paper"
+
+
+def _relative(n: dict) -> list[str]:
+    """The report's first table: each method's live utility relative to brute force on the same
+    worlds (Fig. 3), then G itself."""
+    f3 = n.get("fig3_cdf")
+    if not f3:
+        return []
+    m = f3["methods"]
+    from .harness import LABELS, METHODS
+
+    lines = ["## Utility relative to brute force", "",
+             f"Each method's mean live utility over brute force's on the same worlds (Fig. 3: "
+             f"{f3['flights_per_method']} live flights per method; 95% t-interval across training seeds), then G.",
+             "", "| method | G / G_bf | G | P(G / G_bf > 0.8) |", "|---|---|---|---|"]
+    lines += [f"| {LABELS[k]} | {_ci(m[k]['mean_ratio_to_brute_force'])} | {_ci(m[k]['mean'], d=3)} | "
+              f"{_ci(m[k]['p_ratio_gt_0.8'], True)} |" for k in METHODS if k in m]
+    return lines + [""]
 
 
 def write(out: Path, header: str) -> Path:
     n = _load(out)
-    lines = ["# dronetwin: the paper's evaluation, reproduced through the live system", "", header, "",
-             "## The paper's numbers beside ours", "",
+    sset = _set_of(out)
+    lines = ["# dronetwin: the paper's evaluation, reproduced through the live system", "", header, ""]
+    lines += _relative(n)
+    lines += [f"## The paper's numbers beside ours (scenario set {sset})", "",
              "Intervals are 95%: t over training seeds for means, bootstrap over flights for probabilities.",
              "",
-             "Terms: G (or U) is a flight's utility, eq. (7) normalised to [0, 1] (docs/model.md). Brute force is "
+             "Terms: G (or U) is a flight's utility, eq. (7) normalised to [0, 1]: sum_k w_k served_k / sum_k w_k "
+             "n_k (docs/model.md; eqs. (6)-(7) taken literally cap G at max w / K, 0.2 with five clusters, so the "
+             "paper's G of 0.8 cannot be eq. (7) as written). Brute force is "
              "the exact planner: the best flight with perfect knowledge of the world and the intent; G_bf its "
              "utility on the same world, U_planner its mean on the same worlds, R = U / U_planner. The onboard "
              "PPO baselines perceive the world through the `sensing` link (delayed, or with value noise); the "
              "proposed method is the DBS (drone base station) following the twin's actuations over the `air` "
              "link. An epoch is one update round of a trainer.", "",
              "| claim | paper | ours | why they differ |", "|---|---|---|---|"]
-    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(n)]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(n, sset)]
     lines.append("")
     for name in ORDER:
         p = out / name / "section.md"
@@ -258,14 +323,14 @@ def write(out: Path, header: str) -> Path:
 
 def drawers() -> dict:
     """Each figure directory's drawing function (``draw(d, size)``, see the figure modules)."""
-    from . import fig_cdf, fig_clusters, fig_convergence, fig_links, fig_reliability, fig_shift, fig_trajectory
+    from . import fig_cdf, fig_clusters, fig_convergence, fig_links, fig_reliability, fig_shift, fig_trajectory, regime
 
     return {"fig1_trajectory": fig_trajectory.draw,
             "fig2_shift": lambda d, size: fig_shift.draw(d, size, "requests"),
             "fig2b_intent_shift": lambda d, size: fig_shift.draw(d, size, "intent"),
             "fig3_cdf": fig_cdf.draw, "fig4_convergence": fig_convergence.draw, "fig5_clusters": fig_clusters.draw5,
             "fig6_reliability": fig_reliability.draw, "fig7_scalability": fig_clusters.draw7,
-            "fig8_links": fig_links.draw}
+            "fig8_links": fig_links.draw, "regime": regime.draw}
 
 
 def size_of(out: Path) -> str | None:

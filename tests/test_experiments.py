@@ -18,7 +18,7 @@ from experiments.report import _ci
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGS = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
-        "fig7_scalability", "fig8_links"]
+        "fig7_scalability", "fig8_links", "regime"]
 
 
 def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
@@ -38,7 +38,13 @@ def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
     assert list(sc.intent.weights) == list(base.intent.weights)
     assert load(p, role="twin").intent is None
     assert sensing_tables(base, "ppo_delayed")["links.sensing"]["delay"] == base.sensing_delay_s
-    assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0}
+    # PPO with full knowledge: a perfect link (no delay, always connected); PPO delayed keeps
+    # the scenario's own contact windows
+    assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
+    dt = load(ROOT / "scenarios" / "paper_dt.toml")
+    assert "contact_period" not in sensing_tables(dt, "ppo_delayed")["links.sensing"]
+    q = write_scenario(tmp_path / "d.toml", ROOT / "scenarios" / "paper_dt.toml", sensing_tables(dt, "ppo_delayed"))
+    assert load(q).raw_links["sensing"]["contact_period"] == 900.0
 
 
 def test_live_results_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypatch):
@@ -76,7 +82,7 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
 
     calls = []
 
-    def fake_train(algo, scenario, out, seed, spec, progress=""):
+    def fake_train(algo, scenario, out, seed, spec, progress="", perception="truth"):
         calls.append(spec.eval_every)
         out.mkdir(parents=True, exist_ok=True)
         return {"policy": str(out / "policy.pt"), "curve": [(0, 0.1), (spec.epochs, 0.2)]}
@@ -91,7 +97,7 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
     assert calls == [2, 1]
     b = common.Context(common.SIZES["quick"], tmp_path / "b", reuse=tmp_path / "a")
     r = b.ppo(0, spec=dataclasses.replace(spec, eval_every=1))  # same request in the other run: copied
-    assert calls == [2, 1] and r["policy"] == str(tmp_path / "b" / "models" / "ppo_paper_s0" / "policy.pt")
+    assert calls == [2, 1] and r["policy"] == str(tmp_path / "b" / "models" / "ppo_paper_live_s0" / "policy.pt")
     b.ppo(0, spec=spec)  # not the request of the model there: trained
     assert calls == [2, 1, 2]
 
@@ -117,15 +123,15 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
     from learning.evaluate import eval_pool, evaluate_act
     from learning.experts import expert_demos
 
-    before, after, _ = fig_shift.scenarios("intent")
+    before, after, _ = fig_shift.scenarios(ctx, "intent")
     for algo in curves:
-        tr = fig_shift._trainer(algo, 0, ctx)
+        tr, sight = fig_shift._trainer(algo, 0, ctx)
         if algo != "ppo":
             tr.add_demonstrations(expert_demos(before, n=60))
         straight = []
         for e in range(5):
             if e == 2:
-                fig_shift.change(tr, algo, "intent", ctx)
+                fig_shift.change(tr, sight, algo, "intent", ctx)
             straight.append((e, float(evaluate_act(tr.policy_act, eval_pool(before if e < 2 else after, 20)).mean())))
             if e < 4:
                 tr.train_epoch()
@@ -138,6 +144,45 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
     longer = common.Context(dataclasses.replace(sz, shift_post=3), tmp_path / "run")
     c = fig_shift.curve("ppo", 0, longer, "intent")
     assert len(c) == 6 and c[:2] == curves["ppo"][:2] and harness.WORK["done"] == work + 1  # the checkpoint was kept
+
+
+def test_shift_in_the_dt_regime_trains_each_learner_on_its_view(tmp_path):
+    """In the digital-twin set, Fig. 2's PPO trains and is scored on its onboard view (the
+    sensing link's contact windows) and the twin on the backhaul plus the forecast of the
+    pattern it learned from the demonstrations' flights; after the pattern moves, the twin has
+    watched the new flights (its learned peaks moved with the scenario's) and its synthetic
+    worlds follow; a curve branched at the change equals one trainer trained straight through."""
+    import dataclasses
+
+    from experiments import common, fig_shift
+    from learning.evaluate import eval_pool, evaluate_act
+    from physical.world import typical_peaks
+
+    sz = dataclasses.replace(common.SIZES["quick"], seeds=(0,), shift_pre=2, shift_post=1, shift_demos=40, eval_seeds=16)
+    ctx = common.Context(sz, tmp_path / "run", scenarios=common.SCENARIO_SETS["paper_dt"])
+    before, after, _ = fig_shift.scenarios(ctx, "requests")
+    for algo in ("ppo", "proposed"):
+        c = fig_shift.curve(algo, 0, ctx, "requests")
+        tr, sight = fig_shift._trainer(algo, 0, ctx)
+        if algo == "ppo":
+            assert tr.env.pool.perception.contact_period_s == 900.0  # its onboard view
+        else:
+            pat = sight.twin.pattern
+            assert pat is not None and np.allclose(pat.mu, typical_peaks(before), atol=200)
+            assert tr.env.pool.perception.forecast == "world"
+            tr.add_demonstrations(sight.demos(before))
+        straight = []
+        for e in range(4):
+            if e == 2:
+                fig_shift.change(tr, sight, algo, "requests", ctx)
+            sc = before if e < 2 else after
+            straight.append((e, float(evaluate_act(tr.policy_act, eval_pool(sc, 16, sight.of(sc))).mean())))
+            if e < 3:
+                tr.train_epoch()
+        assert straight == c, algo
+        if algo == "proposed":  # cluster 0's rush hour came 20 min later, cluster 2's 20 min earlier
+            moved = sight.twin.pattern.mu - typical_peaks(before)
+            assert moved[0] > 600 and moved[2] < -600 and abs(moved[1]) < 200
 
 
 def test_epochs_to_converge_and_intervals():
@@ -334,6 +379,35 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
         twin_meta["demos_sent"]
 
 
+def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
+    """``--scenario paper_dt``: Fig. 1 and the regime map at the quick size fly the DT scenarios
+    (the run records its set; the figures name their base); the same directory refuses the
+    other set in one line, exit 2; an unknown set is one line too."""
+    out = tmp_path / "dt"
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+
+    def run(*args, timeout=600):
+        return subprocess.run([sys.executable, "-m", "experiments", *args, "--quick", "--out", str(out)], cwd=ROOT,
+                              capture_output=True, text=True, timeout=timeout, env=env)
+
+    p = run("fig1", "regime", "--scenario", "paper_dt")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads((out / "run.json").read_text()) == {"scenario": "paper_dt"}
+    assert json.loads((out / "fig1_trajectory" / "numbers.json").read_text())["scenario"] == "scenarios/paper_dt.toml"
+    reg = json.loads((out / "regime" / "numbers.json").read_text())
+    assert reg["scenario"] == "scenarios/paper_dt.toml" and set(reg["panels"]) == {"delayed", "erroneous"}
+    cells = _rows(out / "regime" / "regime.csv")
+    assert len(cells) == 2 * 1 + 2 * 1  # 2 leads x 1 contact period, 2 leads x 1 noise level (quick)
+    assert all(float(r["ratio_lo"]) <= float(r["ratio"]) <= float(r["ratio_hi"]) for r in cells)
+    assert (out / "regime" / "regime.png").is_file() and "Regime map" in (out / "report.md").read_text()
+    flown = (out / "scenarios" / "regime_L120_P1800.toml").read_text()
+    assert "contact_period = 1800.0" in flown and "announce_lead_s = 120.0" in flown
+    p = run("fig1", timeout=120)  # the default set on a paper_dt run
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "--scenario paper_dt" in p.stderr
+    p = run("fig1", "--scenario", "nope", timeout=120)
+    assert p.returncode == 2 and "unknown scenario set 'nope'" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
 COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium"}
 
 
@@ -357,7 +431,7 @@ def test_redraw_makes_every_committed_figure_from_its_own_data_and_changes_nothi
                        capture_output=True, text=True, timeout=300, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert p.returncode == 0, p.stderr
     for d in dirs:
-        for f in FIGS:
+        for f in (f for f in FIGS if (d / f / "numbers.json").is_file()):  # runs before a figure existed lack it
             png = _png_of(d / f)
             img = matplotlib.image.imread(png)
             assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 500, png
@@ -421,7 +495,7 @@ def test_every_figure_takes_each_method_s_look_from_the_one_style_table(tmp_path
     monkeypatch.setattr(Figure, "savefig", inspect)
     for size, src in COMMITTED.items():
         written, not_drawn = report.redraw(shutil.copytree(src, tmp_path / size))
-        assert len(written) == len(FIGS) and not not_drawn
+        assert len(written) == sum((src / f / "numbers.json").is_file() for f in FIGS) and not not_drawn
     assert set(seen) == set(common.STYLE)
     for m, looks in seen.items():
         assert {(c, mk) for _, c, mk in looks} == {(mc.to_hex(common.STYLE[m].color), common.STYLE[m].marker)}, m
@@ -483,7 +557,8 @@ def test_fig1_map_of_an_older_run_is_kept_only_if_it_is_the_flown_world(tmp_path
     assert png.read_bytes() == old and not (d / "clusters.csv").exists()
     (d / "numbers.json").write_text(json.dumps(nums))
     fig_trajectory.draw(d, common.SIZES["full"])
-    made = fig_trajectory.write_map(tmp_path, make_world(load(common.PAPER, role="physical"), ws))
+    sc = load(common.PAPER, role="physical")
+    made = fig_trajectory.write_map(tmp_path, make_world(sc, ws), sc)
     assert (d / "clusters.csv").read_text() == made.read_text()
 
 
