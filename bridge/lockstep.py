@@ -295,15 +295,20 @@ class TimeAnnouncer:
 
 
 def follow_time(transport: Any, fleet: str, clock: Any, keyring: KeyRing | None = None,
-                peer: str = "physical") -> Gate:
+                peer: str = "physical", on_lockstep: Callable[[], None] | None = None) -> Gate:
     """Realtime mode: align ``clock`` (a RealtimeClock) to the master's announced time (ticks
-    ``n = 0`` signed with ``peer``'s key).  Returns the gate (its counts)."""
+    ``n = 0`` signed with ``peer``'s key).  A signed tick with ``n > 0`` is a lockstep master's
+    step: ``on_lockstep()`` is called (the peer runs the other clock; its hellos, once a wall
+    second, may never reach a process that joins after it flew).  Returns the gate (its counts)."""
     gate = Gate(keyring, Limits())
 
     def on_tick(key: str, payload: bytes) -> None:
         msg = gate.open(payload, (peer,))
-        if isinstance(msg, ClockTick) and msg.n == 0:
-            clock.align(msg.t)
+        if isinstance(msg, ClockTick):
+            if msg.n == 0:
+                clock.align(msg.t)
+            elif on_lockstep is not None:
+                on_lockstep()
 
     transport.subscribe(keys.clock(fleet, "tick"), on_tick)
     return gate

@@ -76,18 +76,25 @@ class Presence:
         msg = self.gate.open(payload, (self.peer,))
         if not isinstance(msg, Hello) or msg.role != self.peer:
             return
-        if msg.clock != self.clock_mode:
-            if not self._mismatch_said:
-                self._mismatch_said = True
-                self.mismatch = mismatch_text(self.clock_mode, self.peer, msg.clock)
-                if self.on_mismatch is not None:
-                    self.on_mismatch(self.mismatch)
+        if self.saw_clock(msg.clock):
             return
         with self._lock:
             self._last_wall = time.monotonic()
             self.peer_t = max(self.peer_t, msg.t) if msg.instance == self.peer_instance else msg.t
             self.peer_instance = msg.instance
         self._changed()
+
+    def saw_clock(self, peer_clock: str) -> bool:
+        """The peer (authenticated by the caller: its hello, or its lockstep ticks) runs
+        ``peer_clock``; if that is the other clock, report it once and return True."""
+        if peer_clock == self.clock_mode:
+            return False
+        if not self._mismatch_said:
+            self._mismatch_said = True
+            self.mismatch = mismatch_text(self.clock_mode, self.peer, peer_clock)
+            if self.on_mismatch is not None:
+                self.on_mismatch(self.mismatch)
+        return True
 
     def _on_token(self, key: str, alive: bool) -> None:
         with self._lock:

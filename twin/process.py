@@ -137,7 +137,8 @@ class TwinProcess:
         self.mismatch: str | None = None
         self._run_stop: threading.Event | None = None
         if not lockstep and hasattr(clock, "align"):
-            self.control.add_gate("clock", follow_time(transport, self.fleet, clock, ring, peer="physical"))
+            self.control.add_gate("clock", follow_time(transport, self.fleet, clock, ring, peer="physical",
+                                                       on_lockstep=self._on_lockstep_tick))
         if lockstep:
             self.follower = LockstepFollower(transport, self.fleet, clock,
                                              out_links={link_id(self.air_down): self.air_down},
@@ -155,6 +156,12 @@ class TwinProcess:
 
     def _on_rejoin(self, instance: str) -> None:
         self.echo(f"twin: a new physical process ({instance}): following it from its next step")
+
+    def _on_lockstep_tick(self) -> None:
+        """Realtime here, and the physical process steps a lockstep clock."""
+        presence = getattr(self, "presence", None)  # a tick may come before it is made
+        if presence is not None:
+            presence.saw_clock("lockstep")
 
     def _on_mismatch(self, text: str) -> None:
         """The physical process runs the other clock: say so once and stop serving."""
