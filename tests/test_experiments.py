@@ -320,6 +320,7 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.longest
 def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     out = tmp_path / "quick"
     p = subprocess.run([sys.executable, "-m", "experiments", "all", "--quick", "--out", str(out)], cwd=ROOT,
