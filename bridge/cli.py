@@ -7,6 +7,9 @@
     bridge stats [LINK ...] [--json]
     bridge keys new DIR [--force]
     bridge router --listen tcp/127.0.0.1:7447
+    bridge record --scenario F --out session.mcap [KEYEXPR ...] [--duration S]
+    bridge inspect session.mcap [--json]
+    bridge replay session.mcap [--speed X | --lockstep] [--src ROLE] [KEYEXPR ...]
 
 Common options of the commands that talk to a run: ``--connect tcp/127.0.0.1:PORT``
 (repeatable), ``--scenario FILE`` (the fleet is the scenario's) or ``--fleet NAME`` (default
@@ -142,6 +145,49 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file (e.g. with an ACL)")
     rp.add_argument("--cfg", action="append", default=[], metavar="PATH:JSON", help="zenoh config override")
     rp.add_argument("--duration", type=positive_float, metavar="S", help="exit after S wall seconds")
+
+    rec = sub.add_parser("record", parents=[common], help="record every message on the fleet's keys to an MCAP file",
+                         description="Record every payload on the fleet's keys (default all of them) as zenoh "
+                                     "delivers it, unchanged, to an MCAP file: one channel per key, and derived "
+                                     "channels in Foxglove's schemas beside them (docs/live.md). Runs until "
+                                     "Ctrl-C / SIGTERM or --duration; a killed recorder leaves a file readable "
+                                     "up to its last flushed chunk.")
+    rec.add_argument("keyexprs", nargs="*", metavar="KEYEXPR",
+                     help="zenoh key expressions to record (default: dronetwin/<fleet>/**)")
+    rec.add_argument("--out", required=True, metavar="FILE", help="the MCAP file to write (replaced if there)")
+    rec.add_argument("--duration", type=positive_float, metavar="S", help="stop after S wall seconds")
+    rec.add_argument("--flush", type=positive_float, default=1.0, metavar="S",
+                     help="write the chunk in progress to the file at least every S wall seconds (default 1)")
+    rec.add_argument("--raw-only", action="store_true", help="no derived Foxglove channels")
+
+    ins = sub.add_parser("inspect", help="per-key counts, time span, gaps and decode errors of a recording",
+                         description="Read an MCAP recording and print one table: per key its message count, "
+                                     "decode errors, receive-time span and largest gap, scenario-time span.")
+    ins.add_argument("file", metavar="FILE", help="an MCAP file made by bridge record (or twin/physical --record)")
+    ins.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+
+    rpl = sub.add_parser("replay", parents=[common], help="publish a recording back on zenoh",
+                         description="Publish a recording's raw channels back on zenoh, in recorded order: with the "
+                                     "recorded timing (scaled by --speed), or --lockstep: as the lockstep master, "
+                                     "each recorded clock tick waiting for a live follower's ack (a twin run "
+                                     "against a past session). Give --listen ENDPOINT (peer mode) for a twin to "
+                                     "connect to, or --connect to a router.")
+    rpl.add_argument("file", metavar="FILE", help="an MCAP file made by bridge record")
+    rpl.add_argument("keyexprs", nargs="*", metavar="KEYEXPR", help="replay only keys matching these (default all)")
+    how = rpl.add_mutually_exclusive_group()
+    how.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
+                     help="replay X times as fast as recorded (default 1)")
+    how.add_argument("--lockstep", action="store_true",
+                     help="step by step: after each recorded clock tick wait for the follower's ack of it "
+                          "(recorded acks are not replayed)")
+    rpl.add_argument("--src", metavar="ROLE", action="append", default=[],
+                     help="replay only payloads sent by this role (their src; repeatable), e.g. physical to run a "
+                          "twin against the recording; undecodable payloads are then skipped and counted")
+    rpl.add_argument("--wait-peer", type=positive_float, default=60.0, metavar="S",
+                     help="--lockstep: wall seconds to wait for a follower's hello before starting, and for each "
+                          "ack (default 60)")
+    rpl.add_argument("--skip-damaged", action="store_true",
+                     help="on a damaged part of the file, stop reading there but exit 0 (default: exit 1)")
     return parser
 
 
@@ -232,8 +278,8 @@ def _open(args: argparse.Namespace, default_mode: str = "client") -> Any:
 
     conf = zenoh_config(listen=args.listen, connect=args.connect, mode=args.mode, default_mode=default_mode,
                         overrides=parse_cfg(args.cfg), file=args.zenoh_config,
-                        defaults={"connect/endpoints": [default_endpoint()], "connect/timeout_ms": 3000,
-                                  "connect/exit_on_failure": True})
+                        defaults={"connect/endpoints": [] if args.listen and not args.connect else [default_endpoint()],
+                                  "connect/timeout_ms": 3000, "connect/exit_on_failure": True})
     try:
         return ZenohTransport(conf, name="cli")
     except TransportError:
@@ -398,6 +444,19 @@ def cmd_watch(args: argparse.Namespace, tr: Any, out: Any) -> int:
     return 0
 
 
+def _check_out(path: str) -> None:
+    """An output file that can be made (bad input otherwise)."""
+    import os
+
+    d = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ConfigError(f"--out {path}: is a directory")
+    if not os.path.isdir(d):
+        raise ConfigError(f"--out {path}: no such directory {d}")
+    if not os.access(d, os.W_OK):
+        raise ConfigError(f"--out {path}: directory {d} is not writable")
+
+
 def cmd_keys(args: argparse.Namespace, out: Any) -> int:
     from .auth import new_keys
 
@@ -428,6 +487,76 @@ def cmd_router(args: argparse.Namespace, out: Any) -> int:
     return 0
 
 
+def _keyexprs(args: argparse.Namespace) -> list[str]:
+    """The command's key expressions, checked (bad input: ConfigError) before connecting."""
+    import zenoh
+
+    exprs = list(args.keyexprs) or ([keys.all_keys(args.fleet_name)] if args.command == "record" else [])
+    for e in exprs:
+        try:
+            zenoh.KeyExpr(e)
+        except Exception:
+            raise ConfigError(f"not a zenoh key expression: {e!r} (e.g. 'dronetwin/{args.fleet_name}/**')") from None
+    return exprs
+
+
+def cmd_record(args: argparse.Namespace, tr: Any, out: Any) -> int:
+    from .record import Recorder, Tap
+
+    derive = None
+    if not args.raw_only:
+        from .derive import Deriver
+
+        derive = Deriver(args.fleet_name)
+    rec = args.recorder = Recorder(args.out, fleet=args.fleet_name, keyexprs=tuple(args.exprs), flush_s=args.flush,
+                                   derive=derive, source="bridge record")
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    tap = Tap(tr, args.exprs, rec.add)
+    try:
+        out.write(f"bridge: recording {' '.join(args.exprs)} to {args.out}\n")
+        out.flush()
+        try:
+            stop.wait(args.duration)
+        except KeyboardInterrupt:
+            pass
+    finally:
+        tap.close()
+        rec.close()
+    out.write(f"bridge: recorded {rec.messages} messages on {len(rec.counts)} keys (+{rec.derived} derived) to "
+              f"{args.out}\n")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace, out: Any) -> int:
+    from .record import format_inspect, inspect
+
+    report = inspect(args.file)
+    out.write((json.dumps(report) if args.json else format_inspect(report)) + "\n")
+    if report["damage"]:
+        sys.stderr.write(f"bridge: {args.file}: damaged: {report['damage']}\n")
+        return 1
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace, tr: Any, out: Any) -> int:
+    from .replay import replay
+
+    res = replay(args.file, tr, keyexprs=args.exprs, speed=args.speed, lockstep=args.lockstep,
+                 srcs=tuple(args.src), wait_s=args.wait_peer, fleet=args.fleet_given,
+                 echo=lambda s: (out.write(s + "\n"), out.flush()))
+    out.write(res.summary() + "\n")
+    if res.error:
+        sys.stderr.write(f"bridge: {args.file}: {res.error}\n")
+        return 1
+    if res.damage and not args.skip_damaged:
+        sys.stderr.write(f"bridge: {args.file}: damaged, replay stopped there: {res.damage}\n")
+        return 1
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -437,11 +566,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_keys(args, out)
         if args.command == "router":
             return cmd_router(args, out)
+        if args.command == "inspect":
+            return cmd_inspect(args, out)
+        if args.command == "replay":
+            from .record import _open as open_recording
+
+            open_recording(args.file).close()  # missing / not MCAP: bad input, before connecting
+            args.fleet_given = args.fleet if args.fleet is not None or args.scenario else None
+        if args.command in ("record", "replay"):
+            args.fleet_name = _fleet(args)
+            args.exprs = _keyexprs(args)
+            if args.command == "record":
+                _check_out(args.out)
         if args.command == "fault" and args.fault_command == "set":
             spec_from_args(args)  # validate before connecting
         args.keyring = operator_keys(args) if args.command == "fault" and args.fault_command != "show" else None
-        args.fleet_name = _fleet(args)
-        tr = _open(args)
+        if args.command not in ("record", "replay"):
+            args.fleet_name = _fleet(args)
+        tr = _open(args, default_mode="peer" if args.command == "replay" and args.listen and not args.connect
+                   else "client")
     except ConfigError as exc:
         sys.stderr.write(f"bridge: error: {exc}\n")
         return 2
@@ -453,6 +596,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_fault(args, tr, out)
         if args.command == "stats":
             return cmd_stats(args, tr, out)
+        if args.command == "record":
+            return cmd_record(args, tr, out)
+        if args.command == "replay":
+            return cmd_replay(args, tr, out)
         return cmd_watch(args, tr, out)
     except ConfigError as exc:
         sys.stderr.write(f"bridge: error: {exc}\n")

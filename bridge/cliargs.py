@@ -61,6 +61,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def port_number(text: str) -> int:
+    """A TCP port, 1..65535."""
+    value = positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"not a TCP port (1..65535): {text!r}")
+    return value
+
+
 def nonneg_int(text: str) -> int:
     """An integer >= 0."""
     value = _num(text, int)
@@ -106,4 +114,4 @@ def zenoh_options(ap: argparse.ArgumentParser, listen_help: str, connect_help: s
     return g
 
 
-__all__ = ["Parser", "first_paragraph", "zenoh_options", "number", "positive_int", "nonneg_int", "positive_float", "nonneg_float"]
+__all__ = ["Parser", "first_paragraph", "zenoh_options", "number", "positive_int", "port_number", "nonneg_int", "positive_float", "nonneg_float"]

@@ -67,7 +67,7 @@ def bridge_command() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int
+    from bridge.cliargs import Parser, nonneg_int, port_number, positive_float, positive_int
 
     ap = Parser(prog="python -m experiments.live",
                 description="Launch the live system (the physical and twin processes over zenoh on a loopback "
@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",
                     help="twin: synthetic training worlds (default: the twin's, 4096)")
     ap.add_argument("--port", type=nonneg_int, default=0, help="loopback port (default: a free one)")
+    ap.add_argument("--view", type=port_number, default=None, metavar="PORT",
+                    help="the twin serves a live view for Foxglove on ws://127.0.0.1:PORT (docs/live.md)")
     ap.add_argument("--quiet", action="store_true", help="print only the summary")
     return ap
 
@@ -119,13 +121,19 @@ def main(argv=None) -> int:
           f"live:   {br} watch 'dronetwin/**/actuation' --connect {ep}\n"
           f"live:   {br} fault set air --loss 1 --connect {ep}{kd}    # partition: the DBS falls back\n"
           f"live:   {br} fault clear air --connect {ep}{kd}\n"
-          f"live:   {br} stats --connect {ep}", flush=True)
+          f"live:   {br} stats --connect {ep}\n"
+          f"live:   {br} record --scenario {args.scenario} --out runs/session.mcap --connect {ep}    "
+          f"# then bridge inspect / replay it (docs/live.md)\n"
+          + (f"live:   Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:{args.view}"
+             if args.view is not None else "live:   a live view in Foxglove: run the demo with --view 8765"),
+          flush=True)
     t0 = time.time()
     twin_lines, phys_lines = [], []
     twin = start([py, "-m", "twin.cli", "--scenario", args.scenario, "--state", str(out / "twin"), "--connect", ep,
                   "--keys", str(out / "keys"), "--warmup-epochs", str(args.warmup_epochs), "--train-every",
                   str(args.train_every), "--steps-per-epoch", str(args.steps_per_epoch)]
-                 + (["--train-worlds", str(args.train_worlds)] if args.train_worlds else []), env)
+                 + (["--train-worlds", str(args.train_worlds)] if args.train_worlds else [])
+                 + (["--view", str(args.view)] if args.view is not None else []), env)
     th_t = _relay(twin, "[twin]    ", twin_lines, args.quiet)
     phys = start([py, "-m", "physical.cli", "--scenario", args.scenario, "--listen", ep, "--out", str(out / "physical"),
                   "--keys", str(out / "keys"), "--flights", str(args.flights), "--historical", str(args.historical),

@@ -13,7 +13,7 @@ import signal
 import sys
 import time
 
-from bridge.cliargs import Parser, nonneg_float, nonneg_int, positive_float, zenoh_options
+from bridge.cliargs import Parser, nonneg_float, nonneg_int, port_number, positive_float, positive_int, zenoh_options
 
 from .scenario import load_or_exit
 
@@ -23,6 +23,49 @@ def clock_options(ap: argparse.ArgumentParser, lockstep_help: str) -> None:
                     help=lockstep_help + "; both processes must use the same (default lockstep)")
     ap.add_argument("--time-scale", type=positive_float, default=None,
                     help="realtime: scenario seconds per wall second (default: the scenario's live.time_scale)")
+
+
+def session_options(ap: argparse.ArgumentParser) -> None:
+    """--record FILE and --view PORT (bridge.record.SessionTap), shared with the twin."""
+    ap.add_argument("--record", metavar="FILE",
+                    help="record every message on the fleet's keys that this process's session sees (its own and "
+                         "what reaches it) to an MCAP file, with derived Foxglove channels (docs/live.md)")
+    ap.add_argument("--view", type=port_number, metavar="PORT",
+                    help="serve the derived Foxglove channels (DBS position and track, cluster sites, actuations, "
+                         "link counters) on a Foxglove websocket server at ws://127.0.0.1:PORT")
+
+
+def check_record_path(prog: str, path: str | None) -> bool:
+    """True if --record's file can be made; else one line on stderr."""
+    import os
+
+    if path is None:
+        return True
+    d = os.path.dirname(os.path.abspath(path))
+    why = ("is a directory" if os.path.isdir(path) else f"no such directory {d}" if not os.path.isdir(d)
+           else f"directory {d} is not writable" if not os.access(d, os.W_OK) else "")
+    if why:
+        print(f"{prog}: error: --record {path}: {why}", file=sys.stderr)
+        return False
+    return True
+
+
+def open_session_tap(args: argparse.Namespace, sc, transport, ring, source: str):
+    """The process's SessionTap for --record / --view, or None."""
+    if args.record is None and args.view is None:
+        return None
+    from bridge.record import SessionTap
+
+    from .process import limits_of
+    from .world import cluster_sites
+
+    tap = SessionTap(transport, sc.scenario.fleet, record=args.record, view=args.view, sites=cluster_sites(sc),
+                     keyring=ring, limits=limits_of(sc), source=source)
+    if args.view is not None:
+        print(f"{source}: Foxglove view on ws://127.0.0.1:{tap.view.port}", flush=True)
+    if args.record is not None:
+        print(f"{source}: recording dronetwin/{sc.scenario.fleet}/** to {args.record}", flush=True)
+    return tap
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "or --connect says otherwise)",
                   "zenoh endpoint to connect to, e.g. a standalone router (`bridge router`) on another host",
                   mode_default="router")
+    session_options(ap)
     ap.add_argument("--out", default="runs/physical", metavar="DIR", help="flight log directory (flights.jsonl)")
     ap.add_argument("--onboard", metavar="POLICY.pt", help="TorchScript onboard policy (default: greedy)")
     ap.add_argument("--flights", type=nonneg_int, metavar="N", help="live flights (default: the scenario's live.flights)")
@@ -91,6 +135,8 @@ def main(argv=None) -> int:
             return 2
     from .process import PeerError, PhysicalProcess, StartError, open_endpoint
 
+    if not check_record_path("physical", args.record):
+        return 2
     try:
         sc, transport, endpoints, clock, ring = open_endpoint(
             "physical", args.scenario, "physical", args.listen, args.connect, mode=args.mode, default_mode="router",
@@ -106,9 +152,10 @@ def main(argv=None) -> int:
     def on_twin(alive, instance):
         print(f"physical: twin {'appeared' if alive else 'disappeared'}", flush=True)
 
-    proc = None
+    proc = tap = None
     try:
         signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+        tap = open_session_tap(args, sc, transport, ring, "physical")
         proc = PhysicalProcess(sc, transport, clock, args.out, onboard=args.onboard,
                                lockstep=args.clock == "lockstep", flights=args.flights, historical=args.historical,
                                echo=lambda s: print(s, flush=True), keys_=ring, on_twin=on_twin)
@@ -134,6 +181,8 @@ def main(argv=None) -> int:
     finally:
         if proc is not None:
             proc.close()
+        if tap is not None:
+            tap.close()
         transport.close()
     return 0
 

@@ -92,6 +92,10 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
         printed = "\n".join(demo.lines).replace(".venv/bin/bridge", "bridge").replace(f"{BIN}/bridge", "bridge")
         for cmd in bridge.values():  # the demo prints the README's commands with its port (and its keys)
             assert cmd.replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in printed
+        record = [c for c in commands(ROOT / "docs" / "live.md") if c.startswith(".venv/bin/bridge record ")]
+        assert len(record) == 1  # and the recorder docs/live.md shows (tests/test_record.py runs it)
+        assert record[0].replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in printed, printed
+        assert "run the demo with --view 8765" in printed
         _, first = _wait_flight(demo, 0, lambda l: " twin 0 " not in l)  # the DBS follows the twin
 
         watch = subprocess.Popen(argv(bridge["watch"], **ep), stdout=subprocess.PIPE, stderr=subprocess.PIPE,

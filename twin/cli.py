@@ -16,7 +16,7 @@ from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int, zen
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from physical.cli import clock_options
+    from physical.cli import clock_options, session_options
 
     ap = Parser(prog="twin", description="The digital twin: loads the scenario without the intent, mirrors the "
                 "world from backhaul reports, learns the DBS's intent by imitation (GAIL) from its demonstrations, "
@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                   "zenoh endpoint of the physical process or of a router (repeatable; default $DRONETWIN_ENDPOINT, else "
                   "tcp/127.0.0.1:7447)",
                   mode_default="client")
+    session_options(ap)
     ap.add_argument("--wait-physical", type=positive_float, default=60.0, metavar="S",
                     help="wall seconds to wait for the endpoint to answer at start (default 60)")
     ap.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
@@ -68,8 +69,12 @@ def main(argv=None) -> int:
     from learning.gail import GAILConfig
     from physical.process import PeerError, StartError, open_endpoint
 
+    from physical.cli import check_record_path, open_session_tap
+
     from .process import TwinProcess
 
+    if not check_record_path("twin", args.record):
+        return 2
     try:
         sc, transport, connect, clock, ring = open_endpoint(
             "twin", args.scenario, "twin", args.listen, args.connect, mode=args.mode, default_mode="client",
@@ -92,8 +97,9 @@ def main(argv=None) -> int:
     def on_physical(alive, instance):
         print(f"twin: physical {'appeared' if alive else 'disappeared'}", flush=True)
 
-    proc = None
+    proc = tap = None
     try:
+        tap = open_session_tap(args, sc, transport, ring, "twin")
         proc = TwinProcess(sc, transport, clock, args.state, lockstep=args.clock == "lockstep", config=cfg,
                            seed=args.seed, min_demos=args.min_demos, epochs_per_train=args.epochs_per_train,
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
@@ -114,6 +120,8 @@ def main(argv=None) -> int:
     finally:
         if proc is not None:
             proc.close()
+        if tap is not None:
+            tap.close()
         transport.close()
     return 0
 
