@@ -167,7 +167,7 @@ def test_physical_listens_where_its_config_file_says(tmp_path):
         r = _cli("bridge.cli", "stats", "air", "--fleet", "nope", "--connect", f"tcp/127.0.0.1:{port}")
         assert r.returncode == 1 and "live fleets: zcfg" in r.stderr and "--fleet zcfg" in r.stderr, r.stderr
         # every message the run sends decodes, the clock's too
-        r = _cli("bridge.cli", "watch", "dronetwin/zcfg/**", "--count", "40", "--duration", "30", "--connect",
+        r = _cli("bridge.cli", "watch", "dronetwin/zcfg/**", "--count", "200", "--duration", "30", "--connect",
                  f"tcp/127.0.0.1:{port}")
         assert r.returncode == 0 and "undecodable" not in r.stdout and " clock_tick " in r.stdout, r.stdout
     finally:

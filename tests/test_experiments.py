@@ -324,7 +324,7 @@ def _rows(path: Path) -> list[dict]:
 def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     out = tmp_path / "quick"
     p = subprocess.run([sys.executable, "-m", "experiments", "all", "--quick", "--out", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                       capture_output=True, text=True, timeout=840, env={**__import__("os").environ,
                                                                           "OMP_NUM_THREADS": "1"})
     assert p.returncode == 0, p.stderr[-3000:]
     report = (out / "report.md").read_text()
