@@ -90,7 +90,7 @@ def claims(n: dict, sset: str = "paper") -> list[tuple[str, str, str, str]]:
                      "change is the old demonstrations it keeps imitating (our reading).")
         rows.append(("less performance loss across an environment change (area)", "85%",
                      less_loss_text(f2),
-                     f"Loss area on R = U / U_planner (the change lowers the exact planner from {pl['before']:.3f} "
+                     f"Loss area on R = U / U_planner (the change moves the exact planner's utility from {pl['before']:.3f} "
                      f"to {pl['after']:.3f}). Areas: PPO {_ci(q['area_loss'])}, proposed {_ci(g['area_loss'])}. "
                      + carry))
         rows.append(("utility drop at the change: PPO vs proposed", "40% vs 6%",
@@ -219,9 +219,13 @@ def claims(n: dict, sset: str = "paper") -> list[tuple[str, str, str, str]]:
         rows.append(("degradation of proposed vs PPO", "3% lower",
                      f"{fmt_pct(dg['proposed'])} vs {fmt_pct(dg['ppo'])}",
                      f"Every method degrades by {fmt_pct(min(dg[k] for k in learners), unit='')}-{fmt_pct(max(dg[k] for k in learners))}"
-                     f", the exact planner by {fmt_pct(dg['brute_force'])}: our change (request peaks moved later) "
-                     "mostly removes servable requests for every method rather than misleading the learned ones, "
-                     "so there is little left to tell them apart (our reading)."))
+                     f", the exact planner by {fmt_pct(dg['brute_force'])}: "
+                     + ("the moved pattern misleads every learner alike live: within a point's flights neither the "
+                        "onboard PPO nor the twin's predictor and policy catch up with it (our reading; Fig. 2's "
+                        "offline curves show the twin's recovery)." if dt else
+                        "our change (request peaks moved later) mostly removes servable requests for every method "
+                        "rather than misleading the learned ones, so there is little left to tell them apart "
+                        "(our reading).")))
         gap3 = ""
         if f3:
             m3 = f3["methods"]

@@ -409,7 +409,8 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
     assert p.returncode == 2 and "unknown scenario set 'nope'" in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 
-COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium"}
+COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium",
+             "medium_dt": ROOT / "docs" / "results" / "medium_dt"}
 
 
 def _png_of(d: Path) -> Path:
