@@ -446,15 +446,11 @@ def cmd_watch(args: argparse.Namespace, tr: Any, out: Any) -> int:
 
 def _check_out(path: str) -> None:
     """An output file that can be made (bad input otherwise)."""
-    import os
+    from .record import unwritable
 
-    d = os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(path):
-        raise ConfigError(f"--out {path}: is a directory")
-    if not os.path.isdir(d):
-        raise ConfigError(f"--out {path}: no such directory {d}")
-    if not os.access(d, os.W_OK):
-        raise ConfigError(f"--out {path}: directory {d} is not writable")
+    why = unwritable(path)
+    if why:
+        raise ConfigError(f"--out {path}: {why}")
 
 
 def cmd_keys(args: argparse.Namespace, out: Any) -> int:

@@ -59,6 +59,21 @@ class RecordingError(ConfigError):
     reason = "recording"
 
 
+def unwritable(path: str) -> str:
+    """Why a recording cannot be made at ``path`` ("" if it can): the one check of ``bridge
+    record --out`` and the processes' ``--record``."""
+    import os
+
+    d = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        return "is a directory"
+    if not os.path.isdir(d):
+        return f"no such directory {d}"
+    if not os.access(d, os.W_OK):
+        return f"directory {d} is not writable"
+    return ""
+
+
 def kind_of_key(key: str) -> str | None:
     """The message kind a key carries (``telemetry``, ``clock_tick`` ...), None outside the scheme."""
     try:

@@ -37,13 +37,11 @@ def session_options(ap: argparse.ArgumentParser) -> None:
 
 def check_record_path(prog: str, path: str | None) -> bool:
     """True if --record's file can be made; else one line on stderr."""
-    import os
+    from bridge.record import unwritable
 
     if path is None:
         return True
-    d = os.path.dirname(os.path.abspath(path))
-    why = ("is a directory" if os.path.isdir(path) else f"no such directory {d}" if not os.path.isdir(d)
-           else f"directory {d} is not writable" if not os.access(d, os.W_OK) else "")
+    why = unwritable(path)
     if why:
         print(f"{prog}: error: --record {path}: {why}", file=sys.stderr)
         return False
