@@ -1,4 +1,4 @@
-"""``python -m experiments all|fig1..fig8|regime|report [--quick | --size S] [--scenario SET] [--out DIR]``
+"""``python -m experiments all|fig1..fig8|regime|report [--quick | --size S] [--scenario SET] [--out DIR] [--executor serial|local|ray[:ADDRESS]] [--jobs N]``
 
 Runs the paper's evaluation through the live system and writes ``results/<run>/report.md``
 (the claims table first), with one directory per figure holding its CSV, PNG and numbers.
@@ -11,10 +11,13 @@ clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss); regi
 where the twin pays off (proposed over PPO delayed / erroneous vs the onboard view's staleness,
 the noise and the announcement lead).  Sizes: quick (a
 few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
-figure time on two cores).
+figure time on two cores).  Each figure's units of work (a model of one training seed, one
+method's live flights at one point) run on ``--executor``: by default one worker process per
+core; the same seeds give the same results on any executor.
 
-Exit codes: 0 done, 2 bad input (one line on stderr), 143 / 130 stopped by SIGTERM / SIGINT (the
-time spent so far is kept in ``wall_times.json``; the same command goes on where it stopped).
+Exit codes: 0 done, 1 units of work failed twice (each named on stderr; the others are kept), 2 bad
+input (one line on stderr), 143 / 130 stopped by SIGTERM / SIGINT (the time spent so far is kept
+in ``wall_times.json``; the same command goes on where it stopped).
 """
 
 from __future__ import annotations
@@ -50,6 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Figs. 5/7 only: sweep these cluster counts of the size's (the others are left to another "
                          "invocation on the same --out, which may run at the same time; a later fig5 without "
                          "--clusters reads them all back and draws the figures)")
+    ap.add_argument("--executor", default="local", metavar="WHERE",
+                    help="where the units of work run (experiments/executor.py): serial (this process), local "
+                         "(worker processes on this machine; the default) or ray[:ADDRESS] (a Ray cluster: 'ray' "
+                         "starts one here, ray:auto joins the local one, ray:HOST:PORT or ray:ray://HOST:10001 a "
+                         "remote one; needs pip install -e '.[cluster]'). Results do not depend on it")
+    ap.add_argument("--jobs", type=int, default=None, metavar="N",
+                    help="--executor local: worker processes (default: one per core)")
     ap.add_argument("--reuse", default=None, metavar="DIR", help="another run directory: copy its trained models (DIR/models/*) of the same name instead of "
                          "training (use one of the same size)")
     return ap
@@ -100,6 +110,9 @@ def main(argv=None) -> int:
             if not part or not set(part) <= set(size_obj.clusters):
                 raise UsageError(f"--clusters {args.clusters}: not among the {size} size's {list(size_obj.clusters)}")
             size_obj = dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
+        from .executor import parse
+
+        executor = parse(args.executor, args.jobs)
         reuse = Path(args.reuse).resolve() if args.reuse else None
         if reuse is not None and not reuse.is_dir():
             raise UsageError(f"--reuse {reuse}: no such directory")
@@ -108,18 +121,28 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
+    from .executor import UnitsFailed, log_start
+
     ensure_key()
     previous = _stop_on_signals()
+    log_start(executor)
     try:
-        return _run(args, size, size_obj, what, out, reuse)
+        return _run(args, size, size_obj, what, out, reuse, executor)
     except Stopped as e:
         log(f"stopped by {e}; the same command goes on from the kept models and flights")
         return 143 if str(e) == "SIGTERM" else 130
+    except UnitsFailed as e:
+        print(f"experiments: error: {e}: the same command runs them again and reuses the rest", file=sys.stderr)
+        return 1
+    except UsageError as e:  # found once the work had started (e.g. Ray not installed)
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
     finally:
+        executor.close()
         _restore_signals(previous)
 
 
-def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
+def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor) -> int:
     import importlib
 
     from .common import Context
@@ -127,7 +150,7 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse) -> int:
 
     from .common import SCENARIO_SETS
 
-    ctx = Context(size_obj, out, reuse, SCENARIO_SETS[args.scenario])
+    ctx = Context(size_obj, out, reuse, SCENARIO_SETS[args.scenario], executor)
     _run_set(out, args.scenario)
     wall_file = out / "wall_times.json"
     part = args.clusters is not None  # a part of Fig. 5's sweep only: the figures are drawn by a fig5 without it

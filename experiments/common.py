@@ -13,12 +13,13 @@ import json
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .harness import LABELS, ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train
+from .harness import LABELS, ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train, write_json
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 CLUSTERS10 = ROOT / "scenarios" / "clusters10.toml"
@@ -151,7 +152,11 @@ def allow_scenarios_under(directory: Path) -> None:
 class Context:
     """One run: ``results/<run>/``, the size, and a cache of trained models."""
 
-    def __init__(self, size: Size, out: Path, reuse: Path | None = None, scenarios: ScenarioSet | None = None):
+    def __init__(self, size: Size, out: Path, reuse: Path | None = None, scenarios: ScenarioSet | None = None,
+                 executor=None):
+        from .executor import Executor
+
+        self.executor = executor or Executor()
         self.size, self.out = size, Path(out)
         self.scenarios = scenarios or SCENARIO_SETS["paper"]
         self.base = self.scenarios.base
@@ -162,6 +167,34 @@ class Context:
         self.t0 = time.monotonic()
         self.numbers: dict[str, dict] = {}
 
+    # -------------------------------------------------------------- units
+    def map(self, fn, items, desc: str) -> list:
+        """``[fn(self, item) for item in items]``, each item one unit of work run by the
+        invocation's executor (experiments.executor: here, in worker processes or on a Ray
+        cluster); ``fn`` is a module-level function whose output is kept in the run directory."""
+        return self.executor.map(self, fn, items, desc)
+
+    def trained(self, specs: list[dict], desc: str) -> list[dict]:
+        """The models of ``specs`` (each ``{"kind": "ppo" | "twin", **keyword arguments of that
+        method}``), each trained once (one unit per distinct spec) or read back, in order."""
+        keys = [json.dumps(s, default=repr, sort_keys=True) for s in specs]
+        by = dict(zip(keys, specs))
+        got = dict(zip(by, self.map(model_unit, list(by.values()), desc)))
+        return [got[k] for k in keys]
+
+    @contextmanager
+    def locked(self, d: Path):
+        """One maker at a time of the kept output ``d`` (an exclusive lock on ``d.lock`` beside
+        it): units running at the same time that need the same model train it once, the
+        others wait and read it back."""
+        import fcntl
+
+        d = Path(d)
+        d.parent.mkdir(parents=True, exist_ok=True)
+        with open(d.with_name(d.name + ".lock"), "w") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            yield
+
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path | None = None, tag: str = "paper", spec: TrainSpec | None = None,
             perception: str = "live") -> dict:
@@ -171,14 +204,15 @@ class Context:
         spec = spec or self.size.ppo
         d = self.models / f"ppo_{tag}_{perception}_s{seed}"
         request = _request(scenario, seed=seed, perception=perception, **asdict(spec))
-        kept = self._kept(d, request)
-        if kept is not None:
-            return kept
-        shutil.rmtree(d, ignore_errors=True)  # another request's model (or a torn one): train afresh
-        r = train("ppo", scenario, d, seed, spec, progress=f"[{tag} {perception}] ", perception=perception)
-        r["request"] = request
-        (d / "meta.json").write_text(json.dumps(r))
-        return r
+        with self.locked(d):
+            kept = self._kept(d, request)
+            if kept is not None:
+                return kept
+            shutil.rmtree(d, ignore_errors=True)  # another request's model (or a torn one): train afresh
+            r = train("ppo", scenario, d, seed, spec, progress=f"[{tag} {perception}] ", perception=perception)
+            r["request"] = request
+            write_json(d / "meta.json", r)
+            return r
 
     def twin(self, seed: int, scenario: Path | None = None, tag: str = "paper", epochs: int | None = None,
              historical: int | None = None, eval_every: int | None = None) -> dict:
@@ -187,18 +221,23 @@ class Context:
         barrier, then actuates one flight.  The experiment evaluates the twin's policy on the
         held-out worlds every ``eval_every`` epochs (scoring needs the intent, which only the
         experiment holds; the twin never sees the scores).  Cached: ``{"ckpt_dir", "curve"}``."""
-        from learning.evaluate import eval_pool, evaluate_act
-        from physical.scenario import load
-
         scenario = scenario or self.base
         d = self.models / f"twin_{tag}_s{seed}"
-        meta = d / "meta.json"
         sz = self.size
         n_ep = sz.twin_epochs if epochs is None else epochs
         n_hist = sz.historical if historical is None else historical
         every = sz.eval_every if eval_every is None else eval_every
         request = _request(scenario, seed=seed, epochs=n_ep, historical=n_hist, eval_every=every,
                            eval_seeds=sz.eval_seeds, steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds)
+        with self.locked(d):
+            return self._twin(d, request, scenario, seed, tag, n_ep, n_hist, every)
+
+    def _twin(self, d: Path, request: dict, scenario: Path, seed: int, tag: str, n_ep: int, n_hist: int,
+              every: int) -> dict:
+        from learning.evaluate import eval_pool, evaluate_act
+        from physical.scenario import load
+
+        sz = self.size
         kept = self._kept(d, request)
         if kept is not None:
             return kept
@@ -242,7 +281,7 @@ class Context:
         res = {"ckpt_dir": str(d / "live" / "twin" / "ckpt"), "curve": curve, "epochs": r.twin_epochs,
                "demos_received": r.twin_demos, "demos_sent": sent, "historical": n_hist, "wall_s": time.monotonic() - t0,
                "request": request}
-        meta.write_text(json.dumps(res))
+        write_json(d / "meta.json", res)
         return res
 
     def _kept(self, d: Path, request: dict) -> dict | None:
@@ -450,18 +489,16 @@ def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: 
     :func:`harness.run_method`)."""
     from .harness import METHOD_PERCEPTION, METHODS, run_method
 
-    scenario = scenario or ctx.base
-    own = "paper" if Path(scenario).resolve() == Path(ctx.base).resolve() else Path(scenario).stem
-    ppo_tag, twin_tag = ppo_tag or own, twin_tag or own
     methods = methods or METHODS
+    scenario, _, _ = _own_tags(ctx, scenario, ppo_tag, twin_tag)
+    specs = model_specs(ctx, seed, scenario, methods, ppo_tag, twin_tag, ppo_info, twin_info)
     tables = dict(extra_tables or {})
     if world_block is not None:
         tables["live"] = {**tables.get("live", {}), "world_seed_offset": 3_000_000 + 100_000 * world_block}
-    ppo = {m: (ppo_info or {}).get(m) or ctx.ppo(seed, scenario, ppo_tag, perception=METHOD_PERCEPTION[m])
-           for m in methods if m in METHOD_PERCEPTION}
+    ppo = {m: (ppo_info or {}).get(m) or model_unit(ctx, specs[m]) for m in methods if m in METHOD_PERCEPTION}
     tw = None
     if "proposed" in methods:
-        tw = twin_info or ctx.twin(seed, scenario, twin_tag)
+        tw = twin_info or model_unit(ctx, specs["twin"])
     out = {}
     for m in methods:
         d = ctx.out / "live" / tag / f"s{seed}" / m
@@ -471,5 +508,59 @@ def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: 
         out[m] = r
         if flights >= 20:
             log(f"[{tag}] seed {seed}: {m} {flights} flights, mean {np.mean(r['utilities']):.3f} ({r['wall_s']:.0f} s)")
-    log(f"[{tag}] seed {seed}: " + ", ".join(f"{m} {np.mean(r['utilities']):.3f}" for m, r in out.items()))
+    if len(methods) > 1:
+        log(f"[{tag}] seed {seed}: " + ", ".join(f"{m} {np.mean(r['utilities']):.3f}" for m, r in out.items()))
+    return out
+
+
+def _own_tags(ctx: Context, scenario, ppo_tag, twin_tag) -> tuple[Path, str, str]:
+    """The scenario (default the run's base) and the names of the models trained on it (default:
+    "paper" on the run's base scenario, else the scenario file's name)."""
+    scenario = scenario or ctx.base
+    own = "paper" if Path(scenario).resolve() == Path(ctx.base).resolve() else Path(scenario).stem
+    return scenario, ppo_tag or own, twin_tag or own
+
+
+def model_specs(ctx: Context, seed: int, scenario: Path | None = None, methods=None, ppo_tag: str | None = None,
+                twin_tag: str | None = None, ppo_info: dict | None = None, twin_info: dict | None = None,
+                **_flown) -> dict:
+    """The models :func:`evaluate_methods` flies for those arguments and is not given
+    (``ppo_info`` / ``twin_info``): ``{method: PPO spec, "twin": twin spec}`` (:meth:`Context.trained`)."""
+    from .harness import METHOD_PERCEPTION, METHODS
+
+    methods = methods or METHODS
+    scenario, ppo_tag, twin_tag = _own_tags(ctx, scenario, ppo_tag, twin_tag)
+    out = {m: {"kind": "ppo", "seed": seed, "scenario": scenario, "tag": ppo_tag, "perception": METHOD_PERCEPTION[m]}
+           for m in methods if m in METHOD_PERCEPTION and not (ppo_info or {}).get(m)}
+    if "proposed" in methods and twin_info is None:
+        out["twin"] = {"kind": "twin", "seed": seed, "scenario": scenario, "tag": twin_tag}
+    return out
+
+
+def model_unit(ctx: Context, spec: dict) -> dict:
+    """A unit: the model of ``spec`` (``{"kind": "ppo" | "twin", **keyword arguments}``),
+    trained, or read back where it is kept."""
+    kw = dict(spec)
+    return getattr(ctx, kw.pop("kind"))(**kw)
+
+
+def method_unit(ctx: Context, call: dict) -> dict:
+    """A unit: :func:`evaluate_methods` of ``call`` (its keyword arguments; one method)."""
+    return evaluate_methods(ctx, **call)
+
+
+def evaluate_many(ctx: Context, calls: list[dict], desc: str) -> list[dict]:
+    """:func:`evaluate_methods` for each of ``calls`` (its keyword arguments), fanned out by the
+    run's executor: first every model they need (one unit each), then one unit per call and
+    method.  Returns one ``{method: result}`` per call, in order."""
+    from .harness import METHODS
+
+    ctx.trained([s for c in calls for s in model_specs(ctx, **c).values()], f"{desc}: models")
+    units = [(i, m) for i, c in enumerate(calls) for m in (c.get("methods") or METHODS)]
+    got = ctx.map(method_unit, [{**calls[i], "methods": (m,)} for i, m in units], desc)
+    out: list[dict] = [{} for _ in calls]
+    for (i, m), r in zip(units, got):
+        out[i][m] = r[m]
+    for c, o in zip(calls, out):
+        log(f"[{c['tag']}] seed {c['seed']}: " + ", ".join(f"{m} {np.mean(r['utilities']):.3f}" for m, r in o.items()))
     return out

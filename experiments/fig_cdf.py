@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import REFERENCE, STYLE, Context, evaluate_methods, legend_below, plt, read_csv, save, write_csv
-from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci, progress_bar
+from .common import REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, read_csv, save, write_csv
+from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
 
 NAME = "fig3_cdf"
 
@@ -25,10 +25,9 @@ NAME = "fig3_cdf"
 def run(ctx: Context) -> dict:
     sz = ctx.size
     per_seed = math.ceil(sz.cdf_flights / len(sz.seeds))
-    res = {}
-    for s in progress_bar(sz.seeds, desc=NAME, unit="seed"):
-        log(f"[{NAME}] training seed {s}: {per_seed} live flights per method")
-        res[s] = evaluate_methods(ctx, "cdf", s, per_seed, world_block=s)
+    log(f"[{NAME}] training seeds {list(sz.seeds)}: {per_seed} live flights per method and seed")
+    res = dict(zip(sz.seeds, evaluate_many(ctx, [{"tag": "cdf", "seed": s, "flights": per_seed, "world_block": s}
+                                                 for s in sz.seeds], NAME)))
     d = ctx.fig_dir(NAME)
     rows = []
     for s in sz.seeds:

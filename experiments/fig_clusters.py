@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below,
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below,
                      plt, read_csv, save, write_csv, write_flights_csv)
-from .harness import (LABELS, METHOD_PERCEPTION, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, progress_bar, seed_ci,
+from .harness import (LABELS, METHOD_PERCEPTION, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci,
                       write_scenario)
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
@@ -36,24 +36,29 @@ def sweep(ctx: Context) -> dict:
     import dataclasses
 
     sz = ctx.size
-    out = {}
-    points = progress_bar(total=len(sz.clusters) * len(sz.sweep_seeds), desc="clusters", unit="point")
-    for n in sz.clusters:
-        path = variant(ctx, n)
-        spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
-        for s in sz.sweep_seeds:
-            log(f"[clusters] n = {n}, seed {s}")
-            ppo = {m: ctx.ppo(s, path, f"c{n}", spec, perception=METHOD_PERCEPTION[m])
-                   for m in ("ppo", "ppo_delayed", "ppo_erroneous")}
-            ppo["proposed"] = ppo["ppo_delayed"]  # the fallback flies on the scenario's sensing link
-            tw = ctx.twin(s, path, f"c{n}", epochs=sz.sweep_epochs, historical=sz.sweep_demos,
-                          eval_every=sz.sweep_eval_every)
-            live = evaluate_methods(ctx, f"clusters/c{n}", s, sz.cluster_flights, scenario=path, world_block=s,
-                                    ppo_info=ppo, twin_info=tw)
-            out[(n, s)] = {"ppo_curve": ppo["ppo"]["curve"], "twin_curve": tw["curve"], "live": live}
-            points.update()
-    points.close()
-    return out
+    spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
+    points = [(n, s) for n in sz.clusters for s in sz.sweep_seeds]
+    paths = {n: variant(ctx, n) for n in sz.clusters}
+    onboard = ("ppo", "ppo_delayed", "ppo_erroneous")
+    specs = []
+    for n, s in points:
+        specs += [{"kind": "ppo", "seed": s, "scenario": paths[n], "tag": f"c{n}", "spec": spec,
+                   "perception": METHOD_PERCEPTION[m]} for m in onboard]
+        specs.append({"kind": "twin", "seed": s, "scenario": paths[n], "tag": f"c{n}", "epochs": sz.sweep_epochs,
+                      "historical": sz.sweep_demos, "eval_every": sz.sweep_eval_every})
+    log(f"[clusters] {len(points)} points (clusters {list(sz.clusters)} x seeds {list(sz.sweep_seeds)})")
+    models = ctx.trained(specs, "clusters: models")
+    calls, kept = [], {}
+    for j, (n, s) in enumerate(points):
+        got = models[j * 4:(j + 1) * 4]
+        ppo = dict(zip(onboard, got[:3]))
+        ppo["proposed"] = ppo["ppo_delayed"]  # the fallback flies on the scenario's sensing link
+        kept[(n, s)] = (ppo, got[3])
+        calls.append({"tag": f"clusters/c{n}", "seed": s, "flights": sz.cluster_flights, "scenario": paths[n],
+                      "world_block": s, "ppo_info": ppo, "twin_info": got[3]})
+    live = evaluate_many(ctx, calls, "clusters")
+    return {k: {"ppo_curve": kept[k][0]["ppo"]["curve"], "twin_curve": kept[k][1]["curve"], "live": r}
+            for k, r in zip(points, live)}
 
 
 def run(ctx: Context, data: dict | None = None) -> dict:

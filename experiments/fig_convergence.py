@@ -16,7 +16,10 @@ NAME = "fig4_convergence"
 
 def run(ctx: Context) -> dict:
     sz = ctx.size
-    curves = {"ppo": {s: ctx.ppo(s)["curve"] for s in sz.seeds}, "proposed": {s: ctx.twin(s)["curve"] for s in sz.seeds}}
+    models = ctx.trained([{"kind": k, "seed": s} for k in ("ppo", "twin") for s in sz.seeds], f"{NAME}: models")
+    n = len(sz.seeds)
+    curves = {"ppo": {s: m["curve"] for s, m in zip(sz.seeds, models[:n])},
+              "proposed": {s: m["curve"] for s, m in zip(sz.seeds, models[n:])}}
     d = ctx.fig_dir(NAME)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(m, s, e, u) for m, cs in curves.items() for s, c in cs.items() for e, u in c])

@@ -8,30 +8,40 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt, save,
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt, save,
                      write_csv, write_flights_csv)
-from .harness import LABELS, METHODS, fmt_ci, progress_bar, seed_ci
+from .harness import LABELS, METHODS, fmt_ci, seed_ci
 
 NAME = "fig8_links"
 
 
-def _sweep(ctx, kind, values):
+def _calls(ctx, kind, values) -> list[tuple[tuple, dict]]:
+    """The points of one sweep, ``((value, seed), evaluate_methods keyword arguments)``."""
     sz = ctx.size
-    res = {}
-    for v, s in progress_bar([(v, s) for v in values for s in sz.live_seeds], desc=f"{NAME} {kind}", unit="point"):
+    out = []
+    for v, s in [(v, s) for v in values for s in sz.live_seeds]:
+        call = {"seed": s, "flights": sz.flights, "world_block": s}
         if kind == "delay":
-            r = evaluate_methods(ctx, f"links/delay{v:g}", s, sz.flights, world_block=s, delay=v,
-                                 methods=("brute_force", "ppo_delayed", "proposed"))
-            r["ppo"], r["ppo_erroneous"] = None, None
+            call.update(tag=f"links/delay{v:g}", delay=v, methods=("brute_force", "ppo_delayed", "proposed"))
         elif kind == "noise":
-            r = evaluate_methods(ctx, f"links/noise{v:g}", s, sz.flights, world_block=s, noise=v,
-                                 methods=("brute_force", "ppo_erroneous", "proposed"),
-                                 extra_tables={"links.sensing": {"noise": _noise(ctx, v)}})
-            r["ppo"], r["ppo_delayed"] = None, None
+            call.update(tag=f"links/noise{v:g}", noise=v, methods=("brute_force", "ppo_erroneous", "proposed"),
+                        extra_tables={"links.sensing": {"noise": _noise(ctx, v)}})
         else:
-            r = evaluate_methods(ctx, f"links/airloss{v:g}", s, sz.flights, world_block=s,
-                                 extra_tables={"links.air": {"loss": float(v)}})
-        res[(v, s)] = r
+            call.update(tag=f"links/airloss{v:g}", extra_tables={"links.air": {"loss": float(v)}})
+        out.append(((v, s), call))
+    return out
+
+
+def _sweeps(ctx, sweeps: dict) -> dict:
+    """Every point of every sweep, flown in one fan-out: ``{kind: {(value, seed): {method:
+    result or None (not flown in that sweep)}}}``."""
+    from .harness import METHODS
+
+    calls = [(kind, key, call) for kind, vals in sweeps.items() for key, call in _calls(ctx, kind, vals)]
+    got = evaluate_many(ctx, [c for _, _, c in calls], NAME)
+    res: dict = {kind: {} for kind in sweeps}
+    for (kind, key, _), r in zip(calls, got):
+        res[kind][key] = {m: r.get(m) for m in METHODS}
     return res
 
 
@@ -55,8 +65,9 @@ def run(ctx: Context) -> dict:
              "method uses `air` (the twin's actuations), so the onboard baselines do not change with it. Values: "
              "delay in s, noise in multiples of the scenario's sigmas (`perception.wind_noise_mps`, "
              "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
+    every = _sweeps(ctx, sweeps)
     for kind, vals in sweeps.items():
-        res = _sweep(ctx, kind, vals)
+        res = every[kind]
         flights.update({(kind, v, s): {m: x for m, x in r.items() if x is not None} for (v, s), r in res.items()})
         nums[kind] = {}
         shown = [m for m in METHODS if res[(vals[0], sz.live_seeds[0])].get(m) is not None]

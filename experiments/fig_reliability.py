@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_methods, kept_flights, legend_below, plt,
+from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt,
                      read_csv, save, write_csv, write_flights_csv)
-from .harness import LABELS, METHODS, fmt_ci, fmt_pct, progress_bar, seed_ci
+from .harness import LABELS, METHODS, fmt_ci, fmt_pct, seed_ci
 
 NAME = "fig6_reliability"
 PEAK_SHIFT_S = 1200.0
@@ -26,12 +26,15 @@ def run(ctx: Context) -> dict:
     sz = ctx.size
     K = load(ctx.base).clusters.count
     t_change = ctx.scenarios.change_t_s
-    res = {}
-    for p, s in progress_bar([(p, s) for p in sz.portions for s in sz.live_seeds], desc=NAME, unit="point"):
+    points = [(p, s) for p in sz.portions for s in sz.live_seeds]
+    calls = []
+    for p, s in points:
         k = int(round(p * K))
         ev = [{"kind": "request_shift", "t_s": t_change, "clusters": list(range(k)), "peak_shift_s": PEAK_SHIFT_S}] \
             if k else None
-        res[(p, s)] = evaluate_methods(ctx, f"reliability/p{int(p * 100)}", s, sz.flights, world_block=s, events=ev)
+        calls.append({"tag": f"reliability/p{int(p * 100)}", "seed": s, "flights": sz.flights, "world_block": s,
+                      "events": ev})
+    res = dict(zip(points, evaluate_many(ctx, calls, NAME)))
     d = ctx.fig_dir(NAME)
     write_csv(d / "utility_vs_portion.csv", ["portion", "seed", "method", "mean_utility"],
               [(p, s, m, float(np.mean(res[(p, s)][m]["utilities"]))) for p in sz.portions for s in sz.live_seeds

@@ -149,13 +149,18 @@ def before_change(learner: str, seed: int, ctx: Context) -> dict:
     it): trained once per run and kept as a checkpoint the curves branch from
     (``models/shift_before_<learner>_s<seed>/ckpt``).  ``{"curve": held-out utility per epoch
     before the change}``."""
+    d = _before_dir(ctx, learner, seed)
+    request = _request(ctx.scenarios.base, learner=learner, **_settings(ctx, seed))
+    with ctx.locked(d):
+        return _before_change(ctx, d, request, learner, seed)
+
+
+def _before_change(ctx: Context, d: Path, request: dict, learner: str, seed: int) -> dict:
     from learning.evaluate import eval_pool, evaluate_act
     from physical.scenario import load
 
     sz = ctx.size
-    d = _before_dir(ctx, learner, seed)
     base = ctx.scenarios.base
-    request = _request(base, learner=learner, **_settings(ctx, seed))
     kept = ctx._kept(d, request)
     if kept is not None:
         return {**kept, "curve": [(int(e), float(u)) for e, u in kept["curve"]]}
@@ -210,13 +215,22 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
     found are appended to ``found``.  The epochs before the change are :func:`before_change`'s;
     the curve goes on from its checkpoint in a fresh trainer of ``algo``.  Kept in the run
     directory (``models/shift_<kind>_<algo>_s<seed>``) for the same request."""
-    from learning.evaluate import eval_pool, evaluate_act
-
     sz = ctx.size
     d = ctx.models / f"shift_{kind}_{algo}_s{seed}"
     after_text = ctx.scenarios.shift.read_text() if kind == "requests" else "weights rolled by one cluster"
     request = _request(ctx.scenarios.base, algo=algo, kind=kind, after=after_text, shift_post=sz.shift_post,
                        **_settings(ctx, seed))
+    with ctx.locked(d):
+        kept = _curve(ctx, d, request, algo, seed, kind)
+    if found is not None and algo == "proposed_detect":
+        found += kept["found"]
+    return [(int(e), float(u)) for e, u in kept["curve"]]
+
+
+def _curve(ctx: Context, d: Path, request: dict, algo: str, seed: int, kind: str) -> dict:
+    from learning.evaluate import eval_pool, evaluate_act
+
+    sz = ctx.size
     kept = ctx._kept(d, request)
     if kept is None:
         pre = before_change(LEARNERS[algo], seed, ctx)
@@ -235,9 +249,19 @@ def curve(algo: str, seed: int, ctx: Context, kind: str = "requests",
                 tr.train_epoch()
         kept = {"curve": out, "found": list(getattr(tr, "changes", [])), "request": request}
         write_json(d / "meta.json", kept)
-    if found is not None and algo == "proposed_detect":
-        found += kept["found"]
-    return [(int(e), float(u)) for e, u in kept["curve"]]
+    return kept
+
+
+def _before_unit(ctx: Context, item: tuple) -> dict:
+    """A unit: :func:`before_change` of ``(learner, seed)``."""
+    return before_change(*item, ctx)
+
+
+def _curve_unit(ctx: Context, item: tuple) -> tuple[list, list]:
+    """A unit: :func:`curve` of ``(algo, seed, kind)``; ``(curve, changes found)``."""
+    found: list = []
+    c = curve(*item[:2], ctx, item[2], found)
+    return c, found
 
 
 def planner_levels(ctx: Context, kind: str = "requests") -> dict:
@@ -277,19 +301,36 @@ def less_loss_text(nums: dict, key: str = "less_loss", a: str = "proposed") -> s
     return "undefined (PPO lost nothing)" if nums[key] != nums[key] else fmt_pct(nums[key])
 
 
+def algos_of(kind: str) -> tuple:
+    return ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
+
+
 def run(ctx: Context) -> dict:
-    return {"requests": run_kind(ctx, "requests"), "intent": run_kind(ctx, "intent")}
+    """Both changes: the learners' epochs before the change (one unit per learner and seed),
+    then every curve of both changes (one unit per change, algorithm and seed)."""
+    sz = ctx.size
+    ctx.map(_before_unit, [(lr, s) for lr in sorted(set(LEARNERS.values())) for s in sz.seeds],
+            f"{NAME}: before the change")
+    items = [(a, s, kind) for kind in ("requests", "intent") for a in algos_of(kind) for s in sz.seeds]
+    got = dict(zip(items, ctx.map(_curve_unit, items, f"{NAME}: curves")))
+    return {kind: run_kind(ctx, kind, {k[:2]: v for k, v in got.items() if k[2] == kind}) for kind in ("requests", "intent")}
 
 
-def run_kind(ctx: Context, kind: str) -> dict:
+def run_kind(ctx: Context, kind: str, got: dict | None = None) -> dict:
+    """One change's figure from its curves (``{(algo, seed): (curve, changes found)}``; None:
+    made here, one after the other)."""
     sz = ctx.size
     name = NAME if kind == "requests" else NAME_INTENT
-    algos = ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
+    algos = algos_of(kind)
     found = {s: [] for s in sz.seeds}
-    todo = progress_bar([(a, s) for a in algos for s in sz.seeds], desc=name, unit="curve")
     cs = {}
-    for a, s in todo:
-        cs.setdefault(a, {})[s] = curve(a, s, ctx, kind, found[s])
+    for a in algos:
+        for s in sz.seeds:
+            if got is None:
+                cs.setdefault(a, {})[s] = curve(a, s, ctx, kind, found[s])
+            else:
+                cs.setdefault(a, {})[s] = got[(a, s)][0]
+                found[s] += got[(a, s)][1]
     d = ctx.fig_dir(name)
     write_csv(d / "curves.csv", ["method", "seed", "epoch", "eval_utility"],
               [(a, s, e, u) for a in cs for s in cs[a] for e, u in cs[a][s]])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (REFERENCE, STYLE, Context, evaluate_methods, legend_below, plt, save, scenario_key, scenario_of,
+from .common import (REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, save, scenario_key, scenario_of,
                      write_csv)
 from .harness import LABELS, METHODS, brute_force_plans
 
@@ -24,7 +24,7 @@ def run(ctx: Context) -> dict:
     from physical.world import make_world
 
     seed = ctx.size.seeds[0]
-    res = evaluate_methods(ctx, "trajectory", seed, 1, world_block=0)
+    res = evaluate_many(ctx, [{"tag": "trajectory", "seed": seed, "flights": 1, "world_block": 0}], NAME)[0]
     ws = res["ppo"]["world_seeds"][0]
     paths = {m: [a - 1 for a in res[m]["summaries"][0]["nodes"] if a > 0] for m in METHODS if m != "brute_force"}
     paths["brute_force"] = brute_force_plans(ctx.base, [ws])[0]

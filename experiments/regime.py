@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import Context, legend_below, plt, read_csv, save, scenario_key, write_csv, write_flights_csv
-from .harness import LABELS, fmt_ci, paired_ratio, progress_bar, write_scenario
+from .harness import LABELS, fmt_ci, paired_ratio, write_scenario
 
 NAME = "regime"
 PAPER_CLAIM = 2.5
@@ -58,28 +58,32 @@ def variant(ctx: Context, lead: float, panel: str | None = None, x: float | None
 
 def sweep(ctx: Context) -> dict:
     """Train and fly every cell: ``{(panel, lead, x, seed): {method: result}}``."""
-    from .common import evaluate_methods
+    from .common import evaluate_many
 
     sz = ctx.size
     spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
     cells = [(p, lead, x, s) for p, xs in (("delayed", sz.regime_periods), ("erroneous", sz.regime_noises))
              for lead in sz.regime_leads for x in xs for s in sz.regime_seeds]
-    out = {}
-    for p, lead, x, s in progress_bar(cells, desc=NAME, unit="cell"):
+    specs, paths = [], []
+    for p, lead, x, s in cells:
+        world, path = variant(ctx, lead), variant(ctx, lead, p, x)
+        paths.append(path)
+        specs += [{"kind": "twin", "seed": s, "scenario": world, "tag": world.stem, "epochs": sz.sweep_epochs,
+                   "historical": sz.sweep_demos, "eval_every": sz.sweep_epochs},
+                  {"kind": "ppo", "seed": s, "scenario": path, "tag": path.stem, "spec": spec, "perception": p},
+                  # the proposed method's fallback flies on the cell's own sensing link: the delayed panel
+                  # changes it (the cell's PPO delayed), the erroneous panel does not (the lead's)
+                  {"kind": "ppo", "seed": s, "scenario": path if p == "delayed" else world,
+                   "tag": (path if p == "delayed" else world).stem, "spec": spec, "perception": "delayed"}]
+    models = ctx.trained(specs, f"{NAME}: models")
+    calls = []
+    for j, ((p, lead, x, s), path) in enumerate(zip(cells, paths)):
+        tw, ppo, fallback = models[3 * j:3 * j + 3]
         base_method = PANELS[p][0]
-        world = variant(ctx, lead)
-        tw = ctx.twin(s, world, world.stem, epochs=sz.sweep_epochs, historical=sz.sweep_demos,
-                      eval_every=sz.sweep_epochs)
-        path = variant(ctx, lead, p, x)
-        ppo = ctx.ppo(s, path, path.stem, spec, perception=p)
-        # the proposed method's fallback flies on the cell's own sensing link: the delayed panel
-        # changes it (the cell's PPO delayed), the erroneous panel does not (the lead's)
-        fallback = ppo if p == "delayed" else ctx.ppo(s, world, world.stem, spec, perception="delayed")
-        out[(p, lead, x, s)] = evaluate_methods(
-            ctx, f"regime/{path.stem}", s, sz.regime_flights, scenario=path, world_block=s,
-            methods=("brute_force", base_method, "proposed"), ppo_info={base_method: ppo, "proposed": fallback},
-            twin_info=tw)
-    return out
+        calls.append({"tag": f"regime/{path.stem}", "seed": s, "flights": sz.regime_flights, "scenario": path,
+                      "world_block": s, "methods": ("brute_force", base_method, "proposed"),
+                      "ppo_info": {base_method: ppo, "proposed": fallback}, "twin_info": tw})
+    return dict(zip(cells, evaluate_many(ctx, calls, NAME)))
 
 
 def run(ctx: Context) -> dict:

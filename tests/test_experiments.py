@@ -7,6 +7,7 @@ import csv
 import json
 import math
 import subprocess
+import time
 import sys
 from pathlib import Path
 
@@ -258,12 +259,14 @@ def test_wall_times_of_parallel_invocations_are_merged(tmp_path):
 def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_path, sig, code):
     """A run stopped by SIGTERM or SIGINT (here started with SIGINT ignored, as a shell's
     background job is) unwinds: its exit code, the time it spent on the figure kept as
-    interrupted, and what it finished kept for the next run."""
+    interrupted, what it finished kept for the next run, and its worker processes (the default
+    executor's) gone with it."""
     import signal
     import threading
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "experiments", "fig2", "--quick", "--out", str(out)]
+    kept = out / "models" / "shift_requests_ppo_s0" / "meta.json"
+    cmd = [sys.executable, "-m", "experiments", "fig2", "--quick", "--out", str(out), "--jobs", "2"]
     p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     watchdog = threading.Timer(180, p.kill)  # a hung run fails the test instead of blocking it
@@ -272,8 +275,11 @@ def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_pa
         seen = []
         for line in p.stderr:  # wait until the first curve is kept
             seen.append(line)
-            if "ppo seed 1" in line:
+            if kept.is_file():
                 break
+        workers = [int(c) for t in Path(f"/proc/{p.pid}/task").iterdir()
+                   for c in (t / "children").read_text().split()]
+        assert len(workers) >= 2, workers  # the pool's (and its resource tracker)
         p.send_signal(getattr(signal, sig))
         rest = p.stderr.read()
         assert p.wait(timeout=60) == code, "".join(seen) + rest
@@ -285,7 +291,10 @@ def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_pa
     assert f"fig2: Stopped {sig} after" in rest and f"stopped by {sig}; the same command goes on" in rest
     walls = json.loads((out / "wall_times.json").read_text())
     assert walls["interrupted"]["fig2"] > 0 and "fig2" not in walls
-    assert (out / "models" / "shift_requests_ppo_s0" / "meta.json").is_file()  # the next run reads it back
+    assert kept.is_file()  # the next run reads it back
+    time.sleep(1)
+    assert not [w for w in workers if Path(f"/proc/{w}").exists() and "zombie" not in
+                Path(f"/proc/{w}/status").read_text().lower()], "worker processes outlived the run"
 
 
 def test_fig5_parts_in_parallel_then_drawn(tmp_path):
