@@ -100,6 +100,11 @@ def main(argv=None) -> int:
     from bridge.auth import new_keys
 
     sc = load_or_exit("live", args.scenario)
+    from physical.scenario import live_fleet_error
+
+    if live_fleet_error(sc) is not None:
+        print(f"live: error: {live_fleet_error(sc)}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         print(f"live: error: --out {out}: not a directory", file=sys.stderr)

@@ -238,6 +238,9 @@ class State:
     served: np.ndarray  # (N, C)
     done: np.ndarray  # (N,)
     steps: np.ndarray  # (N,)
+    taken: np.ndarray | None = None
+    """(N, C, M) bool: the request entries of each episode's world that another DBS of its
+    fleet has served (physical.fleet), gone for this one; None (no fleet): nothing is."""
 
     @classmethod
     def start(cls, b, n_clusters: int) -> "State":
@@ -248,16 +251,21 @@ class State:
 
     def copy(self) -> "State":
         return State(self.b.copy(), self.node.copy(), self.t.copy(), self.e.copy(), self.visited.copy(),
-                     self.served.copy(), self.done.copy(), self.steps.copy())
+                     self.served.copy(), self.done.copy(), self.steps.copy(),
+                     None if self.taken is None else self.taken.copy())
 
     def take(self, idx) -> "State":
         return State(self.b[idx], self.node[idx], self.t[idx], self.e[idx], self.visited[idx], self.served[idx],
-                     self.done[idx], self.steps[idx])
+                     self.done[idx], self.steps[idx], None if self.taken is None else self.taken[idx])
 
     def put(self, idx, other: "State") -> None:
         """Overwrite episodes ``idx`` with ``other``'s (in place; e.g. fresh starts at autoreset)."""
         for f in fields(self):
-            getattr(self, f.name)[idx] = getattr(other, f.name)
+            mine, theirs = getattr(self, f.name), getattr(other, f.name)
+            if (mine is None) != (theirs is None):
+                raise ValueError(f"State.put: {f.name} is on one side only")
+            if mine is not None:
+                mine[idx] = theirs
 
 
 def leg(batch: Batch, b, src_xy, dst_xy, t, cross_radius):
@@ -394,7 +402,8 @@ class Targets:
 @dataclass(frozen=True)
 class Hop:
     """What flying from a node to a cluster and serving it gives, for n (episode, cluster)
-    evaluations (flat arrays); ``later`` and ``expired`` only when asked for."""
+    evaluations (flat arrays); ``later`` and ``expired`` only when asked for, ``users`` (the
+    (n, M) request entries served) too."""
 
     arrive: np.ndarray
     depart: np.ndarray
@@ -405,16 +414,20 @@ class Hop:
     expired: np.ndarray | None
     hover: np.ndarray
     fits: np.ndarray  # home within E and T afterwards (visits and ended episodes not looked at)
+    users: np.ndarray | None = None
 
 
-def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bool = True, info=None) -> Hop:
+def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bool = True, info=None,
+        taken: np.ndarray | None = None, users: bool = False) -> Hop:
     """Fly from nodes ``node`` at times ``t`` with energies ``e`` used to clusters ``k`` of
     worlds ``b`` (all (n,)), serve them and look at the way home: the one visit of the flight
     model (see the module docstring).  ``legs``: take the legs from that table (the same
     numbers) instead of computing them.  ``info``: the information time of the decision each
     evaluation is for (default: the batch's at ``t``); a batch whose knowledge moves
     (:meth:`Batch.perceived`) counts only the requests announced by then and holds the wind as
-    it was then, and a forecast adds the expected requests not yet announced."""
+    it was then, and a forecast adds the expected requests not yet announced.  ``taken``
+    ((n, M) bool, a fleet's: :attr:`State.taken`) leaves out the requests another DBS has
+    served.  ``users``: also say which request entries the visit serves (``Hop.users``)."""
     p = batch.params
     moving = batch.schedule is not None
     if moving or batch.forecast is not None:
@@ -433,9 +446,10 @@ def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bo
     announced = batch._announced
     if announced is not None:  # the requests this perceiver has heard of by s
         rt = np.where(announced.take(flat, axis=0) <= s[:, None], rt, np.inf)
-        end = rt + p.lifetime_s
-    else:
-        end = end_all.take(flat, axis=0)
+    heard = rt  # what the perceiver has heard of (a taken request was announced: the forecast counts it)
+    if taken is not None:  # served by another DBS of the fleet: gone
+        rt = np.where(taken, np.inf, rt)
+    end = rt + p.lifetime_s if announced is not None or taken is not None else end_all.take(flat, axis=0)
     pending = (rt <= t_cross_end[:, None]) & (end >= t_a[:, None])
     served = np.count_nonzero(pending, axis=1).astype(float)
     later = expired = None
@@ -443,7 +457,7 @@ def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bo
         later = np.count_nonzero((rt > t_cross_end[:, None]) & (rt <= p.horizon_s), axis=1).astype(float)
         expired = np.count_nonzero((end < t_a[:, None]) & (rt >= 0), axis=1).astype(float)
     if batch.forecast is not None:
-        add = _forecast(batch, b, flat, rt, s, t_a - p.lifetime_s, t_cross_end, counts)
+        add = _forecast(batch, b, flat, heard, s, t_a - p.lifetime_s, t_cross_end, counts)
         served = served + add[0]
         if counts:
             later, expired = later + add[1], expired + add[2]
@@ -462,7 +476,7 @@ def hop(batch: Batch, b, node, k, t, e, legs: LegTable | None = None, counts: bo
     else:
         t_home, e_home = legs.home(b, k + 1, d_w)
     fits = model.energy_feasible(e_after, e_home, p.energy_j) & (depart + t_home <= p.horizon_s)
-    return Hop(t_a, depart, e_after, e_home, served, later, expired, hover, fits)
+    return Hop(t_a, depart, e_after, e_home, served, later, expired, hover, fits, pending if users else None)
 
 
 def _forecast(batch: Batch, b, flat, rt, s, lo, hi, counts: bool):
@@ -499,8 +513,11 @@ def evaluate_targets(batch: Batch, state: State, clusters=None, legs: LegTable |
     info = None
     if batch.schedule is not None or batch.forecast is not None:  # the decision's information time
         info = np.repeat(batch.info(state.b, state.t), J)
+    taken = None
+    if state.taken is not None:  # a fleet's: what the other DBSs served, per evaluation
+        taken = state.taken[np.repeat(np.arange(N), J), clusters.reshape(-1)]
     h = hop(batch, np.repeat(state.b, J), np.repeat(state.node, J), clusters.reshape(-1), np.repeat(state.t, J),
-            np.repeat(state.e, J), legs, info=info)
+            np.repeat(state.e, J), legs, info=info, taken=taken)
     visited = np.take_along_axis(state.visited, clusters, axis=1).reshape(-1)
     ok = ~visited & h.fits & ~np.repeat(state.done, J)
     shape = (N, J)

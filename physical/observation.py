@@ -241,7 +241,7 @@ class Encoder:
         vis[np.arange(len(i)), k] = True
         r, j = np.nonzero(~vis)  # second clusters after (i, k)
         h2 = hop(v, b1[r], k[r] + 1, j, targets.depart[i, k][r], targets.energy[i, k][r], self.legs, counts=False,
-                 info=None if s is None else s[r])
+                 info=None if s is None else s[r], taken=None if state.taken is None else state.taken[i[r], j])
         ok = np.flatnonzero(h2.fits)
         r, j = r[ok], j[ok]  # feasible pairs: episode i[r], first k[r], second j
         ii, kk = i[r], k[r]
@@ -254,7 +254,7 @@ class Encoder:
         vis[np.arange(len(r)), j] = True
         q, l3 = np.nonzero(~vis)  # third clusters after pair q
         h3 = hop(v, b1[r][q], j[q] + 1, l3, h2.depart[ok][q], h2.energy[ok][q], self.legs, counts=False,
-                 info=None if s is None else s[r][q])
+                 info=None if s is None else s[r][q], taken=None if state.taken is None else state.taken[ii[q], l3])
         served = np.where(h3.fits, h3.served, 0.0)
         n_ok = np.bincount(q, weights=h3.fits, minlength=len(r))
         total = np.bincount(q, weights=served, minlength=len(r))

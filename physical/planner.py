@@ -183,8 +183,10 @@ def _fly_from(batch: Batch, state: State, seq):
 
 
 def _concat_states(states: list[State]) -> State:
-    return State(*(np.concatenate([getattr(s, f) for s in states]) for f in
-                   ("b", "node", "t", "e", "visited", "served", "done", "steps")))
+    from dataclasses import fields
+
+    return State(*(None if getattr(states[0], f.name) is None else np.concatenate([getattr(s, f.name) for s in states])
+                   for f in fields(State)))
 
 
 def enumerate_all(batch: Batch, weights, b: int = 0) -> Plan:

@@ -77,7 +77,7 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
     from bridge.errors import BridgeError, ConfigError
     from bridge.transport import ZenohTransport, default_endpoint, effective, parse_cfg, zenoh_config
 
-    from .scenario import ScenarioError, load
+    from .scenario import ScenarioError, live_fleet_error, load
 
     default = default or default_endpoint()
 
@@ -85,6 +85,8 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
         sc = load(scenario_path, role=role)
     except ScenarioError as e:
         raise StartError(f"{prog}: error: {e}") from None
+    if live_fleet_error(sc) is not None:
+        raise StartError(f"{prog}: error: {live_fleet_error(sc)}")
     try:
         key = keyring(sc, keys_dir, role)
     except ConfigError as e:

@@ -120,6 +120,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "c1": _f(9.26e-4, "Propulsion constant c1 (Zeng-Zhang fixed wing)", "kg/m", 0.0, 10.0),
         "c2": _f(2250.0, "Propulsion constant c2 (Zeng-Zhang fixed wing)", "kg m^3/s^4", 0.0, 1e6),
     },
+    "fleet": {
+        "size": _f(1, "DBSs in the world (physical.fleet): they share the users, a request served by one is "
+                   "gone for the others", t=int, lo=1, hi=8),
+        "origins_m": Field(list, [], "Each DBS's origin [x, y] (empty: every DBS at area.origin_m)", "m",
+                           item_type=list),
+        "batteries_wh": Field(list, [], "Each DBS's energy capacity (empty: every DBS has dbs.battery_wh)", "Wh",
+                              item_type=float),
+    },
     "wind": {
         "mean_speed_mps": _f(6.0, "Speed of the regional mean wind", "m/s", 0.0, 60.0),
         "mean_dir_deg": _f(45.0, "Direction the mean wind blows toward, counter-clockwise from east", "deg",
@@ -170,7 +178,10 @@ EVENT_KINDS = {
                                             "after t_s", "s", -1e7, 1e7)},
 }
 INTENT_FIELDS = {
-    "weights": Field(list, None, "Private weight w_k per cluster (the DBS's intent)", item_type=float),
+    "weights": Field(list, None, "Private weight w_k per cluster (the DBS's intent; a fleet's first DBS's)",
+                     item_type=float),
+    "fleet_weights": Field(list, [], "A fleet's other DBSs' intents: one list of weights per DBS after the "
+                           "first (fleet.size - 1 of them)", item_type=list),
 }
 
 
@@ -225,10 +236,11 @@ class Scenario:
 
         return float(spec_for(self.links, "sensing", "up").delay)
 
-    def with_overrides(self, weights=None, **section_values) -> "Scenario":
+    def with_overrides(self, weights=None, fleet_weights=None, **section_values) -> "Scenario":
         """A copy with some keys replaced, e.g. ``with_overrides(clusters={"count": 8})``.
 
-        ``weights`` replaces the intent (physical role), needed when the cluster count changes.
+        ``weights`` replaces the intent (physical role), needed when the cluster count changes;
+        ``fleet_weights`` a fleet's other DBSs' intents (kept when not given).
         """
         secs = dict(self.sections)
         for sec, vals in section_values.items():
@@ -238,13 +250,17 @@ class Scenario:
             merged.update(vals)
             secs[sec] = Section(_validate_table(self.path, sec, merged, SCHEMA[sec]))
         _check_pattern(self.path, secs)
+        _check_fleet(self.path, secs)
         intent = self.intent
-        if weights is not None:
+        if weights is not None or fleet_weights is not None:
             if self.role != "physical":
                 raise ScenarioError(self.path, "physical.intent", "the twin role has no intent")
-            intent = Section({"weights": [float(x) for x in weights]})
+            old = intent.as_dict()
+            intent = Section({"weights": old["weights"] if weights is None else [float(x) for x in weights],
+                              "fleet_weights": old["fleet_weights"] if fleet_weights is None
+                              else [[float(x) for x in row] for row in fleet_weights]})
         if intent is not None:
-            intent = Section(_check_intent(self.path, intent.as_dict(), secs["clusters"].count))
+            intent = Section(_check_intent(self.path, intent.as_dict(), secs["clusters"].count, secs["fleet"].size))
         return Scenario(self.path, self.role, secs, self.events, self.links, self.raw_links, intent)
 
     def with_intent(self, weights) -> "Scenario":
@@ -339,14 +355,39 @@ def _validate_table(file, prefix, table: dict, schema: dict[str, Field], require
     return out
 
 
-def _check_intent(file, table, n_clusters) -> dict:
+def _check_intent(file, table, n_clusters, fleet_size: int = 1) -> dict:
     vals = _validate_table(file, "physical.intent", table, INTENT_FIELDS)
-    w = vals["weights"]
-    if len(w) != n_clusters:
-        raise ScenarioError(file, "physical.intent.weights", f"expected {n_clusters} weights (clusters.count), got {len(w)}")
-    if any(x < 0 for x in w) or sum(w) <= 0:
-        raise ScenarioError(file, "physical.intent.weights", "weights must be >= 0 with a positive sum")
+    rows = [("physical.intent.weights", vals["weights"])]
+    if len(vals["fleet_weights"]) != fleet_size - 1:
+        raise ScenarioError(file, "physical.intent.fleet_weights",
+                            f"expected {fleet_size - 1} lists of weights (fleet.size - 1), got {len(vals['fleet_weights'])}")
+    for i, row in enumerate(vals["fleet_weights"]):
+        key = f"physical.intent.fleet_weights[{i}]"
+        row = [_coerce(file, f"{key}[{j}]", x, Field(float, None, "")) for j, x in enumerate(row)]
+        vals["fleet_weights"][i] = row
+        rows.append((key, row))
+    for key, w in rows:
+        if len(w) != n_clusters:
+            raise ScenarioError(file, key, f"expected {n_clusters} weights (clusters.count), got {len(w)}")
+        if any(x < 0 for x in w) or sum(w) <= 0:
+            raise ScenarioError(file, key, "weights must be >= 0 with a positive sum")
     return vals
+
+
+def _check_fleet(file, sections) -> None:
+    """Each DBS's origin inside the area, and one origin and battery per DBS (or none)."""
+    f, size = sections["fleet"], sections["fleet"].size
+    for key, vals in (("fleet.origins_m", f.origins_m), ("fleet.batteries_wh", f.batteries_wh)):
+        if vals and len(vals) != size:
+            raise ScenarioError(file, key, f"expected {size} entries (fleet.size) or none, got {len(vals)}")
+    a = sections["area"].size_m
+    for i, o in enumerate(f.origins_m):
+        xy = [_coerce(file, f"fleet.origins_m[{i}][{j}]", x, Field(float, None, "", "m", 0.0, a))
+              for j, x in enumerate(o)]
+        if len(xy) != 2:
+            raise ScenarioError(file, f"fleet.origins_m[{i}]", f"expected [x, y], got {len(xy)} numbers")
+    for i, e in enumerate(f.batteries_wh):
+        _coerce(file, f"fleet.batteries_wh[{i}]", e, SCHEMA["dbs"]["battery_wh"])
 
 
 def _check_pattern(file, sections) -> None:
@@ -416,6 +457,7 @@ def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> S
     sections = {name: Section(_validate_table(file, name, doc.get(name, {}), schema)) for name, schema in SCHEMA.items()}
     n = sections["clusters"].count
     _check_pattern(file, sections)
+    _check_fleet(file, sections)
     events = _parse_events(file, doc.get("events", []), n)
     raw_links = doc.get("links", {})
     links = _parse_links(file, raw_links)
@@ -426,7 +468,7 @@ def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> S
         for name in phys:
             if name != "intent":
                 raise _unknown(file, f"physical.{name}", name, ["intent"])
-        intent = Section(_check_intent(file, phys["intent"], n))
+        intent = Section(_check_intent(file, phys["intent"], n, sections["fleet"].size))
     return Scenario(str(file), role, sections, events, links, raw_links, intent)
 
 
@@ -450,6 +492,15 @@ def cluster_variant(sc: Scenario, n_clusters: int) -> Scenario:
     weights = None if sc.intent is None else sc.intent.weights[:n_clusters]
     peaks = sc.users.peak_times_s[:n_clusters]  # the first n clusters' typical peaks (empty: drawn alike)
     return sc.with_overrides(weights=weights, clusters={"count": n_clusters}, users={"peak_times_s": peaks})
+
+
+def live_fleet_error(sc: Scenario) -> ScenarioError | None:
+    """Why the live processes cannot fly this scenario (None: they can): they fly one DBS so
+    far; a fleet (``fleet.size`` > 1) is modelled offline in :mod:`physical.fleet`."""
+    if sc.fleet.size > 1:
+        return ScenarioError(sc.path, "fleet.size", f"{sc.fleet.size} DBSs: the live processes fly one DBS so far "
+                             "(a fleet is modelled offline: physical.fleet, docs/model.md)")
+    return None
 
 
 def load_or_exit(prog: str, path: str | Path, role: str = "physical") -> Scenario:

@@ -1,0 +1,123 @@
+"""A fleet's planners against each other: the exact joint plan, each DBS's own optimal plan flown
+together (no coordination), and coordinate-wise best response, on the same worlds.
+
+``.venv/bin/python -m experiments.fleet_planners [--scenario scenarios/fleet.toml] [--worlds 20]
+[--clusters 4,5] [--out results/fleet_planners]``
+
+For each cluster count (the scenario's first n clusters and their weights, for every DBS) and
+world realisation, :func:`physical.fleet.solve_joint` enumerates every joint plan (exact),
+:func:`~physical.fleet.solve_independent` flies each DBS's solo optimum together, and
+:func:`~physical.fleet.solve_best_response` improves one DBS's plan at a time.  Reported: the
+fleet's total utility (the sum of each DBS's own normalised utility), each planner's total over
+the exact one's (mean with a 95% bootstrap interval over worlds), how often best response finds
+the exact optimum, visits to a cluster another DBS had already served, and the time per world.
+Writes ``planners.csv`` and ``report.md`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.cliargs import Parser, first_paragraph, positive_int
+
+PLANNERS = ("exact", "independent", "best_response")
+
+
+def counts(text: str) -> list[int]:
+    import argparse
+
+    try:
+        out = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of cluster counts: {text!r}") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"cluster counts must be >= 1: {text!r}")
+    return out
+
+
+def fleet_worlds(sc, n_clusters: int, seeds):
+    """The scenario's fleet on its first ``n_clusters`` clusters, over the worlds ``seeds``."""
+    from physical.core import Batch
+    from physical.fleet import Fleet
+    from physical.world import View, make_world
+
+    weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
+    cut = sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
+    return Fleet.from_scenario(cut, Batch.stack([View.truth(make_world(cut, s)) for s in seeds]))
+
+
+def main(argv=None) -> int:
+    from experiments.harness import bootstrap_ci, progress_bar
+    from physical import fleet as F
+    from physical.scenario import ScenarioError, load_or_exit
+
+    ap = Parser(prog="python -m experiments.fleet_planners", description=first_paragraph(__doc__))
+    ap.add_argument("--scenario", default="scenarios/fleet.toml", metavar="FILE",
+                    help="a scenario with a [fleet] of 2 or more DBSs (default scenarios/fleet.toml)")
+    ap.add_argument("--worlds", type=positive_int, default=20, metavar="N", help="world realisations (default 20)")
+    ap.add_argument("--clusters", type=counts, default=[4, 5], metavar="N,N",
+                    help="cluster counts (default 4,5; the exact planner takes about 7 min a world at 6 with 2 DBSs)")
+    ap.add_argument("--out", default="results/fleet_planners", metavar="DIR",
+                    help="output directory (default results/fleet_planners)")
+    args = ap.parse_args(argv)
+    prog = "experiments.fleet_planners"
+    sc = load_or_exit(prog, args.scenario)
+    if sc.fleet.size < 2:
+        print(f"{prog}: error: {args.scenario}: fleet.size: {sc.fleet.size}, a fleet needs 2 or more DBSs",
+              file=sys.stderr)
+        return 2
+    if max(args.clusters) > sc.clusters.count:
+        print(f"{prog}: error: --clusters {max(args.clusters)}: the scenario has {sc.clusters.count}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = [sc.scenario.seed + i for i in range(args.worlds)]
+    rows = []
+    for n in args.clusters:
+        try:
+            fleet = fleet_worlds(sc, n, seeds)
+        except ScenarioError as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            return 2
+        for b in progress_bar(range(len(seeds)), desc=f"{n} clusters", unit="world"):
+            for name, solve in (("exact", F.solve_joint), ("independent", F.solve_independent),
+                                ("best_response", F.solve_best_response)):
+                t0 = time.monotonic()
+                plan = solve(fleet, b)
+                wall = time.monotonic() - t0
+                f = F.fly(fleet, [F.Plans([s]) for s in plan.sequences], b=[b])
+                rows.append({"clusters": n, "world_seed": seeds[b], "planner": name, "total": plan.total,
+                             **{f"utility_{d}": u for d, u in enumerate(plan.utilities)},
+                             "served_twice": int(f.twice()[0]), "evaluated": plan.evaluated, "wall_s": wall,
+                             "plan": " | ".join(" ".join(f"C{k + 1}" for k in s) or "home" for s in plan.sequences)})
+    with open(out / "planners.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = [f"# Fleet planners ({sc.fleet.size} DBSs of `{args.scenario}`, {args.worlds} worlds per cluster count)", "",
+             "| clusters | planner | mean total | total / exact [95% bootstrap] | = exact | visits to a served cluster "
+             "per world | s per world |", "|---|---|---|---|---|---|---|"]
+    for n in args.clusters:
+        by = {p: [r for r in rows if r["clusters"] == n and r["planner"] == p] for p in PLANNERS}
+        ex = np.array([r["total"] for r in by["exact"]])
+        for p in PLANNERS:
+            tot = np.array([r["total"] for r in by[p]])
+            ratio = bootstrap_ci(np.where(ex > 0, tot / np.where(ex > 0, ex, 1), 1.0))
+            same = np.mean(np.abs(tot - ex) <= 1e-9)
+            twice = np.mean([r["served_twice"] for r in by[p]])
+            wall = np.mean([r["wall_s"] for r in by[p]])
+            lines.append(f"| {n} | {p} | {tot.mean():.3f} | {ratio[0]:.3f} [{ratio[1]:.3f}, {ratio[2]:.3f}] | "
+                         f"{100 * same:.0f}% | {twice:.2f} | {wall:.2f} |")
+    lines += ["", "Every world and plan: `planners.csv`.", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,327 @@
+"""A fleet of DBSs over shared users (physical/fleet.py): one DBS is exactly today's flight; a
+request is served once, by whoever arrives first; the joint planner is exact (checked against a
+search over every decision the fleet can take as it flies); the best-response planner lies
+between the independent plans and the exact one; the scenario's [fleet] and its intents."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from physical import fleet as F
+from physical.core import Batch, fly_sequences
+from physical.planner import solve
+from physical.policies import greedy, rollout
+from physical.scenario import ScenarioError, load, parse
+from physical.world import View, make_world
+from tests.live_fixtures import ROOT
+
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def truth_of(sc, seeds) -> Batch:
+    return Batch.stack([View.truth(make_world(sc, s)) for s in seeds])
+
+
+def small(n_clusters: int):
+    """The paper scenario cut to its first clusters (their sites, their weights)."""
+    sc = load(PAPER)
+    return sc.with_overrides(weights=sc.intent.weights[:n_clusters], clusters={"count": n_clusters})
+
+
+def test_one_dbs_is_exactly_the_single_flight():
+    sc = load(PAPER)
+    truth = truth_of(sc, range(40))
+    one = F.Fleet.of(truth, [sc.intent.weights])
+    fl = F.fly(one, [greedy])
+    st, _ = rollout(truth, greedy)
+    for f in ("served", "t", "e", "node", "visited", "steps", "done"):
+        assert np.array_equal(getattr(fl.states[0], f), getattr(st, f)), f
+    plans = [solve(truth, sc.intent.weights, b=b).sequence for b in range(truth.size)]
+    fl = F.fly(one, [F.Plans(plans)])
+    st, _ = fly_sequences(truth, [list(p) for p in plans], b=np.arange(truth.size))
+    assert np.array_equal(fl.states[0].served, st.served) and np.array_equal(fl.states[0].t, st.t)
+    assert np.allclose(fl.utilities(one)[0], [solve(truth, sc.intent.weights, b=b).utility for b in range(truth.size)],
+                       rtol=0, atol=1e-12)
+    assert (fl.twice() == 0).all()
+
+
+def test_a_request_is_served_once_by_whoever_arrives_first():
+    sc = load(PAPER)
+    truth = truth_of(sc, range(30))
+    w = np.asarray(sc.intent.weights)
+    rng = np.random.default_rng(3)
+    from physical.policies import make_random
+
+    fleet = F.Fleet.of(truth, [w, w[::-1], np.ones_like(w)],
+                       origins=[[0.0, 0.0], [20000.0, 20000.0], [10000.0, 0.0]])
+    fl = F.fly(fleet, [make_random(rng) for _ in range(3)])
+    masks = np.stack(fl.served_by)  # (D, N, C, M)
+    assert masks.sum(axis=0).max() == 1  # no request served twice
+    for d in range(3):  # each DBS's counts are the requests it took
+        assert np.array_equal(fl.states[d].served, masks[d].sum(axis=2))
+    assert fl.twice().sum() > 0  # random DBSs do come to clusters another has served
+    for vs in fl.visits:  # visits happen in time order
+        assert [v[2] for v in vs] == sorted(v[2] for v in vs)
+
+    # two DBSs planning the same cluster: the nearer one arrives first, serves what it would
+    # serve alone, and the other gets what is left
+    k = 2
+    near = truth.centers[0, k] + np.array([3000.0, 0.0])
+    pair = F.Fleet.of(truth, [w, w], origins=[[0.0, 0.0], near])
+    fl = F.fly(pair, [F.Plans([[k]] * truth.size) for _ in range(2)])
+    alone = F.fly(F.Fleet.of(truth, [w], origins=[near]), [F.Plans([[k]] * truth.size)])
+    assert np.array_equal(fl.served_by[1], alone.served_by[0])
+    far_alone = F.fly(F.Fleet.of(truth, [w]), [F.Plans([[k]] * truth.size)])
+    assert np.array_equal(fl.served_by[0], far_alone.served_by[0] & ~alone.served_by[0])
+    assert all(vs[0][0] == 1 for vs in fl.visits if len(vs) == 2)
+
+
+class _Branch(Exception):
+    pass
+
+
+def _search(fleet: F.Fleet, b: int) -> float:
+    """The best total utility over every decision the fleet can take as it flies world ``b``: each
+    DBS's choice at each of its decision points, in the order the flight asks for them (a
+    closed-loop search; independent of the joint planner's fixed plans)."""
+    best = -np.inf
+    stack: list[list[int]] = [[]]
+    while stack:
+        script = stack.pop()
+        pos = [0]
+
+        def decide(view, state, targets, mask):
+            if pos[0] < len(script):
+                pos[0] += 1
+                return np.array([script[pos[0] - 1]])
+            raise _Branch(np.flatnonzero(mask[0]))
+
+        try:
+            fl = F.fly(fleet, [decide] * fleet.size, b=[b])
+        except _Branch as e:
+            stack += [script + [int(a)] for a in e.args[0]]
+            continue
+        best = max(best, float(fl.utilities(fleet)[:, 0].sum()))
+    return best
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_joint_planner_is_exact(seed):
+    sc = small(3)
+    truth = truth_of(sc, [seed])
+    w = np.asarray(sc.intent.weights)
+    fleet = F.Fleet.of(truth, [w, w[::-1]], origins=[[0.0, 0.0], [20000.0, 20000.0]])
+    plan = F.solve_joint(fleet)
+    assert plan.evaluated == len(F.sequences_of(3)) ** 2 == 16 ** 2
+    assert plan.total == pytest.approx(_search(fleet, 0), abs=1e-12)
+    flown = F.evaluate_joint(fleet, [plan.sequences])[0]
+    assert tuple(flown) == plan.utilities and sum(flown) == pytest.approx(plan.total, abs=1e-12)
+
+
+def test_best_response_lies_between_the_independent_plans_and_the_exact_one():
+    sc = small(4)
+    truth = truth_of(sc, range(6))
+    w = np.asarray(sc.intent.weights)
+    fleet = F.Fleet.of(truth, [w, np.roll(w, 1)], origins=[[0.0, 0.0], [20000.0, 20000.0]])
+    gaps = []
+    for b in range(truth.size):
+        ind, br, ex = F.solve_independent(fleet, b), F.solve_best_response(fleet, b), F.solve_joint(fleet, b)
+        assert ind.total <= br.total + 1e-12 <= ex.total + 2e-12
+        gaps.append(br.total / ex.total)
+    assert min(gaps) > 0
+
+
+def test_the_fleet_scenario_and_its_intents():
+    sc = load(ROOT / "scenarios" / "fleet.toml")
+    assert sc.fleet.size == 2 and len(sc.intent.fleet_weights) == 1
+    fleet = F.Fleet.from_scenario(sc, truth_of(sc, [0]))
+    assert fleet.size == 2 and np.allclose(fleet.truths[1].origin[0], [20000.0, 20000.0])
+    assert np.allclose(fleet.weights[1], sc.intent.fleet_weights[0])
+    twin = load(ROOT / "scenarios" / "fleet.toml", role="twin")
+    assert twin.intent is None and twin.fleet.size == 2  # the twin knows the fleet, never an intent
+    with pytest.raises(ValueError, match="twin role has none"):
+        F.Fleet.from_scenario(twin, truth_of(sc, [0]))
+
+
+@pytest.mark.parametrize("text,key", [
+    ("[fleet]\nsize = 2\n", "physical.intent.fleet_weights"),
+    ("[fleet]\nsize = 2\norigins_m = [[0.0, 0.0]]\n[physical.intent]\nfleet_weights = [[1, 1, 1, 1, 1]]\n",
+     "fleet.origins_m"),
+    ("[fleet]\nsize = 2\norigins_m = [[0.0, 0.0], [0.0, 30000.0]]\n[physical.intent]\nfleet_weights = [[1, 1, 1, 1, 1]]\n",
+     "fleet.origins_m[1][1]"),
+    ("[fleet]\nsize = 2\n[physical.intent]\nfleet_weights = [[1, 1]]\n", "physical.intent.fleet_weights[0]"),
+    ("[fleet]\nsize = 2\nbatteries_wh = [100.0, -1.0]\n[physical.intent]\nfleet_weights = [[1, 1, 1, 1, 1]]\n",
+     "fleet.batteries_wh[1]"),
+])
+def test_bad_fleet_input_names_the_key(text, key):
+    base = f'[scenario]\nextends = "{PAPER}"\n'
+    with pytest.raises(ScenarioError) as e:
+        parse(base + text, "fleet_bad.toml")
+    assert e.value.key == key, str(e.value)
+
+
+# ---------------------------------------------------------------------------- the PettingZoo view
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_the_parallel_env_passes_pettingzoo_s_checks_with_1_to_4_agents(n):
+    from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+    from learning.env import DBSParallelEnv
+
+    sc = load(PAPER)
+    parallel_api_test(DBSParallelEnv(sc, weights=sc.intent.weights, n_agents=n, seeds=range(20)), num_cycles=100)
+    parallel_seed_test(lambda: DBSParallelEnv(sc, weights=sc.intent.weights, n_agents=n, seeds=range(20)),
+                       num_cycles=50)
+
+
+def _episode(env, seed, pick):
+    """One episode with ``pick(agent, mask)`` choosing for the acting agent: each agent's summed
+    reward and its utility at termination."""
+    obs, infos = env.reset(seed=seed)
+    total = {a: 0.0 for a in env.possible_agents}
+    utility = {}
+    while env.agents:
+        acts = {a: pick(a, infos[a]["action_mask"]) if infos[a]["acting"] else 0 for a in env.agents}
+        assert sum(infos[a]["acting"] for a in env.agents) == 1  # one agent at a time
+        obs, rew, term, trunc, infos = env.step(acts)
+        for a, r in rew.items():
+            total[a] += r
+            if term[a]:
+                utility[a] = infos[a]["utility"]
+    return total, utility
+
+
+def test_the_agents_interact_and_each_one_s_reward_sums_to_its_own_utility():
+    from learning.env import DBSGymEnv, DBSParallelEnv
+
+    sc = load(ROOT / "scenarios" / "fleet.toml")
+    w = [sc.intent.weights, *sc.intent.fleet_weights]
+    rng = np.random.default_rng(0)
+
+    def random_pick(agent, mask):
+        return int(rng.choice(np.flatnonzero(mask)))
+
+    env = DBSParallelEnv(sc, weights=w, seeds=range(30))
+    assert env.possible_agents == ["dbs_0", "dbs_1"]  # the scenario's fleet
+    for ep in range(10):
+        total, utility = _episode(env, ep, random_pick)
+        assert total == pytest.approx(utility, abs=1e-12)
+    fl = env._sim.flight()
+    assert (np.stack(fl.served_by).sum(axis=0) <= 1).all()
+
+    # one agent is the single-agent task: the same observations, rewards and utilities
+    solo = DBSParallelEnv(load(PAPER), weights=load(PAPER).intent.weights, n_agents=1, seeds=range(30))
+    gym = DBSGymEnv(load(PAPER), weights=load(PAPER).intent.weights, seeds=range(30))
+    for ep in range(5):
+        o1, i1 = solo.reset(seed=ep)
+        o2, i2 = gym.reset(seed=ep)
+        done = False
+        while not done:
+            assert np.array_equal(o1["dbs_0"], o2) and np.array_equal(i1["dbs_0"]["action_mask"], i2["action_mask"])
+            a = int(np.flatnonzero(i2["action_mask"])[-1])
+            o1, r1, t1, _, i1 = solo.step({"dbs_0": a})
+            o2, r2, done, _, i2 = gym.step(a)
+            assert r1["dbs_0"] == r2 and t1["dbs_0"] == done
+
+    # two agents from one origin making the same choices: the second arrives where the first
+    # has been and gets only what is left (no request served twice)
+    pair = DBSParallelEnv(load(PAPER), weights=load(PAPER).intent.weights, n_agents=2, seeds=range(30))
+    total, _ = _episode(pair, 3, lambda a, m: int(np.flatnonzero(m)[-1]))
+    fl = pair._sim.flight()
+    assert (np.stack(fl.served_by).sum(axis=0) <= 1).all() and fl.twice()[0] > 0
+
+
+@pytest.mark.parametrize("cmd", [["physical", "--scenario", "scenarios/fleet.toml", "--flights", "1"],
+                                 ["twin", "--scenario", "scenarios/fleet.toml"],
+                                 ["python", "-m", "experiments.live", "--scenario", "scenarios/fleet.toml"]])
+def test_the_live_processes_refuse_a_fleet_in_one_line(cmd):
+    """They fly one DBS so far: a fleet scenario is refused (exit 2, naming the file and the key),
+    not flown as its first DBS."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = [sys.executable] + cmd[1:] if cmd[0] == "python" else [str(Path(sys.executable).parent / cmd[0])] + cmd[1:]
+    p = subprocess.run(exe, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [p.stderr.strip()]
+    assert "scenarios/fleet.toml: fleet.size: 2 DBSs: the live processes fly one DBS so far" in p.stderr
+
+
+def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
+    import csv
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", "--worlds", "2", "--clusters", "3",
+                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader(open(tmp_path / "planners.csv")))
+    assert len(rows) == 2 * 3 and {r["planner"] for r in rows} == {"exact", "independent", "best_response"}
+    for ws in {r["world_seed"] for r in rows}:
+        tot = {r["planner"]: float(r["total"]) for r in rows if r["world_seed"] == ws}
+        assert tot["independent"] <= tot["best_response"] + 1e-12 <= tot["exact"] + 2e-12
+    assert "| 3 | exact |" in (tmp_path / "report.md").read_text()
+    for bad, key in ((["--scenario", "scenarios/paper.toml"], "fleet.size: 1"), (["--clusters", "9"], "--clusters 9"),
+                     (["--clusters", "x"], "--clusters")):
+        p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", *bad, "--out", str(tmp_path)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and key in p.stderr, p.stderr
+
+
+def test_what_others_served_is_gone_from_every_part_of_a_view():
+    """A request another DBS served is gone from the first hop, from the observation's two- and
+    three-hop lookahead, and from a forecast view's count, which still knows it was announced
+    (its expected unannounced mass does not grow)."""
+    from physical.core import State, evaluate_targets, hop
+    from physical.observation import PER_PAIR, PER_PAIR_NEXT, observe
+    from learning.vec_env import Perception, WorldPool
+
+    sc = load(ROOT / "scenarios" / "paper_dt.toml")
+    C = sc.clusters.count
+    seeds = list(range(8))
+    for view in (WorldPool(sc, seeds).truth, WorldPool(sc, seeds, Perception.through(sc, forecast="world")).view):
+        st = State.start(np.arange(len(seeds)), C)
+        none = evaluate_targets(view, st)
+        st_all = st.copy()
+        st_all.taken = np.ones(view.known.shape, bool)
+        everything = evaluate_targets(view, st_all)
+        b, k = np.repeat(st.b, C), np.tile(np.arange(C), len(seeds))
+        known = hop(view, b, np.zeros_like(b), k, np.zeros(len(b)), np.zeros(len(b)), counts=False, users=True)
+        heard = known.users.sum(axis=1).reshape(-1, C)
+        assert np.allclose(everything.served, none.served - heard, atol=1e-9)  # only the forecast's mass is left
+        if view.forecast is None:
+            assert (everything.served == 0).all()
+            o = observe(view, st_all, everything)
+            two = o[:, -(PER_PAIR + PER_PAIR_NEXT) * C * C:][:, :PER_PAIR * C * C].reshape(-1, C, PER_PAIR, C)
+            nxt = o[:, -PER_PAIR_NEXT * C * C:].reshape(-1, C, C, PER_PAIR_NEXT)
+            assert (two[:, :, 1, :] == 0).all() and (nxt[..., 1:] == 0).all()
+            o_none = observe(view, st, none)
+            assert o_none[:, -(PER_PAIR + PER_PAIR_NEXT) * C * C:].any()
+
+
+def test_a_fleet_scenario_keeps_its_other_intents_through_overrides():
+    sc = load(ROOT / "scenarios" / "fleet.toml")
+    w = sc.with_intent([1.0, 1.0, 1.0, 1.0, 1.0])
+    assert w.intent.weights == [1.0] * 5 and w.intent.fleet_weights == sc.intent.fleet_weights
+    v = sc.with_overrides(fleet_weights=[[0.0, 0.0, 0.0, 0.0, 1.0]])
+    assert v.intent.fleet_weights == [[0.0, 0.0, 0.0, 0.0, 1.0]] and v.intent.weights == sc.intent.weights
+    with pytest.raises(ScenarioError, match=r"fleet_weights\[0\]: expected 3 weights"):
+        sc.with_overrides(weights=[1.0, 1.0, 1.0], clusters={"count": 3})
+
+
+def test_state_put_refuses_a_taken_mask_on_one_side_only():
+    from physical.core import State
+
+    a, b = State.start([0, 1], 3), State.start([0], 3)
+    b.taken = np.zeros((1, 3, 4), bool)
+    with pytest.raises(ValueError, match="taken is on one side only"):
+        a.put([0], b)
+
+
+def test_the_parallel_env_refuses_weights_for_another_number_of_agents():
+    from learning.env import DBSParallelEnv
+
+    sc = load(ROOT / "scenarios" / "fleet.toml")
+    with pytest.raises(ValueError, match=r"one per agent \(2\), got shape \(3, 5\)"):
+        DBSParallelEnv(sc, weights=np.ones((3, 5)))
