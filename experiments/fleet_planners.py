@@ -10,7 +10,11 @@ world realisation, :func:`physical.fleet.solve_joint` enumerates every joint pla
 :func:`~physical.fleet.solve_best_response` improves one DBS's plan at a time.  Reported: the
 fleet's total utility (the sum of each DBS's own normalised utility), each planner's total over
 the exact one's (mean with a 95% bootstrap interval over worlds), how often best response finds
-the exact optimum, visits to a cluster another DBS had already served, and the time per world.
+the exact optimum, visits to a cluster another DBS had visited before, and the time per world.
+With ``--ppo-epochs N``, also independent onboard PPO: one policy per DBS trained N epochs alone
+(its origin, battery and intent, perfect knowledge; :class:`learning.ppo.PPOTrainer` ``dbs``),
+the policies then flown together, each deciding on its own view with what the others served
+taken out.
 Writes ``planners.csv`` and ``report.md`` under ``--out``.
 """
 
@@ -26,6 +30,7 @@ import numpy as np
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
 PLANNERS = ("exact", "independent", "best_response")
+LEARNED = "independent_ppo"
 
 
 def counts(text: str) -> list[int]:
@@ -51,6 +56,34 @@ def fleet_worlds(sc, n_clusters: int, seeds):
     return Fleet.from_scenario(cut, Batch.stack([View.truth(make_world(cut, s)) for s in seeds]))
 
 
+def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict]:
+    """Rows of independent onboard PPO: one policy per DBS trained alone, flown together."""
+    from experiments.harness import log
+    from learning.ppo import PPOConfig, PPOTrainer
+    from physical import fleet as F
+
+    weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
+    cut = sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
+    t0 = time.monotonic()
+    acts = []
+    for d in range(fleet.size):
+        tr = PPOTrainer(cut, PPOConfig(epochs=epochs), seed=0, dbs=d)
+        for _ in range(epochs):
+            tr.train_epoch()
+        acts.append(F.acting(tr.policy_act))
+        log(f"{n_clusters} clusters: PPO of DBS {d} trained alone, {epochs} epochs ({time.monotonic() - t0:.0f} s)")
+    t1 = time.monotonic()
+    f = F.fly(fleet, acts)
+    per_world = (time.monotonic() - t1) / len(seeds)  # flying; the training is in the log
+    u = f.utilities(fleet)
+    twice = f.twice()
+    return [{"clusters": n_clusters, "world_seed": s, "planner": LEARNED, "total": float(u[:, i].sum()),
+             **{f"utility_{d}": float(u[d, i]) for d in range(fleet.size)}, "served_twice": int(twice[i]),
+             "evaluated": 0, "wall_s": per_world,
+             "plan": " | ".join(" ".join(f"C{k + 1}" for _, k, _, _ in [v for v in f.visits[i] if v[0] == d]) or "home"
+                                for d in range(fleet.size))} for i, s in enumerate(seeds)]
+
+
 def main(argv=None) -> int:
     from experiments.harness import bootstrap_ci, progress_bar
     from physical import fleet as F
@@ -62,6 +95,9 @@ def main(argv=None) -> int:
     ap.add_argument("--worlds", type=positive_int, default=20, metavar="N", help="world realisations (default 20)")
     ap.add_argument("--clusters", type=counts, default=[4, 5], metavar="N,N",
                     help="cluster counts (default 4,5; the exact planner takes about 7 min a world at 6 with 2 DBSs)")
+    ap.add_argument("--ppo-epochs", type=int, default=0, metavar="N",
+                    help="also train an independent onboard PPO per DBS for N epochs and fly them together "
+                         "(default 0: not)")
     ap.add_argument("--out", default="results/fleet_planners", metavar="DIR",
                     help="output directory (default results/fleet_planners)")
     args = ap.parse_args(argv)
@@ -70,6 +106,9 @@ def main(argv=None) -> int:
     if sc.fleet.size < 2:
         print(f"{prog}: error: {args.scenario}: fleet.size: {sc.fleet.size}, a fleet needs 2 or more DBSs",
               file=sys.stderr)
+        return 2
+    if args.ppo_epochs < 0:
+        print(f"{prog}: error: --ppo-epochs {args.ppo_epochs}: at least 0", file=sys.stderr)
         return 2
     if max(args.clusters) > sc.clusters.count:
         print(f"{prog}: error: --clusters {max(args.clusters)}: the scenario has {sc.clusters.count}", file=sys.stderr)
@@ -84,6 +123,8 @@ def main(argv=None) -> int:
         except ScenarioError as e:
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
+        if args.ppo_epochs:
+            rows += independent_ppo(sc, n, fleet, seeds, args.ppo_epochs)
         for b in progress_bar(range(len(seeds)), desc=f"{n} clusters", unit="world"):
             for name, solve in (("exact", F.solve_joint), ("independent", F.solve_independent),
                                 ("best_response", F.solve_best_response)):
@@ -102,10 +143,12 @@ def main(argv=None) -> int:
     lines = [f"# Fleet planners ({sc.fleet.size} DBSs of `{args.scenario}`, {args.worlds} worlds per cluster count)", "",
              "| clusters | planner | mean total | total / exact [95% bootstrap] | = exact | visits to a served cluster "
              "per world | s per world |", "|---|---|---|---|---|---|---|"]
+    shown = PLANNERS + ((LEARNED,) if args.ppo_epochs else ())
     for n in args.clusters:
-        by = {p: [r for r in rows if r["clusters"] == n and r["planner"] == p] for p in PLANNERS}
+        by = {p: sorted((r for r in rows if r["clusters"] == n and r["planner"] == p), key=lambda r: r["world_seed"])
+              for p in shown}
         ex = np.array([r["total"] for r in by["exact"]])
-        for p in PLANNERS:
+        for p in shown:
             tot = np.array([r["total"] for r in by[p]])
             ratio = bootstrap_ci(np.where(ex > 0, tot / np.where(ex > 0, ex, 1), 1.0))
             same = np.mean(np.abs(tot - ex) <= 1e-9)

@@ -321,21 +321,25 @@ class PPOTrainer:
 
     ``train_epoch()`` runs one epoch and returns a metrics dict; ``policy_act(obs, mask)``
     is the greedy policy; ``save``/``load`` a directory; ``export_torchscript(path)``.
+    ``dbs``: train DBS ``dbs`` of the scenario's fleet, alone (its origin, battery and intent:
+    an onboard learner that knows nothing of the others).
     """
 
     algo = "ppo"
 
     def __init__(self, scenario, config: PPOConfig = PPOConfig(), seed: int = 0,
-                 perception: Perception | None = None, weights=None):
+                 perception: Perception | None = None, weights=None, dbs: int = 0):
         if weights is None:
             if scenario.intent is None:
                 raise ValueError("PPO is the full-knowledge baseline: it needs the intent (physical role)")
-            weights = scenario.intent.weights
+            from physical.fleet import member
+
+            weights = member(scenario, dbs)[2]
         torch.set_num_threads(config.torch_threads)
         self.cfg, self.seed, self.scenario = config, seed, scenario
         self.torch_gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
-        pool = WorldPool(scenario, train_seeds(scenario, config.train_worlds), perception, weights)
+        pool = WorldPool(scenario, train_seeds(scenario, config.train_worlds), perception, weights, dbs)
         self.env = VecEnv(pool, config.rollout_envs(), seed=seed)
         self.env.reset()
         self.n_steps = -(-config.steps_per_epoch // self.env.n_envs)

@@ -197,7 +197,7 @@ class WorldPool:
     world when ``weights`` are given (the normaliser of eq. 7), else None.
     """
 
-    def __init__(self, scenario, seeds, perception: Perception | None = None, weights=None):
+    def __init__(self, scenario, seeds, perception: Perception | None = None, weights=None, dbs: int = 0):
         self.seeds = np.asarray(seeds, dtype=np.int64)
         if len(self.seeds) == 0:
             raise ValueError("a world pool needs at least one seed")
@@ -205,6 +205,13 @@ class WorldPool:
         worlds = [make_world(scenario, int(s)) for s in self.seeds]
         self.truth = Batch.stack([View.truth(w) for w in worlds])
         self.view = self.perception.batch(worlds, self.truth)
+        if dbs or scenario.fleet.origins_m or scenario.fleet.batteries_wh:  # as DBS dbs of the fleet flies alone
+            from physical.fleet import member, seen_by
+
+            origin, battery, _ = member(scenario, dbs)
+            same = self.view is self.truth
+            self.truth = seen_by(self.truth, origin, battery)
+            self.view = self.truth if same else seen_by(self.view, origin, battery)
         self.n_clusters = self.truth.n_clusters
         self.weights = None if weights is None else np.asarray(weights, dtype=float)
         if self.weights is not None:

@@ -35,6 +35,39 @@ import numpy as np
 from .core import HOME, Batch, State, action_mask, evaluate_targets, hop, step, utility_of
 
 
+def seen_by(batch: Batch, origin=None, battery_j: float | None = None) -> Batch:
+    """``batch`` as one DBS of a fleet flies it: its origin ((2,) m, the same in every world) as
+    node 0, its battery as the budget E (None: the batch's own)."""
+    if origin is not None:
+        o = np.broadcast_to(np.asarray(origin, dtype=float), batch.origin.shape).copy()
+        batch = replace(batch, origin=o, nodes_xy=np.concatenate([o[:, None, :], batch.centers], axis=1))
+    if battery_j is not None:
+        batch = replace(batch, params=replace(batch.params, energy_j=float(battery_j)))
+    return batch
+
+
+def member(sc, d: int) -> tuple:
+    """DBS ``d`` of the scenario's fleet: ``(origin or None, battery in J or None, intent weights
+    or None)`` (None: the scenario's own; the intent only in the physical role)."""
+    f = sc.fleet
+    if not 0 <= d < f.size:
+        raise ValueError(f"DBS {d}: the scenario's fleet has {f.size}")
+    w = None if sc.intent is None else ([sc.intent.weights, *sc.intent.fleet_weights][d])
+    return (f.origins_m[d] if f.origins_m else None, f.batteries_wh[d] * 3600.0 if f.batteries_wh else None, w)
+
+
+def acting(act) -> Policy:
+    """A fleet policy from a learned one (``act(obs, mask) -> actions``, e.g.
+    ``PPOTrainer.policy_act``): it decides on the encoding of its DBS's view
+    (:func:`physical.observation.observe`, with what the others served taken out)."""
+    from .observation import observe
+
+    def policy(view, state, targets, mask):
+        return act(observe(view, state, targets), mask)
+
+    return policy
+
+
 @dataclass(frozen=True)
 class Fleet:
     """D DBSs over the worlds of one truth: ``truths[d]`` is that truth seen from DBS d (its
@@ -51,16 +84,8 @@ class Fleet:
         w = np.atleast_2d(np.asarray(weights, dtype=float))
         if w.shape[1] != truth.n_clusters:
             raise ValueError(f"weights: {w.shape[1]} per DBS for {truth.n_clusters} clusters")
-        out = []
-        for d in range(len(w)):
-            b = truth
-            if origins is not None:
-                o = np.broadcast_to(np.asarray(origins[d], dtype=float), truth.origin.shape).copy()
-                b = replace(b, origin=o, nodes_xy=np.concatenate([o[:, None, :], truth.centers], axis=1))
-            if batteries_j is not None:
-                b = replace(b, params=replace(b.params, energy_j=float(batteries_j[d])))
-            out.append(b)
-        return cls(tuple(out), w)
+        return cls(tuple(seen_by(truth, None if origins is None else origins[d],
+                                 None if batteries_j is None else batteries_j[d]) for d in range(len(w))), w)
 
     @classmethod
     def from_scenario(cls, sc, truth: Batch) -> "Fleet":
@@ -69,9 +94,9 @@ class Fleet:
         ``truth``'s worlds."""
         if sc.intent is None:
             raise ValueError("a fleet's intents are the physical role's: the twin role has none")
-        f = sc.fleet
-        return cls.of(truth, [sc.intent.weights, *sc.intent.fleet_weights], f.origins_m or None,
-                      [wh * 3600.0 for wh in f.batteries_wh] or None)
+        ms = [member(sc, d) for d in range(sc.fleet.size)]
+        return cls.of(truth, [m[2] for m in ms], [m[0] for m in ms] if sc.fleet.origins_m else None,
+                      [m[1] for m in ms] if sc.fleet.batteries_wh else None)
 
     @property
     def size(self) -> int:

@@ -254,16 +254,19 @@ def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
     import sys
 
     p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", "--worlds", "2", "--clusters", "3",
-                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--ppo-epochs", "1", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(tmp_path / "planners.csv")))
-    assert len(rows) == 2 * 3 and {r["planner"] for r in rows} == {"exact", "independent", "best_response"}
+    assert len(rows) == 2 * 4
+    assert {r["planner"] for r in rows} == {"exact", "independent", "best_response", "independent_ppo"}
     for ws in {r["world_seed"] for r in rows}:
         tot = {r["planner"]: float(r["total"]) for r in rows if r["world_seed"] == ws}
         assert tot["independent"] <= tot["best_response"] + 1e-12 <= tot["exact"] + 2e-12
+        assert tot["independent_ppo"] <= tot["exact"] + 1e-12  # no fleet beats the exact joint plan
     assert "| 3 | exact |" in (tmp_path / "report.md").read_text()
     for bad, key in ((["--scenario", "scenarios/paper.toml"], "fleet.size: 1"), (["--clusters", "9"], "--clusters 9"),
-                     (["--clusters", "x"], "--clusters")):
+                     (["--clusters", "x"], "--clusters"), (["--ppo-epochs", "-1"], "--ppo-epochs -1")):
         p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", *bad, "--out", str(tmp_path)], cwd=ROOT,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and key in p.stderr, p.stderr
@@ -325,3 +328,24 @@ def test_the_parallel_env_refuses_weights_for_another_number_of_agents():
     sc = load(ROOT / "scenarios" / "fleet.toml")
     with pytest.raises(ValueError, match=r"one per agent \(2\), got shape \(3, 5\)"):
         DBSParallelEnv(sc, weights=np.ones((3, 5)))
+
+
+def test_an_onboard_learner_trains_as_its_own_dbs_and_flies_in_the_fleet():
+    """``PPOTrainer(dbs=d)`` trains DBS d alone (its origin, battery and intent); its policy flies
+    in the fleet through ``fleet.acting``, on its view with what the others served taken out."""
+    from learning.ppo import PPOConfig, PPOTrainer
+
+    sc = load(ROOT / "scenarios" / "fleet.toml")
+    cfg = PPOConfig(epochs=1, steps_per_epoch=200, train_worlds=16)
+    tr = [PPOTrainer(sc, cfg, seed=0, dbs=d) for d in range(2)]
+    pool = tr[1].env.pool
+    assert np.allclose(pool.truth.origin, [20000.0, 20000.0]) and np.allclose(pool.weights, sc.intent.fleet_weights[0])
+    assert np.allclose(tr[0].env.pool.truth.origin, 0.0) and np.allclose(tr[0].env.pool.weights, sc.intent.weights)
+    for t in tr:
+        t.train_epoch()
+    truth = truth_of(sc, range(10))
+    fleet = F.Fleet.from_scenario(sc, truth)
+    fl = F.fly(fleet, [F.acting(t.policy_act) for t in tr])
+    assert (np.stack(fl.served_by).sum(axis=0) <= 1).all() and (fl.utilities(fleet) >= 0).all()
+    with pytest.raises(ValueError, match="DBS 2: the scenario's fleet has 2"):
+        PPOTrainer(sc, cfg, seed=0, dbs=2)
