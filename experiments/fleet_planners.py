@@ -14,7 +14,8 @@ the exact optimum, visits to a cluster another DBS had visited before, and the t
 With ``--ppo-epochs N``, also independent onboard PPO: one policy per DBS trained N epochs alone
 (its origin, battery and intent, perfect knowledge; :class:`learning.ppo.PPOTrainer` ``dbs``),
 the policies then flown together, each deciding on its own view with what the others served
-taken out.
+taken out; and the same policies deconflicted (``fly(deconflict=True)``: no DBS is let fly to a
+cluster another will reach first), a coordination that reads no intent.
 Writes ``planners.csv`` and ``report.md`` under ``--out``.
 """
 
@@ -30,7 +31,7 @@ import numpy as np
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
 PLANNERS = ("exact", "independent", "best_response")
-LEARNED = "independent_ppo"
+LEARNED = ("independent_ppo", "ppo_deconflicted")
 
 
 def counts(text: str) -> list[int]:
@@ -72,16 +73,19 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict
             tr.train_epoch()
         acts.append(F.acting(tr.policy_act))
         log(f"{n_clusters} clusters: PPO of DBS {d} trained alone, {epochs} epochs ({time.monotonic() - t0:.0f} s)")
-    t1 = time.monotonic()
-    f = F.fly(fleet, acts)
-    per_world = (time.monotonic() - t1) / len(seeds)  # flying; the training is in the log
-    u = f.utilities(fleet)
-    twice = f.twice()
-    return [{"clusters": n_clusters, "world_seed": s, "planner": LEARNED, "total": float(u[:, i].sum()),
-             **{f"utility_{d}": float(u[d, i]) for d in range(fleet.size)}, "served_twice": int(twice[i]),
-             "evaluated": 0, "wall_s": per_world,
-             "plan": " | ".join(" ".join(f"C{k + 1}" for _, k, _, _ in [v for v in f.visits[i] if v[0] == d]) or "home"
-                                for d in range(fleet.size))} for i, s in enumerate(seeds)]
+    rows = []
+    for name, deconflict in zip(LEARNED, (False, True)):
+        t1 = time.monotonic()
+        f = F.fly(fleet, acts, deconflict=deconflict)
+        per_world = (time.monotonic() - t1) / len(seeds)  # flying; the training is in the log
+        u = f.utilities(fleet)
+        twice = f.twice()
+        rows += [{"clusters": n_clusters, "world_seed": s, "planner": name, "total": float(u[:, i].sum()),
+                  **{f"utility_{d}": float(u[d, i]) for d in range(fleet.size)}, "served_twice": int(twice[i]),
+                  "evaluated": 0, "wall_s": per_world,
+                  "plan": " | ".join(" ".join(f"C{k + 1}" for _, k, _, _ in [v for v in f.visits[i] if v[0] == d])
+                                     or "home" for d in range(fleet.size))} for i, s in enumerate(seeds)]
+    return rows
 
 
 def main(argv=None) -> int:
@@ -143,7 +147,7 @@ def main(argv=None) -> int:
     lines = [f"# Fleet planners ({sc.fleet.size} DBSs of `{args.scenario}`, {args.worlds} worlds per cluster count)", "",
              "| clusters | planner | mean total | total / exact [95% bootstrap] | = exact | visits to a served cluster "
              "per world | s per world |", "|---|---|---|---|---|---|---|"]
-    shown = PLANNERS + ((LEARNED,) if args.ppo_epochs else ())
+    shown = PLANNERS + (LEARNED if args.ppo_epochs else ())
     for n in args.clusters:
         by = {p: sorted((r for r in rows if r["clusters"] == n and r["planner"] == p), key=lambda r: r["world_seed"])
               for p in shown}

@@ -258,12 +258,36 @@ class Sim:
     def flight(self) -> "Flight":
         return Flight(self.states, self.served_by, self.visits)
 
+    def claimed(self, d: int, idx, arrive: np.ndarray) -> np.ndarray:
+        """(len(idx), C) the clusters another DBS is on its way to and will reach before DBS d
+        would (``arrive``: d's arrival time at each cluster from its decision point)."""
+        C = self.fleet.n_clusters
+        first = np.full((len(idx), C), np.inf)
+        for o in range(self.fleet.size):
+            if o == d:
+                continue
+            g = self.going[o, idx]
+            rows = np.flatnonzero(g)
+            k = self.action[o, idx[rows]] - 1
+            np.minimum.at(first, (rows, k), self.arrive[o, idx[rows]])
+        return first < arrive
 
-def fly(fleet: Fleet, policies: Sequence, b=None, views: Sequence | None = None) -> Flight:
+    def deconflict(self, d: int, idx, targets) -> np.ndarray:
+        """DBS d's action mask in episodes ``idx`` without the clusters :meth:`claimed` by another
+        DBS: a coordination that needs no intent (only where the others are going, and when),
+        as a twin that sees the whole fleet could apply it."""
+        mask = action_mask(targets)
+        mask[:, 1:] &= ~self.claimed(d, np.asarray(idx), targets.arrive)
+        return mask
+
+
+def fly(fleet: Fleet, policies: Sequence, b=None, views: Sequence | None = None, deconflict: bool = False) -> Flight:
     """Fly N episodes (worlds ``b`` of the truth, default all; several episodes may fly one
     world) of the fleet, DBS d deciding with ``policies[d]`` (a
     :data:`physical.policies.Policy`, or :class:`Plans`) on ``views[d]`` (a Batch, or a function
-    of its state returning one; default its truth, which knows what the others have served)."""
+    of its state returning one; default its truth, which knows what the others have served).
+    ``deconflict``: each decision's mask leaves out the clusters another DBS will reach first
+    (:meth:`Sim.deconflict`)."""
     sim = Sim(fleet, b)
     while True:
         who, live = sim.pending()
@@ -278,7 +302,8 @@ def fly(fleet: Fleet, policies: Sequence, b=None, views: Sequence | None = None)
             v = truth if views is None else (views[d](sd) if callable(views[d]) else views[d])
             tg = evaluate_targets(v, sd)
             pol = policies[d]
-            a = pol.act(j, action_mask(tg)) if isinstance(pol, Plans) else pol(v, sd, tg, action_mask(tg))
+            mask = sim.deconflict(d, j, tg) if deconflict else action_mask(tg)
+            a = pol.act(j, mask) if isinstance(pol, Plans) else pol(v, sd, tg, mask)
             sim.decide(d, j, a, tg if v is truth else None)
 
 

@@ -258,8 +258,9 @@ def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
                        timeout=300)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(tmp_path / "planners.csv")))
-    assert len(rows) == 2 * 4
-    assert {r["planner"] for r in rows} == {"exact", "independent", "best_response", "independent_ppo"}
+    assert len(rows) == 2 * 5
+    assert {r["planner"] for r in rows} == {"exact", "independent", "best_response", "independent_ppo",
+                                            "ppo_deconflicted"}
     for ws in {r["world_seed"] for r in rows}:
         tot = {r["planner"]: float(r["total"]) for r in rows if r["world_seed"] == ws}
         assert tot["independent"] <= tot["best_response"] + 1e-12 <= tot["exact"] + 2e-12
@@ -349,3 +350,19 @@ def test_an_onboard_learner_trains_as_its_own_dbs_and_flies_in_the_fleet():
     assert (np.stack(fl.served_by).sum(axis=0) <= 1).all() and (fl.utilities(fleet) >= 0).all()
     with pytest.raises(ValueError, match="DBS 2: the scenario's fleet has 2"):
         PPOTrainer(sc, cfg, seed=0, dbs=2)
+
+
+def test_deconflicting_keeps_a_dbs_from_a_cluster_another_reaches_first():
+    sc = load(PAPER)
+    truth = truth_of(sc, range(10))
+    w = np.asarray(sc.intent.weights)
+    k, other = 2, 0
+    near = truth.centers[0, k] + np.array([3000.0, 0.0])
+    fleet = F.Fleet.of(truth, [w, w], origins=[near, [0.0, 0.0]])  # DBS 0 decides first, and is nearer
+    plans = lambda: [F.Plans([[k]] * truth.size), F.Plans([[k, other]] * truth.size)]  # noqa: E731
+    free = F.fly(fleet, plans())
+    held = F.fly(fleet, plans(), deconflict=True)
+    assert all((1, k) in {(v[0], v[1]) for v in vs} for vs in free.visits)  # unchecked, DBS 1 comes second
+    assert not any((1, k) == (v[0], v[1]) for vs in held.visits for v in vs)  # deconflicted it never goes there
+    assert np.array_equal(held.served_by[0], free.served_by[0])  # DBS 0's flight is the same
+    assert (held.twice() <= free.twice()).all()
