@@ -11,6 +11,9 @@ world realisation, :func:`physical.fleet.solve_joint` enumerates every joint pla
 fleet's total utility (the sum of each DBS's own normalised utility), each planner's total over
 the exact one's (mean with a 95% bootstrap interval over worlds), how often best response finds
 the exact optimum, visits to a cluster another DBS had visited before, and the time per world.
+``twin_inferred`` is the twin's coordination (:func:`twin.fleet.coordinate`): best response on
+weights inferred from each DBS's ``--demos`` demonstrated flights (its own optimal flights alone,
+in other worlds), never its intent; its plans are scored by the true intents.
 With ``--ppo-epochs N``, also independent onboard PPO: one policy per DBS trained N epochs alone
 (its origin, battery and intent, perfect knowledge; :class:`learning.ppo.PPOTrainer` ``dbs``),
 the policies then flown together, each deciding on its own view with what the others served
@@ -30,7 +33,7 @@ import numpy as np
 
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
-PLANNERS = ("exact", "independent", "best_response")
+PLANNERS = ("exact", "independent", "best_response", "twin_inferred")
 LEARNED = ("independent_ppo", "ppo_deconflicted")
 
 
@@ -55,6 +58,27 @@ def fleet_worlds(sc, n_clusters: int, seeds):
     weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
     cut = sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
     return Fleet.from_scenario(cut, Batch.stack([View.truth(make_world(cut, s)) for s in seeds]))
+
+
+def demonstrations(sc, n_clusters: int, n: int) -> list[list[tuple]]:
+    """Each DBS's demonstrated flights as the twin receives them: its own optimal plan alone
+    (:func:`physical.planner.solve`, its intent) in ``n`` demonstration worlds."""
+    from learning.vec_env import demo_seeds
+    from physical.planner import solve
+
+    seeds = [int(s) for s in demo_seeds(sc, n)]
+    fleet = fleet_worlds(sc, n_clusters, seeds)
+    return [[tuple(solve(t, w, b=i).sequence) for i in range(len(seeds))] for t, w in zip(fleet.truths, fleet.weights)]
+
+
+def twin_plan(fleet, demos, b: int):
+    """The twin's coordinated plan (twin.fleet.coordinate), scored with the true intents."""
+    from physical.fleet import JointPlan, evaluate_joint
+    from twin.fleet import coordinate
+
+    seqs = coordinate(fleet, demos, b)
+    u = evaluate_joint(fleet, [seqs], b)[0]
+    return JointPlan(tuple(seqs), tuple(float(x) for x in u), float(u.sum()), 0)
 
 
 def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict]:
@@ -99,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--worlds", type=positive_int, default=20, metavar="N", help="world realisations (default 20)")
     ap.add_argument("--clusters", type=counts, default=[4, 5], metavar="N,N",
                     help="cluster counts (default 4,5; the exact planner takes about 7 min a world at 6 with 2 DBSs)")
+    ap.add_argument("--demos", type=positive_int, default=100, metavar="N",
+                    help="demonstrated flights per DBS the twin infers its weights from (default 100)")
     ap.add_argument("--ppo-epochs", type=int, default=0, metavar="N",
                     help="also train an independent onboard PPO per DBS for N epochs and fly them together "
                          "(default 0: not)")
@@ -129,9 +155,11 @@ def main(argv=None) -> int:
             return 2
         if args.ppo_epochs:
             rows += independent_ppo(sc, n, fleet, seeds, args.ppo_epochs)
+        shown_demos = demonstrations(sc, n, args.demos)
         for b in progress_bar(range(len(seeds)), desc=f"{n} clusters", unit="world"):
             for name, solve in (("exact", F.solve_joint), ("independent", F.solve_independent),
-                                ("best_response", F.solve_best_response)):
+                                ("best_response", F.solve_best_response),
+                                ("twin_inferred", lambda f, b: twin_plan(f, shown_demos, b))):
                 t0 = time.monotonic()
                 plan = solve(fleet, b)
                 wall = time.monotonic() - t0

@@ -254,17 +254,17 @@ def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
     import sys
 
     p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", "--worlds", "2", "--clusters", "3",
-                        "--ppo-epochs", "1", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                        "--ppo-epochs", "1", "--demos", "10", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(tmp_path / "planners.csv")))
-    assert len(rows) == 2 * 5
-    assert {r["planner"] for r in rows} == {"exact", "independent", "best_response", "independent_ppo",
-                                            "ppo_deconflicted"}
+    assert len(rows) == 2 * 6
+    assert {r["planner"] for r in rows} == {"exact", "independent", "best_response", "twin_inferred",
+                                            "independent_ppo", "ppo_deconflicted"}
     for ws in {r["world_seed"] for r in rows}:
         tot = {r["planner"]: float(r["total"]) for r in rows if r["world_seed"] == ws}
         assert tot["independent"] <= tot["best_response"] + 1e-12 <= tot["exact"] + 2e-12
-        assert tot["independent_ppo"] <= tot["exact"] + 1e-12  # no fleet beats the exact joint plan
+        assert all(tot[p] <= tot["exact"] + 1e-12 for p in ("twin_inferred", "independent_ppo", "ppo_deconflicted"))
     assert "| 3 | exact |" in (tmp_path / "report.md").read_text()
     for bad, key in ((["--scenario", "scenarios/paper.toml"], "fleet.size: 1"), (["--clusters", "9"], "--clusters 9"),
                      (["--clusters", "x"], "--clusters"), (["--ppo-epochs", "-1"], "--ppo-epochs -1")):
@@ -366,3 +366,20 @@ def test_deconflicting_keeps_a_dbs_from_a_cluster_another_reaches_first():
     assert not any((1, k) == (v[0], v[1]) for vs in held.visits for v in vs)  # deconflicted it never goes there
     assert np.array_equal(held.served_by[0], free.served_by[0])  # DBS 0's flight is the same
     assert (held.twice() <= free.twice()).all()
+
+
+def test_the_twin_coordinates_from_demonstrated_flights_never_the_intent():
+    """twin.fleet: weights inferred from the clusters demonstrated flights visited (smoothed
+    frequencies); the twin's plans do not change when the fleet's true weights do."""
+    from twin.fleet import coordinate, inferred_weights
+
+    assert np.allclose(inferred_weights([(0, 1), (1,), ()], 3), [2 / 5, 3 / 5, 1 / 5])
+    with pytest.raises(ValueError, match="cluster 3 outside 0..2"):
+        inferred_weights([(3,)], 3)
+    sc = small(3)
+    truth = truth_of(sc, [0, 1])
+    demos = [[(0, 1), (0,)], [(2,), (2, 1)]]
+    a = F.Fleet.of(truth, [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], origins=[[0.0, 0.0], [20000.0, 20000.0]])
+    b = F.Fleet.of(truth, [[0.0, 5.0, 1.0], [3.0, 1.0, 0.0]], origins=[[0.0, 0.0], [20000.0, 20000.0]])
+    for w in range(2):
+        assert coordinate(a, demos, w) == coordinate(b, demos, w)
