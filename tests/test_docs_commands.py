@@ -88,7 +88,7 @@ def test_readme_bridge_commands_verbatim_against_the_demo(tmp_path):
     try:
         line = demo.wait_for("zenoh on tcp/127.0.0.1:", timeout=60)
         assert f":{port}," in line
-        demo.wait_for("stats --connect", timeout=30)
+        demo.wait_for("run the demo with --view 8765", timeout=30)  # the last line of the block it prints
         printed = "\n".join(demo.lines).replace(".venv/bin/bridge", "bridge").replace(f"{BIN}/bridge", "bridge")
         for cmd in bridge.values():  # the demo prints the README's commands with its port (and its keys)
             assert cmd.replace(".venv/bin/bridge", "bridge").replace("PORT", str(port)) in printed
