@@ -49,15 +49,20 @@ def counts(text: str) -> list[int]:
     return out
 
 
+def cut(sc, n_clusters: int):
+    """The scenario on its first ``n_clusters`` clusters, every DBS's intent cut to them."""
+    weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
+    return sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
+
+
 def fleet_worlds(sc, n_clusters: int, seeds):
     """The scenario's fleet on its first ``n_clusters`` clusters, over the worlds ``seeds``."""
     from physical.core import Batch
     from physical.fleet import Fleet
     from physical.world import View, make_world
 
-    weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
-    cut = sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
-    return Fleet.from_scenario(cut, Batch.stack([View.truth(make_world(cut, s)) for s in seeds]))
+    small = cut(sc, n_clusters)
+    return Fleet.from_scenario(small, Batch.stack([View.truth(make_world(small, s)) for s in seeds]))
 
 
 def demonstrations(sc, n_clusters: int, n: int) -> list[list[tuple]]:
@@ -87,12 +92,11 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict
     from learning.ppo import PPOConfig, PPOTrainer
     from physical import fleet as F
 
-    weights = [list(w[:n_clusters]) for w in (sc.intent.weights, *sc.intent.fleet_weights)]
-    cut = sc.with_overrides(weights=weights[0], fleet_weights=weights[1:], clusters={"count": n_clusters})
+    small = cut(sc, n_clusters)
     t0 = time.monotonic()
     acts = []
     for d in range(fleet.size):
-        tr = PPOTrainer(cut, PPOConfig(epochs=epochs), seed=0, dbs=d)
+        tr = PPOTrainer(small, PPOConfig(epochs=epochs), seed=0, dbs=d)
         for _ in range(epochs):
             tr.train_epoch()
         acts.append(F.acting(tr.policy_act))

@@ -115,10 +115,11 @@ class DBSParallelEnv(ParallelEnv):
         if w is not None and w.shape != (n_agents, C):
             raise ValueError(f"weights: one list of {C} for every agent or one per agent ({n_agents}), got shape {w.shape}")
         self._weights = w
-        own = scenario.fleet.size == n_agents
-        self._origins = scenario.fleet.origins_m if own and scenario.fleet.origins_m else None
-        self._batteries = [e * 3600.0 for e in scenario.fleet.batteries_wh] if own and scenario.fleet.batteries_wh \
-            else None
+        from physical.fleet import member
+
+        own = [member(scenario, d) for d in range(n_agents)] if scenario.fleet.size == n_agents else []
+        self._origins = [m[0] for m in own] if own and scenario.fleet.origins_m else None
+        self._batteries = [m[1] for m in own] if own and scenario.fleet.batteries_wh else None
         self.perception = perception or Perception()
         self._fixed = None if seeds is None else WorldPool(scenario, seeds, self.perception, None)
         self._rng = np.random.default_rng()
