@@ -18,8 +18,9 @@ then the live runs that fly them) and assembles the results in its own order.
 =========================  ==========================================================================
 
 Every unit gets its own run directory under ``--out`` and, for a live run, its own free zenoh
-port.  A unit that raises, or whose worker dies, is retried once; one that fails twice is
-reported (its item, its error) and the invocation ends with exit code 1 after the other units
+port.  A unit that raises, or whose worker dies, is retried once (a dead worker breaks the local
+pool, and every unit in flight then uses up its retry: the pool cannot tell which one died); one
+that fails twice is reported (its item, its error) and the invocation ends with exit code 1 after the other units
 are done, so their outputs are kept for the next run.  With ``local`` and ``ray`` the run
 directory must be on a filesystem every worker sees (on one machine it is; on a cluster, a
 shared one): each unit checks, and says so if it is not.

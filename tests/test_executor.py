@@ -106,6 +106,9 @@ def _two_is_broken(ctx, item):
 
 @pytest.mark.parametrize("where", ["serial", "local"])
 def test_a_unit_that_dies_is_retried_once_and_one_that_fails_twice_is_reported(tmp_path, capsys, where):
+    """A unit that raises (serial) or kills its worker (local) is retried once.  A dead worker
+    breaks the pool, so the other unit in flight then (if it had not finished yet) is retried too:
+    the pool cannot tell which of them died."""
     from experiments.common import SIZES, Context
     from experiments.executor import UnitsFailed, parse
 
@@ -113,15 +116,17 @@ def test_a_unit_that_dies_is_retried_once_and_one_that_fails_twice_is_reported(t
     ctx = Context(SIZES["quick"], tmp_path / "run", executor=ex)
     try:
         assert ctx.map(_dies_once, [0, 1, 2, 3], "dying") == [0, 10, 20, 30]
-        assert ex.sweep.retried == 1 and ex.sweep.failed == 0
+        died = ex.sweep.retried
+        assert (died == 1 if where == "serial" else died in (1, 2)) and ex.sweep.failed == 0
         with pytest.raises(UnitsFailed, match="1 of 4 units of broken failed twice"):
             ctx.map(_two_is_broken, [0, 1, 2, 3], "broken")
         assert sorted(p.name for p in (tmp_path / "run").glob("done_*")) == ["done_0", "done_1", "done_3"]
-        assert ex.sweep.retried == 2 and ex.sweep.failed == 1
+        assert ex.sweep.retried == died + 1 and ex.sweep.failed == 1
     finally:
         ex.close()
     err = capsys.readouterr().err
-    assert err.count("retrying it once") == 2
+    assert err.count("retrying it once") == died + 1
+    assert "unit test_executor._dies_once(1): " in err
     assert "unit failed twice, left out: test_executor._two_is_broken(2): RuntimeError: unit two is broken" in err
 
 
