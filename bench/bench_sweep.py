@@ -67,7 +67,9 @@ def main(argv=None) -> int:
     finally:
         if not args.keep:
             shutil.rmtree(base, ignore_errors=True)
-    print(f"\nquick sweep ({' '.join(what)}) on {os.cpu_count()} cores")
+    from experiments.executor import cores
+
+    print(f"\nquick sweep ({' '.join(what)}) on {cores()} cores")
     print(f"{'executor':<18}{'wall s':>10}{'serial / it':>14}")
     for name, w in walls.items():
         print(f"{name:<18}{w:>10.1f}{walls['serial'] / w:>14.2f}")

@@ -69,7 +69,9 @@ def progress_bar(iterable=None, total: int | None = None, desc: str = "", unit: 
     ``disable=None``) and is cleared when done: the log lines stay the record."""
     from tqdm import tqdm
 
-    off = True if os.environ.get("DRONETWIN_NO_BARS") else None  # in a sweep's worker: the sweep's bar is the progress
+    from .executor import NO_BARS_ENV
+
+    off = True if os.environ.get(NO_BARS_ENV) else None  # in a sweep's worker: the sweep's bar is the progress
     return tqdm(iterable, total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr, disable=off,
                 dynamic_ncols=True, leave=False, mininterval=0.5)
 

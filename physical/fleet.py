@@ -176,8 +176,7 @@ class Sim:
         self.going = np.zeros((D, n), bool)  # committed to a cluster, not there yet
         self.arrive = np.full((D, n), np.inf)
         self.visits: list[list] = [[] for _ in range(n)]
-        self.reward = np.zeros((D, n))  # users served at the arrivals of the last pending(), by each DBS
-        self.reward_w = np.zeros((D, n))  # ... their share of each DBS's normalised utility (its intent)
+        self.reward_w = np.zeros((D, n))  # each DBS's share of its normalised utility served at the last pending()
 
     def taken(self, d: int, idx) -> np.ndarray:
         """(len(idx), C, M) what the DBSs other than d served so far, in episodes idx."""
@@ -199,10 +198,9 @@ class Sim:
     def pending(self) -> tuple[np.ndarray, np.ndarray]:
         """Happen every arrival that is the earliest event of its episode, until each episode's
         earliest event is a decision (ties: the lower DBS index first); returns ``(who, live)``:
-        the DBS that decides next per episode, and which episodes are not over.  ``reward``
-        holds what each DBS served meanwhile."""
+        the DBS that decides next per episode, and which episodes are not over.  ``reward_w``
+        holds each DBS's share of its own utility served meanwhile."""
         truths, C = self.fleet.truths, self.fleet.n_clusters
-        self.reward[:] = 0.0
         self.reward_w[:] = 0.0
         while True:
             ev = self._events()
@@ -226,7 +224,6 @@ class Sim:
                     self.visits[i].append((d, int(kk), float(ta), int(u)))
                 w = self.fleet.weights[d]
                 den = np.maximum((w[None, :] * truths[d].requesting[sa.b]).sum(axis=1), 1e-12)
-                self.reward[d, j] += served
                 self.reward_w[d, j] += np.where(ok, w[np.clip(k, 0, C - 1)] * served / den, 0.0)
                 new.taken = None
                 self.states[d].put(j, new)
