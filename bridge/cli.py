@@ -33,7 +33,7 @@ from . import keys
 from .cliargs import Parser, number, positive_float, positive_int, zenoh_options
 from .errors import BridgeError, ConfigError, DecodeError, TransportError
 from .faults import DELAY_DISTS, LinkSpec
-from .keys import DEFAULT_FLEET, DIRECTIONS, LINKS
+from .keys import DEFAULT_FLEET, DIRECTIONS, LINKS, is_link
 from .messages import decode, to_dict
 
 
@@ -60,7 +60,7 @@ def _common() -> argparse.ArgumentParser:
 
 
 def _link_name(text: str) -> str:
-    if text in LINKS:
+    if is_link(text):  # air.<id>: one DBS's air link in a fleet (air: all of them)
         return text
     import difflib
 
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     fset = fsub.add_parser("set", parents=[common], help="replace a link's faults (options not given = no fault)",
                            description="Replace a link's fault spec at every endpoint of a run (options not given "
                                        "mean no such fault).")
-    fset.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)})")
+    fset.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)}; air.ID: one DBS's air link in a fleet)")
     fset.add_argument("--direction", choices=("up", "down", "both"), default="both",
                       help="up: toward the twin and onboard perception, down: twin -> DBS (default both)")
     fset.add_argument("--delay", type=number, help="base delay, scenario seconds")
@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fclear = fsub.add_parser("clear", parents=[common], help="restore a link's scenario faults",
                              description="Restore a link's fault spec to each endpoint's scenario spec.")
-    fclear.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)})")
+    fclear.add_argument("link", type=_link_name, help=f"link name ({', '.join(LINKS)}; air.ID: one DBS's air link in a fleet)")
     fclear.add_argument("--direction", choices=("up", "down", "both"), default="both",
                         help="which direction to restore (default both)")
 

@@ -113,8 +113,8 @@ class ControlAgent:
                               LinkStats(link=PLANE, endpoint=f"{self.endpoint}/{PLANE}",
                                         counters={"gates": self.plane_stats()}, request_id=msg.request_id))
             return
-        for link in self.links:
-            if link.name == msg.link:
+        for link in self.links:  # ``air`` names every DBS's air link (air.<id>) too
+            if link.name == msg.link or keys.family(link.name) == msg.link:
                 self._apply(link, msg)
 
     def _apply(self, link: FaultyLink, msg: LinkControl) -> None:
@@ -125,7 +125,7 @@ class ControlAgent:
             error = f"unknown direction(s) {bad_dirs}; use up / down"
         if msg.action == "stats":
             counters = {**link.stats(), "endpoint": self._ident(link)}
-            self._publish(keys.link_stats(self.fleet, link.name),
+            self._publish(keys.link_stats(self.fleet, msg.link),
                           LinkStats(link=link.name, endpoint=self._ident(link), counters=counters,
                                     request_id=msg.request_id))
             self.counters["stats"] += 1
@@ -149,7 +149,7 @@ class ControlAgent:
         if error:
             self.counters["rejected"] += 1
         spec = link.spec
-        self._publish(keys.link_ack(self.fleet, link.name),
+        self._publish(keys.link_ack(self.fleet, msg.link),
                       LinkAck(link=link.name, endpoint=self._ident(link), spec_hash=spec.spec_hash(),
                               spec=spec.to_mapping(), direction=link.direction, request_id=msg.request_id,
                               error=error))

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from .errors import ConfigError
-from .keys import DIRECTIONS, LINKS, chunk
+from .keys import DIRECTIONS, LINKS, chunk, is_link
 from .messages import REGISTRY
 
 DELAY_DISTS = ("constant", "uniform", "normal", "pareto")
@@ -285,7 +285,7 @@ def parse_links(table: Mapping[str, Any], where: str = "links",
         raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
     out = {}
     for name, sub in table.items():
-        if known is not None and name not in known:
+        if known is not None and name not in known and not (known == LINKS and is_link(name)):
             raise ConfigError(f"unknown link {where}.{name}{_did_you_mean(name, list(known))}")
         try:
             chunk(name, "link name", wildcard=False)

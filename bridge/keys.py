@@ -30,6 +30,33 @@ DEFAULT_FLEET = "demo"
 
 #: link names the scenario may configure
 LINKS = ("sensing", "backhaul", "air")
+#: the link of each DBS of a fleet to the twin: ``air`` for a fleet of one, ``air.<id>`` in a
+#: larger fleet (:func:`air_link`); a link command for ``air`` reaches every DBS's
+AIR_FAMILY = "air"
+MAX_FLEET = 64
+
+
+def air_link(dbs_id: int, fleet_size: int = 1) -> str:
+    """The name of DBS ``dbs_id``'s air link in a fleet of ``fleet_size``."""
+    return AIR_FAMILY if fleet_size <= 1 else f"{AIR_FAMILY}.{int(dbs_id)}"
+
+
+def is_link(name: object) -> bool:
+    """A link name: one of :data:`LINKS`, or ``air.<id>`` (a fleet member's, id < :data:`MAX_FLEET`)."""
+    if not isinstance(name, str):
+        return False
+    if name in LINKS:
+        return True
+    head, _, tail = name.partition(".")
+    return head == AIR_FAMILY and tail.isdigit() and tail.isascii() and len(tail) <= 2 and int(tail) < MAX_FLEET \
+        and str(int(tail)) == tail
+
+
+def family(name: str) -> str:
+    """``air`` for ``air.<id>``; any other link name is its own family."""
+    return name.partition(".")[0] if is_link(name) else name
+
+
 #: link directions: ``up`` toward the twin / onboard perception, ``down`` twin -> DBS
 DIRECTIONS = ("up", "down")
 #: sensor report kinds

@@ -466,10 +466,11 @@ class LinkControl(Message):
     request_id: str = ""
 
     def _check(self, lim: Limits) -> None:
-        from .keys import DIRECTIONS, LINKS
+        from .keys import DIRECTIONS, is_link
 
         c = type(self)
-        _require(self.link in LINKS + ("control",), c, "link", "not a link name")
+        _require(isinstance(self.link, str) and (is_link(self.link) or self.link == "control"), c, "link",
+                 "not a link name")
         _require(self.action in ("set", "clear", "show", "stats"), c, "action", "not an action")
         # an unknown direction is answered by the agent with an error (an ack that says why)
         _require(len(self.spec) <= len(DIRECTIONS) + 2 and all(isinstance(v, dict) and len(v) <= 32

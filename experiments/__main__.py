@@ -9,7 +9,8 @@ shift, and Fig. 2b, the intent change); fig3 utility CDF; fig4 convergence; fig5
 number of clusters (writes Fig. 7 too: fig7 is the same run); fig6 reliability vs changed
 clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss); regime the map of
 where the twin pays off (proposed over PPO delayed / erroneous vs the onboard view's staleness,
-the noise and the announcement lead).  Sizes: quick (a
+the noise and the announcement lead); fleet a fleet of 1..4 DBSs over shared users, live (the
+joint plan, independent onboard PPO, the twin with and without its coordination; not in all).  Sizes: quick (a
 few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
 figure time on two cores).  Each figure's units of work (a model of one training seed, one
 method's live flights at one point) run on ``--executor``: by default one worker process per
@@ -31,7 +32,7 @@ from pathlib import Path
 
 FIGS = {"fig1": "fig_trajectory", "fig2": "fig_shift", "fig3": "fig_cdf", "fig4": "fig_convergence",
         "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links",
-        "regime": "regime"}
+        "regime": "regime", "fleet": "fig_fleet"}
 ORDER_ALL = ["fig3", "fig1", "fig4", "fig2", "fig6", "fig8", "fig5", "regime"]  # fig5 also writes fig7
 
 

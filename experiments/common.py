@@ -197,19 +197,21 @@ class Context:
 
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path | None = None, tag: str = "paper", spec: TrainSpec | None = None,
-            perception: str = "live") -> dict:
+            perception: str = "live", dbs: int = 0) -> dict:
         """A PPO policy trained on ``perception`` (what its method's sensing link brings live:
-        :data:`harness.METHOD_PERCEPTION`), once per run and cached: ``{"policy", "curve", ...}``."""
+        :data:`harness.METHOD_PERCEPTION`), once per run and cached: ``{"policy", "curve", ...}``.
+        ``dbs``: for DBS ``dbs`` of the scenario's fleet (alone: its origin, battery, intent)."""
         scenario = scenario or self.base
         spec = spec or self.size.ppo
-        d = self.models / f"ppo_{tag}_{perception}_s{seed}"
-        request = _request(scenario, seed=seed, perception=perception, **asdict(spec))
+        d = self.models / (f"ppo_{tag}_{perception}_s{seed}" + (f"_dbs{dbs}" if dbs else ""))
+        request = _request(scenario, seed=seed, perception=perception, **asdict(spec), **({"dbs": dbs} if dbs else {}))
         with self.locked(d):
             kept = self._kept(d, request)
             if kept is not None:
                 return kept
             shutil.rmtree(d, ignore_errors=True)  # another request's model (or a torn one): train afresh
-            r = train("ppo", scenario, d, seed, spec, progress=f"[{tag} {perception}] ", perception=perception)
+            r = train("ppo", scenario, d, seed, spec, progress=f"[{tag} {perception}{f' DBS {dbs}' if dbs else ''}] ",
+                      perception=perception, dbs=dbs)
             r["request"] = request
             write_json(d / "meta.json", r)
             return r

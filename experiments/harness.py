@@ -206,6 +206,8 @@ class TwinOptions:
     reward: str = "positive"  # GAIL reward, as the twin CLI's default (docs/learning.md)
     checkpoint_every: int = 10**9
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
+    restore_fleet: Path | None = None  # a fleet twin's state directory: its dbs<d>/ckpt copied, one per DBS flown
+    coordinate: bool = True  # a fleet: the twin keeps each DBS from clusters the others served or reach first
 
 
 @dataclass
@@ -232,7 +234,8 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
              checkpoint: bool = False, desc: str = "flights") -> LiveResult:
     """Fly ``flights`` flights of ``scenario`` through zenoh and the faulty links in lockstep.
 
-    ``onboard``: a TorchScript policy path, a callable, or None (greedy).  ``twin``: run the
+    ``onboard``: a TorchScript policy path, a callable, or None (greedy); a fleet: one for
+    every DBS, or a list with one per DBS.  ``twin``: run the
     twin (GAIL from the demonstrations that arrive over ``air``) or not.  ``historical``:
     expert flights the DBS publishes before flying.  ``out_dir/physical`` and ``out_dir/twin`` are
     replaced.  ``on_twin(twin_process)`` runs once the twin is built, before it serves (the
@@ -283,6 +286,11 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
             state = out / "twin"
             if twin.restore_from is not None:
                 shutil.copytree(twin.restore_from, state / "ckpt")
+            if twin.restore_fleet is not None:  # each DBS's learner, from a fleet at least as large
+                n = sc_phys.fleet.size
+                for d in range(n):
+                    shutil.copytree(Path(twin.restore_fleet) / f"dbs{d}" / "ckpt",
+                                    state / (f"dbs{d}" if n > 1 else "") / "ckpt")
             cfg = GAILConfig(reward=twin.reward)
             cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=twin.steps_per_epoch,
                                                                    train_worlds=twin.train_worlds))
@@ -290,7 +298,8 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
             tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), state, lockstep=True, config=cfg,
                              seed=twin.seed, min_demos=twin.min_demos, epochs_per_train=twin.epochs_per_train,
                              train_every_s=twin.train_every_s, checkpoint_every=twin.checkpoint_every,
-                             max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo)
+                             max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo,
+                             coordinate=twin.coordinate)
             if on_twin is not None:
                 on_twin(tw)
             if twin.warmup_epochs > 0 and twin.max_epochs:
@@ -409,7 +418,10 @@ def write_json(path: Path, obj, **dumps) -> None:
 
 
 def _stamp(path) -> list | None:
-    """(size, mtime) of an input file, so a retrained model at the same path is a new request."""
+    """(size, mtime) of an input file, so a retrained model at the same path is a new request
+    (of each, for a list of files)."""
+    if isinstance(path, (list, tuple)):
+        return [_stamp(p) for p in path]
     if path is None or not Path(path).is_file():
         return None
     st = Path(path).stat()
@@ -461,11 +473,11 @@ class TrainSpec:
 
 
 def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec, progress: str = "",
-          on_epoch: Callable[[Any, int], None] | None = None, perception: str = "truth") -> dict:
+          on_epoch: Callable[[Any, int], None] | None = None, perception: str = "truth", dbs: int = 0) -> dict:
     """Train PPO (with the intent) or GAIL (from planner demonstrations, twin role) with the
     learning package's trainers, deciding on ``perception`` (:func:`perception_of`: trained on
     the view it will fly on); evaluate on the held-out worlds, seen the same way, every
-    ``eval_every`` epochs.
+    ``eval_every`` epochs.  ``dbs``: PPO for DBS ``dbs`` of the scenario's fleet, alone.
     Writes ``curve.csv``, ``checkpoint.pt`` and ``policy.pt`` into ``out``.  Returns
     ``{"policy", "ckpt_dir", "curve": [(epoch, utility)], "wall_s"}``."""
     import csv
@@ -485,13 +497,13 @@ def train(algo: str, scenario: str | Path, out: Path, seed: int, spec: TrainSpec
     t0 = time.monotonic()
     seen = perception_of(sc, perception)
     if algo == "ppo":
-        tr = PPOTrainer(sc, pcfg, seed=seed, perception=seen)
+        tr = PPOTrainer(sc, pcfg, seed=seed, perception=seen, dbs=dbs)
     elif algo == "gail":
         tr = GailTrainer(load(scenario, role="twin"), GAILConfig(ppo=pcfg), seed=seed)
         tr.add_demonstrations(expert_demos(sc, n=spec.demos))
     else:
         raise UsageError(f"unknown algorithm {algo!r}")
-    pool = eval_pool(sc, spec.eval_seeds, seen)
+    pool = eval_pool(sc, spec.eval_seeds, seen, dbs=dbs if algo == "ppo" else 0)
     curve = [(0, float(evaluate_act(tr.policy_act, pool).mean()))]
     bar = progress_bar(total=spec.epochs, initial=tr.epoch, desc=f"{progress}{algo} seed {seed}", unit="epoch")
     while tr.epoch < spec.epochs:

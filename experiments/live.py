@@ -100,12 +100,7 @@ def main(argv=None) -> int:
     from bridge.auth import new_keys
 
     sc = load_or_exit("live", args.scenario)
-    from physical.scenario import live_fleet_error
-
-    if live_fleet_error(sc) is not None:
-        print(f"live: error: {live_fleet_error(sc)}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
+    out = Path(args.out).absolute()  # the processes run from the repository: their paths are absolute
     if out.exists() and not out.is_dir():
         print(f"live: error: --out {out}: not a directory", file=sys.stderr)
         return 2
@@ -125,6 +120,8 @@ def main(argv=None) -> int:
     print(f"live: in another terminal, while it runs:\n"
           f"live:   {br} watch 'dronetwin/**/actuation' --connect {ep}\n"
           f"live:   {br} fault set air --loss 1 --connect {ep}{kd}    # partition: the DBS falls back\n"
+          + (f"live:   {br} fault set air.1 --loss 1 --connect {ep}{kd}    # only DBS 1's link: it falls back "
+             f"alone\n" if sc.fleet.size > 1 else "") +
           f"live:   {br} fault clear air --connect {ep}{kd}\n"
           f"live:   {br} stats --connect {ep}\n"
           f"live:   {br} record --scenario {args.scenario} --out runs/session.mcap --connect {ep}    "
@@ -134,13 +131,13 @@ def main(argv=None) -> int:
           flush=True)
     t0 = time.time()
     twin_lines, phys_lines = [], []
-    twin = start([py, "-m", "twin.cli", "--scenario", args.scenario, "--state", str(out / "twin"), "--connect", ep,
+    twin = start([py, "-m", "twin.cli", "--scenario", str(Path(args.scenario).absolute()), "--state", str(out / "twin"), "--connect", ep,
                   "--keys", str(out / "keys"), "--warmup-epochs", str(args.warmup_epochs), "--train-every",
                   str(args.train_every), "--steps-per-epoch", str(args.steps_per_epoch)]
                  + (["--train-worlds", str(args.train_worlds)] if args.train_worlds else [])
                  + (["--view", str(args.view)] if args.view is not None else []), env)
     th_t = _relay(twin, "[twin]    ", twin_lines, args.quiet)
-    phys = start([py, "-m", "physical.cli", "--scenario", args.scenario, "--listen", ep, "--out", str(out / "physical"),
+    phys = start([py, "-m", "physical.cli", "--scenario", str(Path(args.scenario).absolute()), "--listen", ep, "--out", str(out / "physical"),
                   "--keys", str(out / "keys"), "--flights", str(args.flights), "--historical", str(args.historical),
                   "--wait-twin", "60"], env)
     th_p = _relay(phys, "[physical]", phys_lines, args.quiet)
@@ -171,6 +168,8 @@ def main(argv=None) -> int:
 
 
 def summary(sc, out: Path, wall: float) -> None:
+    if sc.fleet.size > 1:
+        return fleet_summary(sc, out, wall)
     import numpy as np
 
     from physical.core import Batch
@@ -202,6 +201,39 @@ def summary(sc, out: Path, wall: float) -> None:
           f"(exact planner with perfect knowledge {np.mean(ps):.3f}, ratio {np.mean(us) / max(np.mean(ps), 1e-9):.2f}); "
           f"decisions from the twin {tw}, onboard {ob}; "
           f"auth {flights[-1]['auth'] if flights else {}}; logs in {out}/")
+
+
+
+def fleet_summary(sc, out: Path, wall: float) -> None:
+    """A fleet's table: per flight, the fleet's utility (the sum of each DBS's under its own
+    intent), each DBS's, the joint plan's on the same world (coordinate-wise best response with
+    perfect knowledge and every intent, :func:`physical.fleet.solve_best_response`), decisions
+    from the twin vs onboard, and visits to a cluster another DBS had served before."""
+    import numpy as np
+
+    from physical.core import Batch
+    from physical.fleet import Fleet, solve_best_response
+    from physical.world import View, make_world
+
+    flights = [json.loads(l) for l in (out / "physical" / "flights.jsonl").read_text().splitlines() if l.strip()]
+    D = sc.fleet.size
+    print(f"\n{'flight':>6} {'fleet':>7} " + " ".join(f"{'DBS ' + str(d):>6}" for d in range(D))
+          + f" {'joint plan':>10} {'twin':>5} {'onboard':>7} {'guard':>5} {'twice':>5}")
+    us, ps = [], []
+    for f in flights:
+        truth = Batch.stack([View.truth(make_world(sc, f["world_seed"]))])
+        plan = solve_best_response(Fleet.from_scenario(sc, truth)).total
+        us.append(f["utility"])
+        ps.append(plan)
+        print(f"{f['flight']:>6} {f['utility']:7.3f} " + " ".join(f"{p['utility']:6.3f}" for p in f["dbs"])
+              + f" {plan:10.3f} {f['twin']:>5} {f['onboard']:>7} {f['overridden']:>5} {f['twice']:>5}")
+    tw = sum(f["twin"] for f in flights)
+    ob = sum(f["onboard"] for f in flights)
+    print(f"\nsummary: {len(flights)} flights of {D} DBSs in {wall:.0f} s wall; mean fleet utility {np.mean(us):.3f} "
+          f"(joint plan with perfect knowledge and every intent {np.mean(ps):.3f}, ratio "
+          f"{np.mean(us) / max(np.mean(ps), 1e-9):.2f}); decisions from the twin {tw}, onboard {ob}; visits to a "
+          f"cluster already served {sum(f['twice'] for f in flights)}; auth {flights[-1]['auth'] if flights else {}}; "
+          f"logs in {out}/")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from .fig_shift import less_loss_text
 from .harness import fmt_ci, fmt_pct
 
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
-         "fig7_scalability", "fig8_links", "regime"]
+         "fig7_scalability", "fig8_links", "regime", "fleet"]
 
 
 def _load(out: Path) -> dict:
@@ -327,14 +327,15 @@ def write(out: Path, header: str) -> Path:
 
 def drawers() -> dict:
     """Each figure directory's drawing function (``draw(d, size)``, see the figure modules)."""
-    from . import fig_cdf, fig_clusters, fig_convergence, fig_links, fig_reliability, fig_shift, fig_trajectory, regime
+    from . import (fig_cdf, fig_clusters, fig_convergence, fig_fleet, fig_links, fig_reliability, fig_shift,
+                   fig_trajectory, regime)
 
     return {"fig1_trajectory": fig_trajectory.draw,
             "fig2_shift": lambda d, size: fig_shift.draw(d, size, "requests"),
             "fig2b_intent_shift": lambda d, size: fig_shift.draw(d, size, "intent"),
             "fig3_cdf": fig_cdf.draw, "fig4_convergence": fig_convergence.draw, "fig5_clusters": fig_clusters.draw5,
             "fig6_reliability": fig_reliability.draw, "fig7_scalability": fig_clusters.draw7,
-            "fig8_links": fig_links.draw, "regime": regime.draw}
+            "fig8_links": fig_links.draw, "regime": regime.draw, "fleet": lambda d, size: fig_fleet.draw(d)}
 
 
 def size_of(out: Path) -> str | None:

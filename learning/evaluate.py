@@ -22,11 +22,14 @@ from .vec_env import Perception, VecEnv, WorldPool, eval_seeds
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def eval_pool(scenario, n_seeds: int, perception: Perception | None = None) -> WorldPool:
-    """The first ``n_seeds`` held-out worlds of a physical-role scenario."""
+def eval_pool(scenario, n_seeds: int, perception: Perception | None = None, dbs: int = 0) -> WorldPool:
+    """The first ``n_seeds`` held-out worlds of a physical-role scenario (``dbs``: as DBS ``dbs``
+    of its fleet flies them alone, scored with its intent)."""
     if scenario.intent is None:
         raise ValueError("evaluation scores with the intent: load the scenario in the physical role")
-    return WorldPool(scenario, eval_seeds(scenario, n_seeds), perception, scenario.intent.weights)
+    from physical.fleet import member
+
+    return WorldPool(scenario, eval_seeds(scenario, n_seeds), perception, member(scenario, dbs)[2], dbs)
 
 
 def evaluate_act(act: ActFn, pool: WorldPool) -> np.ndarray:

@@ -145,17 +145,19 @@ class GailTrainer:
     algo = "gail"
 
     def __init__(self, scenario, config: GAILConfig = GAILConfig(), seed: int = 0,
-                 perception: Perception | None = None):
+                 perception: Perception | None = None, dbs: int = 0):
+        """``dbs``: imitate DBS ``dbs`` of the scenario's fleet (its origin and battery; the
+        training worlds are flown as it flies them, alone)."""
         if scenario.intent is not None:
             raise ValueError("GAIL never sees the intent: build the trainer from the twin-role scenario "
                              "(physical.scenario.load(path, role='twin'))")
         cfg = config.ppo
         torch.set_num_threads(cfg.torch_threads)
-        self.cfg, self.seed = config, seed
+        self.cfg, self.seed, self.dbs = config, seed, dbs
         self.torch_gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        pool = WorldPool(scenario, train_seeds(scenario, cfg.train_worlds), perception, weights=None)
+        pool = WorldPool(scenario, train_seeds(scenario, cfg.train_worlds), perception, weights=None, dbs=dbs)
         assert pool.weights is None
         self.env = VecEnv(pool, cfg.rollout_envs(), seed=seed)
         self.env.reset()
@@ -187,7 +189,8 @@ class GailTrainer:
         afresh there."""
         if scenario.intent is not None:
             raise ValueError("GAIL never sees the intent: give a twin-role scenario")
-        pool = WorldPool(scenario, train_seeds(scenario, self.cfg.ppo.train_worlds), perception, weights=None)
+        pool = WorldPool(scenario, train_seeds(scenario, self.cfg.ppo.train_worlds), perception, weights=None,
+                         dbs=self.dbs)
         self.env.set_pool(pool)
         self.env.reset()
 

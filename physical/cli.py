@@ -82,7 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
                   mode_default="router")
     session_options(ap)
     ap.add_argument("--out", default="runs/physical", metavar="DIR", help="flight log directory (flights.jsonl)")
-    ap.add_argument("--onboard", metavar="POLICY.pt", help="TorchScript onboard policy (default: greedy)")
+    ap.add_argument("--onboard", metavar="POLICY.pt", action="append",
+                    help="TorchScript onboard policy (default: greedy); in a fleet, once for every DBS, or once for "
+                         "all of them")
     ap.add_argument("--flights", type=nonneg_int, metavar="N", help="live flights (default: the scenario's live.flights)")
     ap.add_argument("--historical", type=nonneg_int, metavar="N",
                     help="historical expert flights published first (default: the scenario's live.historical_flights)")
@@ -126,11 +128,17 @@ def main(argv=None) -> int:
     if args.onboard:  # checked before anything is opened: a file, TorchScript, for this cluster count
         from .policy_file import PolicyFileError, load_torchscript
 
-        try:
-            load_torchscript(args.onboard, sc.clusters.count)
-        except (FileNotFoundError, PolicyFileError) as e:
-            print(f"physical: error: --onboard {e}", file=sys.stderr)
+        if len(args.onboard) not in (1, sc.fleet.size):
+            print(f"physical: error: --onboard given {len(args.onboard)} times: once, or once per DBS "
+                  f"({sc.path}: fleet.size {sc.fleet.size})", file=sys.stderr)
             return 2
+        for path in args.onboard:
+            try:
+                load_torchscript(path, sc.clusters.count)
+            except (FileNotFoundError, PolicyFileError) as e:
+                print(f"physical: error: --onboard {e}", file=sys.stderr)
+                return 2
+        args.onboard = args.onboard[0] if len(args.onboard) == 1 else args.onboard
     from .process import PeerError, PhysicalProcess, StartError, open_endpoint
 
     if not check_record_path("physical", args.record):
@@ -171,7 +179,7 @@ def main(argv=None) -> int:
         ob = sum(s["onboard"] for s in summaries)
         mean_u = sum(s["utility"] for s in summaries) / max(len(summaries), 1)
         print(json.dumps({"flights": len(summaries), "mean_utility": round(mean_u, 4), "decisions_twin": tw,
-                          "decisions_onboard": ob, "auth": proc.verifier.stats(),
+                          "decisions_onboard": ob, "auth": proc.auth_stats(),
                           "wall_s": round(time.time() - t0, 1)}), flush=True)
     except KeyboardInterrupt:
         print("physical: interrupted", flush=True)

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import model
 from .core import HOME, Batch, State, action_mask, evaluate_targets, step, utility_of
+from .fleet import Fleet, Sim
 from .observation import observe
 from .policies import greedy
 from .world import View, World
@@ -43,11 +44,13 @@ class ExpertFlight:
     served: list
 
 
-def expert_flight(world: World, weights) -> ExpertFlight:
-    """The DBS's optimal flight of ``world``; its last action is home (0)."""
+def expert_flight(world: World, weights, origin=None, battery_j: float | None = None) -> ExpertFlight:
+    """The DBS's optimal flight of ``world``; its last action is home (0).  ``origin``,
+    ``battery_j``: a fleet member's (:func:`physical.fleet.member`), flying the world alone."""
+    from .fleet import seen_by
     from .planner import solve
 
-    truth = Batch.stack([View.truth(world)])
+    truth = seen_by(Batch.stack([View.truth(world)]), origin, battery_j)
     plan = solve(truth, weights)
     st = State.start([0], world.n_clusters)
     q = list(plan.sequence)
@@ -97,8 +100,8 @@ class OnboardController:
         elif callable(policy):
             self._fn, self.kind = policy, "policy"
 
-    def decide(self, view: View, state: State) -> int:
-        vb = Batch.stack([view])
+    def decide(self, view: View | Batch, state: State) -> int:
+        vb = view if isinstance(view, Batch) else Batch.stack([view])
         tg = evaluate_targets(vb, state)
         mask = action_mask(tg)
         if self._fn is None:
@@ -120,13 +123,19 @@ class Decision:
 
 @dataclass
 class Flight:
-    """One flight of the DBS in its true world (times flight-local: launch at 0)."""
+    """One DBS's flight in its true world (times flight-local: launch at 0).
+
+    The flight is a DBS of a :class:`physical.fleet.Sim` of one episode (``sim``, shared by
+    the fleet's flights of the same world; default a fleet of this DBS alone), so that a
+    request another DBS has served is gone for this one: a visit is evaluated when the DBS
+    arrives (:meth:`arrived`), with what the others served by then taken out."""
 
     flight: int
     world: World
     weights: np.ndarray
+    sim: Sim | None = None
+    dbs: int = 0
     truth: Batch = field(init=False)
-    state: State = field(init=False)
     step_no: int = 0
     phase: str = "pre"  # pre -> deciding -> enroute -> ... -> done
     decide_at: float = 0.0  # next decision time
@@ -135,44 +144,56 @@ class Flight:
     decisions: list = field(default_factory=list)
 
     def __post_init__(self):
-        self.truth = Batch.stack([View.truth(self.world)])
-        self.state = State.start([0], self.world.n_clusters)
+        if self.sim is None:
+            self.sim = Sim(Fleet.of(Batch.stack([View.truth(self.world)]), [self.weights]))
+        self.truth = self.sim.fleet.truths[self.dbs]
+
+    @property
+    def state(self) -> State:
+        """The DBS's own state (what it served; not what the others did)."""
+        return self.sim.states[self.dbs].take(np.array([0]))
 
     @property
     def done(self) -> bool:
-        return bool(self.state.done[0])
+        return bool(self.sim.states[self.dbs].done[0])
 
     def utility(self) -> float:
         return float(utility_of(self.truth, self.weights, self.state)[0])
 
     def decide(self, action: int, source: str, perception_age: float) -> None:
-        """Take a decision at the current decision point and fly it."""
-        tg = evaluate_targets(self.truth, self.state)
-        new, _, over = step(self.truth, self.state, np.array([action]), tg)
-        self.decisions.append(Decision(self.step_no, float(self.state.t[0]), int(action), source,
-                                       float(perception_age), self.waited, bool(over[0])))
-        k = int(action) - 1
-        if new.done[0]:
+        """Take a decision at the current decision point and fly it: to a cluster (arriving at
+        :attr:`arrive_at`), or home (also when the energy guard overrides the cluster)."""
+        st = self.sim.state(self.dbs, [0])
+        tg = evaluate_targets(self.truth, st)
+        home = bool(self.sim.decide(self.dbs, [0], [int(action)], tg)[0])
+        self.decisions.append(Decision(self.step_no, float(st.t[0]), int(action), source,
+                                       float(perception_age), self.waited, home and int(action) != HOME))
+        if home:
             self.phase, self.arrive_at, self.decide_at = "done", np.inf, np.inf
         else:
             self.phase = "enroute"
-            self.arrive_at = float(tg.arrive[0, k])
-            self.decide_at = float(new.t[0])
-        self.state = new
+            self.arrive_at = float(self.sim.arrive[self.dbs, 0])
+            self.decide_at = np.inf  # known at the arrival
         self.step_no += 1
         self.waited = 0.0
 
     def arrived(self) -> None:
-        self.phase = "deciding"
+        """At :attr:`arrive_at`: serve what is left there, reach the next decision point."""
+        self.sim.reach(self.dbs, [0])
         self.arrive_at = np.inf
+        if self.done:  # the energy guard sent it home from where it decided
+            self.phase, self.decide_at = "done", np.inf
+        else:
+            self.phase, self.decide_at = "deciding", float(self.sim.states[self.dbs].t[0])
 
     def hold_until(self, t: float) -> None:
         """Wait at the decision point until local time ``t`` (no actuation yet)."""
-        dt = t - float(self.state.t[0])
+        st = self.state
+        dt = t - float(st.t[0])
         if dt > 0:
-            self.state = hold(self.truth, self.state, dt)
+            self.sim.states[self.dbs].put(np.array([0]), hold(self.truth, st, dt))
             self.waited += dt
-            self.decide_at = float(self.state.t[0])
+            self.decide_at = float(self.sim.states[self.dbs].t[0])
 
     def home_still_feasible_after(self, dt: float) -> bool:
         """Could the DBS still fly home within E and T after holding ``dt`` more seconds?"""

@@ -200,7 +200,6 @@ class Sim:
         earliest event is a decision (ties: the lower DBS index first); returns ``(who, live)``:
         the DBS that decides next per episode, and which episodes are not over.  ``reward_w``
         holds each DBS's share of its own utility served meanwhile."""
-        truths, C = self.fleet.truths, self.fleet.n_clusters
         self.reward_w[:] = 0.0
         while True:
             ev = self._events()
@@ -211,23 +210,32 @@ class Sim:
                 return who, live
             for d in range(self.fleet.size):
                 j = np.flatnonzero(arriving & (who == d))
-                if not len(j):
-                    continue
-                sa = self.state(d, j)
-                k = self.action[d, j] - 1
-                h = hop(truths[d], sa.b, sa.node, k, sa.t, sa.e, counts=False,
-                        taken=sa.taken[np.arange(len(k)), k], users=True)
-                new, served, over = step(truths[d], sa, self.action[d, j])
-                ok = ~over
-                self.served_by[d][j[ok], k[ok]] = h.users[ok]
-                for i, kk, ta, u in zip(j[ok], k[ok], h.arrive[ok], h.users[ok].sum(axis=1)):
-                    self.visits[i].append((d, int(kk), float(ta), int(u)))
-                w = self.fleet.weights[d]
-                den = np.maximum((w[None, :] * truths[d].requesting[sa.b]).sum(axis=1), 1e-12)
-                self.reward_w[d, j] += np.where(ok, w[np.clip(k, 0, C - 1)] * served / den, 0.0)
-                new.taken = None
-                self.states[d].put(j, new)
-                self.going[d, j] = False
+                if len(j):
+                    self.reach(d, j)
+
+    def reach(self, d: int, j) -> None:
+        """DBS d arrives, in episodes ``j`` (each on its way, its arrival due): it serves what the
+        others have left there (evaluated now, :func:`physical.core.hop` with their service taken
+        out), which is then taken out for them, and reaches its next decision point.  ``reward_w``
+        gains its share of its own utility.  :meth:`pending` calls it in event order; a live
+        flight (:class:`physical.dbs.Flight`) when its clock reaches the arrival."""
+        truths, C = self.fleet.truths, self.fleet.n_clusters
+        j = np.asarray(j, np.int64)
+        sa = self.state(d, j)
+        k = self.action[d, j] - 1
+        h = hop(truths[d], sa.b, sa.node, k, sa.t, sa.e, counts=False,
+                taken=sa.taken[np.arange(len(k)), k], users=True)
+        new, served, over = step(truths[d], sa, self.action[d, j])
+        ok = ~over
+        self.served_by[d][j[ok], k[ok]] = h.users[ok]
+        for i, kk, ta, u in zip(j[ok], k[ok], h.arrive[ok], h.users[ok].sum(axis=1)):
+            self.visits[i].append((d, int(kk), float(ta), int(u)))
+        w = self.fleet.weights[d]
+        den = np.maximum((w[None, :] * truths[d].requesting[sa.b]).sum(axis=1), 1e-12)
+        self.reward_w[d, j] += np.where(ok, w[np.clip(k, 0, C - 1)] * served / den, 0.0)
+        new.taken = None
+        self.states[d].put(j, new)
+        self.going[d, j] = False
 
     def decide(self, d: int, idx, actions, targets=None) -> np.ndarray:
         """DBS d's actions in episodes ``idx`` (at their decision points): a cluster feasible in

@@ -16,6 +16,12 @@ intent) are published first; with ``live.hindsight_demos`` each live flight's wo
 flown expertly afterwards and published.
 
 Persistence: one JSON line per finished flight in ``OUT/flights.jsonl`` (fsync'd).
+
+A fleet (``[fleet] size`` above 1): every DBS flies the same world over the same users (one
+:class:`physical.fleet.Sim` per flight, each DBS a :class:`physical.dbs.Flight` of it), with its
+own air link ``air.<id>`` (:class:`Member`), keys ``dronetwin/<fleet>/dbs/<id>/...``, onboard
+controller and expert demonstrations (its own optimum alone, with its own intent); a DBS without
+actuations falls back alone.  The sensor feed is the fleet's.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from bridge.lockstep import LockstepMaster, TimeAnnouncer, link_id
 from bridge.messages import Demonstration, Limits, RequestReport, Stamper, Telemetry, WindReport
 from bridge.presence import Presence
 
+from .core import Batch
 from .dbs import Flight, OnboardController, expert_flight
 from .perception import Perception
 from .scenario import Scenario
@@ -49,7 +56,10 @@ log = logging.getLogger("physical")
 
 
 def link_spec(sc: Scenario, name: str, direction: str):
-    return sc.links.get(name, {}).get(direction)
+    """The scenario's spec of a link direction; a fleet member's air link (``air.<id>``) has
+    its own (``[links."air.<id>"]``) where the scenario gives one, else the ``[links.air]`` one."""
+    own = sc.links.get(name, {})
+    return own[direction] if direction in own else sc.links.get(keys.family(name), {}).get(direction)
 
 
 class StartError(Exception):
@@ -77,7 +87,7 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
     from bridge.errors import BridgeError, ConfigError
     from bridge.transport import ZenohTransport, default_endpoint, effective, parse_cfg, zenoh_config
 
-    from .scenario import ScenarioError, live_fleet_error, load
+    from .scenario import ScenarioError, load
 
     default = default or default_endpoint()
 
@@ -85,8 +95,6 @@ def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connec
         sc = load(scenario_path, role=role)
     except ScenarioError as e:
         raise StartError(f"{prog}: error: {e}") from None
-    if live_fleet_error(sc) is not None:
-        raise StartError(f"{prog}: error: {live_fleet_error(sc)}")
     try:
         key = keyring(sc, keys_dir, role)
     except ConfigError as e:
@@ -163,7 +171,32 @@ def limits_of(sc: Scenario) -> Limits:
 
     C = sc.clusters.count
     return Limits(n_clusters=C, n_users=sc.users.count, obs_dim=obs_dim(C), n_stations=sc.wind.grid ** 2,
-                  area_m=sc.area.size_m)
+                  area_m=sc.area.size_m, n_dbs=sc.fleet.size)
+
+
+class Member:
+    """One DBS of the fleet as a process sees it: its id, its air link (``air``, or ``air.<id>``
+    in a fleet: :func:`bridge.keys.air_link`) and where it flies from (origin, battery;
+    :func:`physical.fleet.member`)."""
+
+    def __init__(self, sc: Scenario, d: int, make_link: Callable[[str, str, int], FaultyLink], first: int,
+                 ident: int | None = None):
+        """``make_link(name, direction, seed index)``; DBS d's links take indices ``first``,
+        ``first + 1`` (plus 1000 d, so no two DBSs draw the same faults)."""
+        from .fleet import member
+
+        self.index = d
+        self.id = d if ident is None else ident
+        self.origin, self.battery_j, self.weights = member(sc, d)
+        name = keys.air_link(d, sc.fleet.size)
+        self.up = make_link(name, "up", first + 1000 * d)
+        self.down = make_link(name, "down", first + 1 + 1000 * d)
+
+    def seen(self, batch):
+        """``batch`` as this DBS flies it (its origin as node 0, its battery)."""
+        from .fleet import seen_by
+
+        return seen_by(batch, self.origin, self.battery_j)
 
 
 class PhysicalProcess:
@@ -181,6 +214,8 @@ class PhysicalProcess:
         self.sc, self.transport, self.clock = sc, transport, clock
         self.fleet, self.dbs = sc.scenario.fleet, dbs
         self.weights = np.asarray(sc.intent.weights, dtype=float)
+        if sc.fleet.size > 1 and dbs:
+            raise ValueError("a fleet's DBSs are numbered 0..size-1: no dbs id to give")
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.echo = echo
@@ -192,23 +227,32 @@ class PhysicalProcess:
         mk = lambda name, d, i, sign: FaultyLink(name, d, link_spec(sc, name, d), clock,  # noqa: E731
                                                  rng_seed=s * 16 + i, transport=transport, endpoint="physical",
                                                  keys=ring, sign=sign, limits=limits)
-        self.sense = mk("sensing", "up", 1, "sensing")  # the sensors to the DBS's own perception
+        self.sense = mk("sensing", "up", 1, "sensing")  # the sensors to the DBSs' own perception
         self.back = mk("backhaul", "up", 2, "physical")
-        self.air_up = mk("air", "up", 3, "physical")
-        self.air_down = mk("air", "down", 4, None)  # receiving side of the twin's actuations
-        self.links = [self.sense, self.back, self.air_up, self.air_down]
+        # each DBS's air link: telemetry and demonstrations up, the twin's actuations down (received)
+        self.members = [Member(sc, d, lambda n, di, i: mk(n, di, i, "physical" if di == "up" else None), 3,
+                               ident=dbs if sc.fleet.size == 1 else None) for d in range(sc.fleet.size)]
+        self.air_up, self.air_down = self.members[0].up, self.members[0].down
+        self.links = [self.sense, self.back] + [l for m in self.members for l in (m.up, m.down)]
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock, alive=False,
                                     keyring=ring)
         self.stamp = Stamper("physical", clock, start=time.time_ns() // 1000)  # above a previous run's numbers
         self.perception = Perception(sc)
-        self.onboard = OnboardController(onboard, sc.clusters.count)
-        self.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=self.air_down.gate)
-        self._inbox: dict[tuple[int, int], Any] = {}
+        # each DBS's onboard controller: ``onboard`` for all, or a list with one per DBS
+        per = list(onboard) if isinstance(onboard, (list, tuple)) else [onboard] * len(self.members)
+        if len(per) != len(self.members):
+            raise ValueError(f"onboard: {len(per)} policies for {len(self.members)} DBSs")
+        for m, pol in zip(self.members, per):
+            m.onboard = OnboardController(pol, sc.clusters.count)
+        self.onboard = self.members[0].onboard
+        self._inbox: dict[tuple[int, int, int], Any] = {}
         self._lock = threading.Lock()
         self.counters = Counter()
         self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing, accept=("sensing",))
-        self.air_down.subscribe(keys.actuation(self.fleet, dbs), self.verifier.guard(self._on_actuation),
-                                accept=("twin",))
+        for m in self.members:  # each DBS takes only its own actuations, on its own link
+            m.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=m.down.gate)
+            m.down.subscribe(keys.actuation(self.fleet, m.id), self._on_actuation(m), accept=("twin",))
+        self.verifier = self.members[0].verifier
         self.presence = Presence(transport, self.fleet, "physical", "twin", clock,
                                  "lockstep" if lockstep else "realtime", ring, on_change=on_twin,
                                  on_mismatch=lambda text: echo(f"physical: {text}"))
@@ -217,8 +261,8 @@ class PhysicalProcess:
         self.lockstep = self.announcer = None
         if lockstep:
             self.lockstep = LockstepMaster(transport, self.fleet, clock,
-                                           out_links={link_id(l): l for l in (self.back, self.air_up)},
-                                           in_links={link_id(self.air_down): self.air_down},
+                                           out_links={link_id(l): l for l in [self.back] + [m.up for m in self.members]},
+                                           in_links={link_id(m.down): m.down for m in self.members},
                                            present=self._twin_present, endpoint="physical",
                                            on_slow=lambda text: echo(f"physical: {text}"), keyring=ring,
                                            role="physical", peer="twin")
@@ -235,14 +279,27 @@ class PhysicalProcess:
             self.perception.add_requests(msg.flight, msg.t_local, msg.cluster, msg.users, msg.request_times,
                                          msg.sizes_bits)
 
-    def _on_actuation(self, key: str, msg: Any) -> None:
-        with self._lock:
-            self._inbox[(msg.flight, msg.step)] = msg
-            self.counters["actuations"] += 1
+    def _on_actuation(self, m: Member) -> Callable[[str, Any], None]:
+        """DBS m's receiver: an actuation naming another DBS than its key's is refused
+        (``invalid``); then the freshness rules (:class:`bridge.auth.ActuationRules`)."""
+        def keep(key: str, msg: Any) -> None:
+            with self._lock:
+                self._inbox[(m.id, msg.flight, msg.step)] = msg
+                self.counters["actuations"] += 1
 
-    def _take_actuation(self, flight: int, step: int):
+        fresh = m.verifier.guard(keep)
+
+        def on(key: str, msg: Any) -> None:
+            if getattr(msg, "dbs", m.id) != m.id:
+                m.down.gate.count_refusal("invalid")
+                return
+            fresh(key, msg)
+
+        return on
+
+    def _take_actuation(self, m: Member, flight: int, step: int):
         with self._lock:
-            return self._inbox.pop((flight, step), None)
+            return self._inbox.pop((m.id, flight, step), None)
 
     # ------------------------------------------------------------------ sending
     def _report(self, flight: int, world, t_local: float, since: float) -> None:
@@ -267,17 +324,17 @@ class PhysicalProcess:
         self.sense.send(k_sense, self.stamp(msg))
         self.back.send(k_back, self.stamp(msg))
 
-    def _telemetry(self, f: Flight) -> None:
+    def _telemetry(self, f: Flight, m: Member) -> None:
         st = f.state
         node = int(st.node[0])
         xy = f.truth.nodes_xy[0, node]
         from .core import home_leg
 
         _, e_home = home_leg(f.truth, st)
-        msg = Telemetry(dbs=self.dbs, flight=f.flight, step=f.step_no, node=node, x=float(xy[0]), y=float(xy[1]),
+        msg = Telemetry(dbs=m.id, flight=f.flight, step=f.step_no, node=node, x=float(xy[0]), y=float(xy[1]),
                         energy_used_j=float(st.e[0]), energy_return_j=float(e_home[0]), t_decide=float(f.decide_at),
                         visited=[int(v) for v in st.visited[0]], served=[float(v) for v in st.served[0]])
-        self.air_up.send(keys.telemetry(self.fleet, self.dbs), self.stamp(msg))
+        m.up.send(keys.telemetry(self.fleet, m.id), self.stamp(msg))
         self.counters["telemetry"] += 1
 
     def _archive(self, flight: int, world, since: float, decision_times=None) -> None:
@@ -310,14 +367,19 @@ class PhysicalProcess:
                     sizes_bits=[float(world.request_bits[u]) for u in idx], flight=flight, t_local=float(r))))
 
     def _demo(self, flight: int, world) -> None:
-        ex = expert_flight(world, self.weights)
+        """Each DBS's expert flight of ``world`` (alone, with its own intent), on its air link."""
+        exs = [expert_flight(world, m.weights, m.origin, m.battery_j) for m in self.members]
         if flight < 0:  # a historical flight: the twin gets its archive with it
-            self._archive(flight, world, -np.inf, ex.times)
-        msg = Demonstration(dbs=self.dbs, flight=flight, world_seed=int(world.seed), nodes=[int(a) for a in ex.actions],
+            self._archive(flight, world, -np.inf, [t for ex in exs for t in ex.times])
+        for m, ex in zip(self.members, exs):
+            self._send_demo(flight, world, m, ex)
+
+    def _send_demo(self, flight: int, world, m: Member, ex) -> None:
+        msg = Demonstration(dbs=m.id, flight=flight, world_seed=int(world.seed), nodes=[int(a) for a in ex.actions],
                             observations=[[float(x) for x in o] for o in ex.observations],
                             actions=[int(a) for a in ex.actions], masks=[[int(m) for m in row] for row in ex.masks],
                             times=ex.times, energies=ex.energies, served=ex.served)
-        self.air_up.send(keys.demo(self.fleet, self.dbs), self.stamp(msg))
+        m.up.send(keys.demo(self.fleet, m.id), self.stamp(msg))
         self.counters["demos"] += 1
 
     # ------------------------------------------------------------------ time
@@ -361,38 +423,42 @@ class PhysicalProcess:
             launch = self._catch_up(launch, history)
             self.sense.time_origin = launch  # the sensing link's contact windows count from launch
             world = make_world(sc, base + fi)
-            f = Flight(fi, world, self.weights)
+            fs = self._flights(fi, world)
             self.perception.forget_before(fi)
             last_report = -np.inf
             next_report = -history
             telemetry_at = -lv.launch_lead_s
-            while not f.done:
+            while not all(f.done for f in fs):
                 now_local = self.clock.now() - launch
                 if now_local >= next_report - 1e-9:
                     self._report(fi, world, now_local, last_report)
                     last_report, next_report = now_local, next_report + interval
                 if telemetry_at is not None and now_local >= telemetry_at - 1e-9:
-                    self._telemetry(f)
+                    for f, m in zip(fs, self.members):
+                        self._telemetry(f, m)
                     telemetry_at = None
-                if f.phase == "enroute" and now_local >= f.arrive_at - 1e-9:
-                    f.arrived()
-                    self._telemetry(f)
-                if f.phase == "pre" and now_local >= -1e-9:
-                    f.phase = "deciding"
-                if f.phase == "deciding" and now_local >= f.decide_at - 1e-9:
-                    self._decide(f, now_local)
-                if f.done:
+                targets = [next_report, telemetry_at]
+                for f, m in zip(fs, self.members):  # same instant: the lower DBS first (physical.fleet)
+                    if f.phase == "enroute" and now_local >= f.arrive_at - 1e-9:
+                        f.arrived()
+                        if not f.done:
+                            self._telemetry(f, m)
+                    if f.phase == "pre" and now_local >= -1e-9:
+                        f.phase = "deciding"
+                    if f.phase == "deciding" and now_local >= f.decide_at - 1e-9:
+                        self._decide(f, m, now_local)
+                    targets += [f.arrive_at, f.decide_at]
+                    if f.phase == "deciding":
+                        targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)
+                if all(f.done for f in fs):
                     break
-                targets = [next_report, f.arrive_at, f.decide_at, telemetry_at]
-                if f.phase == "deciding":
-                    targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)
                 nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
                 self._advance(launch + nxt)
-            self._finish(f)
+            self._finish(fs)
             self._archive(fi, world, last_report)  # the rest of the flight's requests, for the twin
             if lv.hindsight_demos:
                 self._demo(fi, world)
-            launch = launch + f.state.t[0] + history
+            launch = launch + max(float(f.state.t[0]) for f in fs) + history
             self._advance(launch - history)
         self._advance(self.clock.now() + 5.0)  # let the last messages go out
         return self.summaries
@@ -419,12 +485,24 @@ class PhysicalProcess:
         while self.sense.received_from("physical") < want and time.monotonic() < deadline:
             time.sleep(0.0002)
 
-    def _decide(self, f: Flight, now_local: float) -> None:
+    def _flights(self, fi: int, world) -> list[Flight]:
+        """Flight ``fi`` of every DBS of the fleet, in one world over the same users."""
+        from .fleet import Fleet, Sim
+        from .world import View
+
+        truth = Batch.stack([View.truth(world)])
+        ms = self.members
+        fleet = Fleet.of(truth, [m.weights for m in ms], [m.origin for m in ms] if ms[0].origin is not None else None,
+                         [m.battery_j for m in ms] if ms[0].battery_j is not None else None)
+        sim = Sim(fleet)
+        return [Flight(fi, world, np.asarray(m.weights, float), sim=sim, dbs=m.index) for m in ms]
+
+    def _decide(self, f: Flight, m: Member, now_local: float) -> None:
         lv = self.sc.live
         self._settle_sensing()
         if now_local > f.decide_at + 1e-9:
             f.hold_until(now_local)
-        act = self._take_actuation(f.flight, f.step_no)
+        act = self._take_actuation(m, f.flight, f.step_no)
         if act is not None:
             f.decide(int(act.next_node), "twin", now_local - float(act.perception_t))
             return
@@ -433,22 +511,47 @@ class PhysicalProcess:
         # controller decides at once; a twin that is there but silent gets the timeout
         no_twin = self._twin_present is not None and not self._twin_present()
         if timed_out or no_twin or not f.home_still_feasible_after(lv.max_step_s):
-            view = self.perception.view(f.flight)
-            a = self.onboard.decide(view, f.state)
+            # its own perception, from where it flies; it does not know what the others served
+            view = m.seen(Batch.stack([self.perception.view(f.flight)]))
+            a = m.onboard.decide(view, f.state)
             f.decide(a, "onboard", now_local - self.perception.newest(f.flight))
 
-    def _finish(self, f: Flight) -> dict:
-        s = f.summary()
+    def auth_stats(self) -> dict:
+        """The actuation receivers' counts (:meth:`bridge.auth.ActuationRules.stats`), summed over the fleet."""
+        per = [m.verifier.stats() for m in self.members]
+        return {k: sum(p[k] for p in per) for k in per[0]}
+
+    def _finish(self, fs: list[Flight]) -> dict:
+        """A flight's summary (one JSON line in flights.jsonl).  A fleet's adds ``dbs`` (each
+        DBS's own summary, its ``dbs`` id in it) and ``twice`` (visits to a cluster another DBS
+        had visited before in that flight); ``utility`` and the decision counts are then the
+        fleet's sums, and ``decisions`` carry their DBS."""
+        s = fs[0].summary()
+        if len(fs) > 1:
+            per = [dict(f.summary(), dbs=m.id) for f, m in zip(fs, self.members)]
+            s = dict(per[0], utility=round(sum(p["utility"] for p in per), 6),
+                     **{k: sum(p[k] for p in per) for k in ("twin", "onboard", "overridden")},
+                     energy_wh=round(sum(p["energy_wh"] for p in per), 3),
+                     duration_s=max(p["duration_s"] for p in per),
+                     decisions=[dict(d, dbs=p["dbs"]) for p in per for d in p["decisions"]],
+                     nodes=[p["nodes"] for p in per], twice=int(fs[0].sim.flight().twice()[0]), dbs=per)
         s["links"] = {link_id(l): {k: v for k, v in l.stats().items() if isinstance(v, (int, float)) or k == "rejected"}
                       for l in self.links}
         s["plane"] = self.control.plane_stats()  # link control, clock and hello: accepted and refused
-        s["auth"] = self.verifier.stats()
+        s["auth"] = self.auth_stats()
         self.summaries.append(s)
         with open(self.out / "flights.jsonl", "a") as fh:
             fh.write(json.dumps(s) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
         ages = [d["perception_age"] for d in s["decisions"]]
+        if len(fs) > 1:
+            self.echo(f"physical: flight {s['flight']:3d} utility {s['utility']:.3f} (" + ", ".join(
+                f"DBS {p['dbs']} {p['utility']:.3f}" for p in s["dbs"]) + f") decisions twin {s['twin']} onboard "
+                f"{s['onboard']} overridden {s['overridden']} visits to a cluster already served {s['twice']} "
+                f"perception age max {max(ages) if ages else 0:.0f} s")
+            return s
+        f = fs[0]
         self.echo(f"physical: flight {f.flight:3d} utility {s['utility']:.3f} decisions twin {s['twin']} "
                   f"onboard {s['onboard']} overridden {s['overridden']} energy {s['energy_wh']:.1f} Wh "
                   f"perception age max {max(ages) if ages else 0:.0f} s")

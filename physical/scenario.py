@@ -461,6 +461,11 @@ def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> S
     events = _parse_events(file, doc.get("events", []), n)
     raw_links = doc.get("links", {})
     links = _parse_links(file, raw_links)
+    size = sections["fleet"].size
+    for name in links:  # a fleet member's own air link: air.<id>, id < fleet.size
+        if name.startswith("air.") and int(name[4:]) >= size:
+            raise ScenarioError(file, f"links.{name}", f"the fleet has {size} DBS{'s' if size > 1 else ''} "
+                                f"(air.0 .. air.{size - 1})" if size > 1 else "a fleet of one has the link air only")
     intent = None
     if role == "physical":
         if phys is None or "intent" not in phys:
@@ -492,15 +497,6 @@ def cluster_variant(sc: Scenario, n_clusters: int) -> Scenario:
     weights = None if sc.intent is None else sc.intent.weights[:n_clusters]
     peaks = sc.users.peak_times_s[:n_clusters]  # the first n clusters' typical peaks (empty: drawn alike)
     return sc.with_overrides(weights=weights, clusters={"count": n_clusters}, users={"peak_times_s": peaks})
-
-
-def live_fleet_error(sc: Scenario) -> ScenarioError | None:
-    """Why the live processes cannot fly this scenario (None: they can): they fly one DBS so
-    far; a fleet (``fleet.size`` > 1) is modelled offline in :mod:`physical.fleet`."""
-    if sc.fleet.size > 1:
-        return ScenarioError(sc.path, "fleet.size", f"{sc.fleet.size} DBSs: the live processes fly one DBS so far "
-                             "(a fleet is modelled offline: physical.fleet, docs/model.md)")
-    return None
 
 
 def load_or_exit(prog: str, path: str | Path, role: str = "physical") -> Scenario:

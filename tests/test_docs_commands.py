@@ -223,3 +223,74 @@ def test_two_host_run_through_a_standalone_router(user_dir):
         _stop([router])
     flights = (user_dir / "runs" / "physical" / "flights.jsonl").read_text().splitlines()
     assert flights and any('"twin": 0' not in f for f in flights)
+
+
+def test_docs_live_fleet_commands_verbatim():
+    """docs/live.md's fleet: the launcher on scenarios/fleet.toml as written; meanwhile DBS 1's
+    link is cut (every endpoint of its link acknowledges, none of DBS 0's): a later flight has DBS
+    1 on its onboard controller and DBS 0 on the twin; cleared, DBS 1 follows the twin again."""
+    import json
+
+    block = [c for c in commands(ROOT / "docs" / "live.md") if "fleet" in c]
+    assert [c.split()[1] if "bridge" in c else "launcher" for c in block] == ["launcher", "fault", "fault"], block
+    launch, cut, heal = block
+    out = ROOT / "runs" / "fleet"
+    environ = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    demo = subprocess.Popen(argv(launch), cwd=ROOT, env=environ, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    lines: list[str] = []
+
+    def read():
+        for line in demo.stdout:
+            lines.append(line.rstrip("\n"))
+
+    import threading
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+
+    def flights() -> list[dict]:
+        p = out / "physical" / "flights.jsonl"
+        return [json.loads(l) for l in p.read_text().splitlines() if l.strip()] if p.is_file() else []
+
+    def wait(pred, what: str, timeout: float = 300.0) -> int:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i, f in enumerate(flights()):
+                if pred(i, f):
+                    return i
+            if demo.poll() is not None:
+                break
+            time.sleep(0.2)
+        raise AssertionError(f"no flight {what}; output:\n" + "\n".join(lines[-30:]))
+
+    def sources(f: dict, d: int) -> set:
+        return {x["source"] for x in f["decisions"] if x["dbs"] == d}
+
+    try:
+        deadline = time.monotonic() + 60
+        while not any("zenoh on tcp/127.0.0.1:" in l for l in lines) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        port = next(l for l in lines if "zenoh on tcp/127.0.0.1:" in l).split("tcp/127.0.0.1:")[1].split(",")[0]
+        wait(lambda i, f: sources(f, 1) == {"twin"}, "with DBS 1 on the twin")
+        r = subprocess.run(argv(cut, PORT=port), cwd=ROOT, capture_output=True, text=True, timeout=60, env=environ)
+        assert r.returncode == 0, r.stdout + r.stderr
+        acked = {l.split()[0] for l in r.stdout.splitlines() if " ok " in l}
+        assert acked == {"physical/air.1/up", "physical/air.1/down", "twin/air.1/up", "twin/air.1/down"}, r.stdout
+        after = len(flights()) + 1  # the flight under way may have had its actuations
+        cut_at = wait(lambda i, f: i >= after and sources(f, 1) == {"onboard"}, "with DBS 1 fallen back")
+        assert sources(flights()[cut_at], 0) == {"twin"}  # DBS 0's link was not touched
+        r = subprocess.run(argv(heal, PORT=port), cwd=ROOT, capture_output=True, text=True, timeout=60, env=environ)
+        assert r.returncode == 0 and "4 endpoint(s) acknowledged" in r.stdout, r.stdout + r.stderr
+        assert demo.wait(300) == 0, "\n".join(lines[-30:])
+        th.join(10)
+        fs = flights()
+        assert len(fs) == 12 and sources(fs[-1], 1) == {"twin"}, [sorted(sources(f, 1)) for f in fs]
+        assert any(l.startswith("summary: 12 flights of 2 DBSs") for l in lines), lines[-5:]
+    finally:
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGTERM)
+            try:
+                demo.wait(60)
+            except subprocess.TimeoutExpired:
+                demo.kill()

@@ -231,23 +231,6 @@ def test_the_agents_interact_and_each_one_s_reward_sums_to_its_own_utility():
     assert (np.stack(fl.served_by).sum(axis=0) <= 1).all() and fl.twice()[0] > 0
 
 
-@pytest.mark.parametrize("cmd", [["physical", "--scenario", "scenarios/fleet.toml", "--flights", "1"],
-                                 ["twin", "--scenario", "scenarios/fleet.toml"],
-                                 ["python", "-m", "experiments.live", "--scenario", "scenarios/fleet.toml"]])
-def test_the_live_processes_refuse_a_fleet_in_one_line(cmd):
-    """They fly one DBS so far: a fleet scenario is refused (exit 2, naming the file and the key),
-    not flown as its first DBS."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    exe = [sys.executable] + cmd[1:] if cmd[0] == "python" else [str(Path(sys.executable).parent / cmd[0])] + cmd[1:]
-    p = subprocess.run(exe, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2, p.stderr
-    assert p.stderr.strip().splitlines() == [p.stderr.strip()]
-    assert "scenarios/fleet.toml: fleet.size: 2 DBSs: the live processes fly one DBS so far" in p.stderr
-
-
 def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
     import csv
     import subprocess

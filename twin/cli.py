@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "the clusters significantly differently) and train on the flights since the last one only")
     ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                     help="epochs between checkpoints (default 5)")
+    ap.add_argument("--no-coordinate", action="store_true",
+                    help="a fleet: let each DBS's imitated policy decide alone (default: keep each DBS from the "
+                         "clusters the others have served or will reach first)")
     ap.add_argument("--exit-idle", type=positive_float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
     return ap
@@ -104,18 +107,22 @@ def main(argv=None) -> int:
                            seed=args.seed, min_demos=args.min_demos, epochs_per_train=args.epochs_per_train,
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
                            max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
-                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical)
+                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical,
+                           coordinate=not args.no_coordinate)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)
         if proc.mismatch is not None:
             print(f"twin: error: {proc.mismatch}", file=sys.stderr, flush=True)
             return 2
-        if proc.trainer.epoch > 0:
-            proc.checkpoint()
+        for L in proc.learners:
+            if L.trainer.epoch > 0:
+                proc.checkpoint(L)
         import json
 
-        print(f"twin: stopped; epochs {proc.trainer.epoch}, demonstrations {len(proc.store)}, "
+        epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
+        demos = "/".join(str(len(L.store)) for L in proc.learners)
+        print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
               f"actuations {proc.counters['actuations']}; refused {json.dumps(proc.refusals())}", flush=True)
     finally:
         if proc is not None:

@@ -41,6 +41,10 @@ class Mirror:
         self.learner = PatternLearner(self.n_clusters, window=pattern_window,
                                       report_interval_s=sc.live.report_interval_s)
         self.learned: set[int] = set()
+        from physical.fleet import member
+
+        #: where each DBS of the fleet flies from (origin, battery): the mirror sees a flight as it does
+        self.members = [member(sc, d)[:2] for d in range(sc.fleet.size)]
 
     def on_wind(self, msg) -> None:
         self.perception.add_wind(msg.flight, msg.station, msg.t_local, msg.wind_u, msg.wind_v)
@@ -84,18 +88,26 @@ class Mirror:
         st.steps[0] = int(tel.step)
         return st
 
-    def view(self, flight: int, at: float | None = None) -> Batch:
-        """The mirror's view of a flight (``at``: as it was at that information time)."""
-        return Batch.stack([self.perception.view(flight, at=at, forecast=self.pattern)])
+    def view(self, flight: int, at: float | None = None, dbs: int = 0) -> Batch:
+        """The mirror's view of a flight (``at``: as it was at that information time), as DBS
+        ``dbs`` of the fleet flies it."""
+        from physical.fleet import seen_by
+
+        return seen_by(Batch.stack([self.perception.view(flight, at=at, forecast=self.pattern)]),
+                       *self.members[dbs])
+
+    def decision(self, tel):
+        """(observation (1, D), mask (1, C+1), perception time, targets) for a telemetry's decision."""
+        view = self.view(tel.flight, dbs=int(tel.dbs))
+        st = self.predicted_state(tel)
+        tg = evaluate_targets(view, st)
+        return observe(view, st, tg), action_mask(tg), self.perception.newest(tel.flight), tg
 
     def decision_input(self, tel):
         """(observation (1, D), mask (1, C+1), perception time) for a telemetry's decision."""
-        view = self.view(tel.flight)
-        st = self.predicted_state(tel)
-        tg = evaluate_targets(view, st)
-        return observe(view, st, tg), action_mask(tg), self.perception.newest(tel.flight)
+        return self.decision(tel)[:3]
 
-    def encode_demo(self, flight: int, actions, times, energies, served):
+    def encode_demo(self, flight: int, actions, times, energies, served, dbs: int = 0):
         """A demonstration flight's decisions in the mirror's view -> (obs (T, D), masks (T, C+1)).
         Each decision is encoded on the flight as the twin would have seen it then; the expert's
         action is allowed in its mask (the expert knew it was feasible)."""
@@ -104,7 +116,7 @@ class Mirror:
         obs, masks = [], []
         for i, a in enumerate(actions):
             st.t[0], st.e[0], st.steps[0] = float(times[i]), float(energies[i]), i
-            view = self.view(flight, at=float(self.schedule.info(np.array([times[i]]))[0]))
+            view = self.view(flight, at=float(self.schedule.info(np.array([times[i]]))[0]), dbs=dbs)
             tg = evaluate_targets(view, st)
             mask = action_mask(tg)[0]
             mask[int(a)] = True

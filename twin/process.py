@@ -15,6 +15,12 @@ TorchScript export of the policy (``policy.pt``) that an onboard controller can 
 State directory: ``demos.bin`` (the store), ``ckpt/`` (trainer checkpoint, policy.pt),
 ``seq`` (last actuation sequence number, so a restarted twin is not taken for a replay),
 ``metrics.csv`` (one line per epoch), ``twin.log``.
+
+A fleet: one :class:`Learner` per DBS (its store, trainer, checkpoint and metrics under
+``STATE/dbs<id>/``; ``seq`` stays at the top), each trained on its own DBS's demonstrations and
+actuating that DBS on its own air link; the mirror of the world is shared, and each DBS's
+action mask leaves out what :meth:`TwinProcess.claimed` says the others have taken (no intent
+is read: docs/learning.md).
 """
 
 from __future__ import annotations
@@ -65,6 +71,23 @@ def record_demo(rec: dict) -> Demo:
                           "seed": rec.get("seed", -1)})
 
 
+class Learner:
+    """The twin's imitation of one DBS of the fleet: its demonstrations (and only its own), its
+    GAIL trainer, its air link, the telemetry it waits to answer.  ``dir``: its part of the
+    state directory (the directory itself for a fleet of one, ``dbs<id>/`` in a fleet)."""
+
+    def __init__(self, index: int, dir: Path, up: FaultyLink, down: FaultyLink, trainer: GailTrainer,
+                 store: DemoStore):
+        self.index, self.dir, self.up, self.down = index, dir, up, down
+        self.trainer, self.store = trainer, store
+        self.pending: dict[tuple[int, int], Telemetry] = {}
+        self.answered: set = set()
+        self.last_train_t = -math.inf
+
+    def ckpt_dir(self) -> Path:
+        return self.dir / "ckpt"
+
+
 class TwinProcess:
     def __init__(self, sc, transport: Any, clock: Any, state_dir: str | Path, lockstep: bool = True,
                  config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
@@ -72,15 +95,16 @@ class TwinProcess:
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
                  dbs: int = 0, keys_: KeyRing | None = None,
                  on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
-                 pattern_window: int = 32, world_every: int = 8):
+                 pattern_window: int = 32, world_every: int = 8, coordinate: bool = True):
         """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
         ``on_physical(alive, instance)``: the physical process came or went (authenticated).
         ``seq_start``: the first actuation sequence number (default: above the persisted one and
         the wall clock in microseconds, so no receiver takes a restarted twin's for replays).
         ``pattern_window``: the predictor learns from the last that many flights;
         ``world_every``: the synthetic training worlds are made again from the learned pattern
-        after that many more flights."""
-        self.world_every = world_every
+        after that many more flights; ``coordinate``: in a fleet, keep each DBS from the clusters
+        the others have served or will reach first (:meth:`claimed`)."""
+        self.world_every, self.coordinate = world_every, coordinate
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -99,9 +123,12 @@ class TwinProcess:
                                                  rng_seed=s * 16 + i, transport=transport, endpoint="twin",
                                                  keys=ring, sign=sign, limits=limits)
         self.back = mk("backhaul", "up", 8, None)  # receiving side
-        self.air_up = mk("air", "up", 9, None)  # receiving side
-        self.air_down = mk("air", "down", 10, "twin")  # sending side: actuations
-        self.links = [self.back, self.air_up, self.air_down]
+        n = sc.fleet.size
+        # each DBS's air link: telemetry and demonstrations up (received), actuations down (sent)
+        airs = [(mk(keys.air_link(d, n), "up", 9 + 1000 * d, None), mk(keys.air_link(d, n), "down", 10 + 1000 * d,
+                                                                       "twin")) for d in range(n)]
+        self.air_up, self.air_down = airs[0]
+        self.links = [self.back] + [l for pair in airs for l in pair]
         # the presence (token and hellos) starts last, once every subscription is in place
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False,
                                     keyring=ring)
@@ -110,18 +137,22 @@ class TwinProcess:
         self._demo_queue: list[tuple[float, Demonstration]] = []
         self._world_at = -1  # flights the predictor had when the training worlds were last made
         self.limits = limits
-        self.store = DemoStore(self.state_dir / "demos.bin", check=self._record_ok, warn=echo)
         from learning.vec_env import Perception as Seen
 
-        # trained as it flies: on what the backhaul brings (and, once learned, the forecast)
-        self.trainer = GailTrainer(sc, config or GAILConfig(), seed=seed,
-                                   perception=Seen.through(sc, link_spec(sc, "backhaul", "up")))
+        self.learners: list[Learner] = []
+        for d, (up, down) in enumerate(airs):
+            ld = self.state_dir if n == 1 else self.state_dir / f"dbs{d}"
+            ld.mkdir(parents=True, exist_ok=True)
+            # trained as it flies: on what the backhaul brings (and, once learned, the forecast)
+            trainer = GailTrainer(sc, config or GAILConfig(), seed=seed + 7919 * d,
+                                  perception=Seen.through(sc, link_spec(sc, "backhaul", "up")), dbs=d)
+            self.learners.append(Learner(d, ld, up, down, trainer,
+                                         DemoStore(ld / "demos.bin", check=self._record_ok(d), warn=echo)))
         self.counters = Counter()
-        self._pending: dict[tuple[int, int], Telemetry] = {}
-        self._answered: set = set()
+        self._heading: dict[tuple[int, int], tuple[int, float]] = {}  # (flight, dbs) -> (cluster, arrival)
+        self._visited: dict[tuple[int, int], set] = {}  # (flight, dbs) -> clusters its telemetry says it visited
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
-        self._last_train_t = -math.inf
         self._last_demo_t = -math.inf
         self.quiet_s = 10.0
         self._metrics_fh = None
@@ -130,8 +161,9 @@ class TwinProcess:
         self.stamp = Stamper("twin", clock, start=seq_start if seq_start is not None
                              else max(self._read_seq() + 1, time.time_ns() // 1000))
         self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report, accept=("physical",))
-        self.air_up.subscribe(keys.telemetry(self.fleet, "*"), self._on_telemetry, accept=("physical",))
-        self.air_up.subscribe(keys.demo(self.fleet, "*"), self._on_demo, accept=("physical",))
+        for L in self.learners:  # each DBS's telemetry and demonstrations on its own link only
+            L.up.subscribe(keys.telemetry(self.fleet, L.index), self._on_telemetry(L), accept=("physical",))
+            L.up.subscribe(keys.demo(self.fleet, L.index), self._on_demo(L), accept=("physical",))
         self.follower = None
         self._stop = threading.Event()
         self.mismatch: str | None = None
@@ -141,9 +173,9 @@ class TwinProcess:
                                                        on_lockstep=self._on_lockstep_tick))
         if lockstep:
             self.follower = LockstepFollower(transport, self.fleet, clock,
-                                             out_links={link_id(self.air_down): self.air_down},
-                                             in_links={link_id(self.back): self.back,
-                                                       link_id(self.air_up): self.air_up},
+                                             out_links={link_id(L.down): L.down for L in self.learners},
+                                             in_links={link_id(l): l for l in [self.back] + [L.up for L in
+                                                                                             self.learners]},
                                              on_step=self.step, endpoint="twin", keyring=ring, role="twin",
                                              peer="physical", on_rejoin=self._on_rejoin)
             self.control.add_gate("clock", self.follower.gate)
@@ -171,39 +203,67 @@ class TwinProcess:
             if self._run_stop is not None:
                 self._run_stop.set()
 
-    def _record_ok(self, rec: dict) -> bool:
-        """A stored record is sound if it is a demonstration this scenario's twin could have
-        accepted (the same checks as on the wire)."""
-        Demonstration(dbs=rec["dbs"], flight=rec["flight"], world_seed=rec["world_seed"], nodes=rec["actions"],
-                      observations=rec["obs"], actions=rec["actions"], masks=rec["masks"]).validate(self.limits)
-        return True
+    @property
+    def trainer(self) -> GailTrainer:
+        """The first DBS's trainer (the only one in a fleet of one)."""
+        return self.learners[0].trainer
+
+    @property
+    def store(self) -> DemoStore:
+        return self.learners[0].store
+
+    @property
+    def _pending(self) -> dict:
+        return self.learners[0].pending
+
+    def _say(self, L: Learner, text: str) -> None:
+        self.echo(f"twin: {text}" if len(self.learners) == 1 else f"twin: DBS {L.index}: {text}")
+
+    def _record_ok(self, d: int) -> Callable[[dict], bool]:
+        """A stored record is sound if it is a demonstration of DBS d this scenario's twin could
+        have accepted (the same checks as on the wire)."""
+        def ok(rec: dict) -> bool:
+            Demonstration(dbs=rec["dbs"], flight=rec["flight"], world_seed=rec["world_seed"], nodes=rec["actions"],
+                          observations=rec["obs"], actions=rec["actions"], masks=rec["masks"]).validate(self.limits)
+            if rec["dbs"] != d:
+                raise ValueError(f"a demonstration of DBS {rec['dbs']} in DBS {d}'s store")
+            return True
+
+        return ok
 
     # ------------------------------------------------------------------ persistence
     def _ckpt_dir(self) -> Path:
-        return self.state_dir / "ckpt"
+        return self.learners[0].ckpt_dir()
 
     def _restore(self) -> None:
-        ck = self._ckpt_dir()
-        if not (ck / "checkpoint.pt").exists() and (self.state_dir / "ckpt.old" / "checkpoint.pt").exists():
-            ck = self.state_dir / "ckpt.old"
+        cks = [self._restore_one(L) for L in self.learners]
+        ck = cks[0]
+        if ck is not None and (ck / "pattern.json").exists():  # what the predictor had learned, and the worlds
+            try:                                               # it trained in (the mirror is the fleet's)
+                st = json.loads((ck / "pattern.json").read_text())
+                self.mirror.learner.load_state(st)
+                self.mirror.learned = {int(f) for f in st.get("learned", [])}
+            except (ValueError, KeyError, TypeError) as e:
+                self.echo(f"twin: {ck / 'pattern.json'}: not restored ({e})")
+            self._world_at = -1
+            self._update_world()
+
+    def _restore_one(self, L: Learner) -> Path | None:
+        """Reload DBS L's checkpoint and stored demonstrations; -> the checkpoint used (or None)."""
+        ck = L.ckpt_dir()
+        if not (ck / "checkpoint.pt").exists() and (L.dir / "ckpt.old" / "checkpoint.pt").exists():
+            ck = L.dir / "ckpt.old"
         n_ck = 0
-        if (ck / "checkpoint.pt").exists():
-            self.trainer.load(ck)
-            n_ck = len(self.trainer.demos)
-            self.echo(f"twin: restored checkpoint at epoch {self.trainer.epoch} ({n_ck} demonstrations in it)")
-            if (ck / "pattern.json").exists():  # what the predictor had learned, and the worlds it trained in
-                try:
-                    st = json.loads((ck / "pattern.json").read_text())
-                    self.mirror.learner.load_state(st)
-                    self.mirror.learned = {int(f) for f in st.get("learned", [])}
-                except (ValueError, KeyError, TypeError) as e:
-                    self.echo(f"twin: {ck / 'pattern.json'}: not restored ({e})")
-                self._world_at = -1
-                self._update_world()
-        recs = self.store.records
+        found = (ck / "checkpoint.pt").exists()
+        if found:
+            L.trainer.load(ck)
+            n_ck = len(L.trainer.demos)
+            self._say(L, f"restored checkpoint at epoch {L.trainer.epoch} ({n_ck} demonstrations in it)")
+        recs = L.store.records
         if len(recs) > n_ck:
-            self.trainer.add_demonstrations([record_demo(r) for r in recs[n_ck:]])
-        self.echo(f"twin: {len(recs)} stored demonstrations reloaded")
+            L.trainer.add_demonstrations([record_demo(r) for r in recs[n_ck:]])
+        self._say(L, f"{len(recs)} stored demonstrations reloaded")
+        return ck if found else None
 
     def _read_seq(self) -> int:
         try:
@@ -219,11 +279,16 @@ class TwinProcess:
             os.fsync(fh.fileno())
         os.replace(p, self.state_dir / "seq")
 
-    def checkpoint(self) -> None:
-        new, cur, old = self.state_dir / "ckpt.new", self._ckpt_dir(), self.state_dir / "ckpt.old"
+    def checkpoint(self, L: Learner | None = None) -> None:
+        """Checkpoint DBS L's learner (default: every one)."""
+        if L is None:
+            for L in self.learners:
+                self.checkpoint(L)
+            return
+        new, cur, old = L.dir / "ckpt.new", L.ckpt_dir(), L.dir / "ckpt.old"
         shutil.rmtree(new, ignore_errors=True)
-        self.trainer.save(new)
-        self.trainer.export_torchscript(new / "policy.pt")
+        L.trainer.save(new)
+        L.trainer.export_torchscript(new / "policy.pt")
         (new / "pattern.json").write_text(json.dumps({**self.mirror.learner.state(),
                                                       "learned": sorted(self.mirror.learned)}))
         shutil.rmtree(old, ignore_errors=True)
@@ -239,17 +304,31 @@ class TwinProcess:
         elif isinstance(msg, RequestReport):
             self.mirror.on_requests(msg)
 
-    def _on_telemetry(self, key: str, msg: Any) -> None:
-        if isinstance(msg, Telemetry):
+    def _on_telemetry(self, L: Learner) -> Callable[[str, Any], None]:
+        def on(key: str, msg: Any) -> None:
+            if not isinstance(msg, Telemetry):
+                return
+            if msg.dbs != L.index:  # on DBS L's key, about another: refused
+                L.up.gate.count_refusal("invalid")
+                return
             with self._lock:
-                self._pending[(msg.flight, msg.step)] = msg
+                L.pending[(msg.flight, msg.step)] = msg
+                self._visited[(msg.flight, L.index)] = {k for k, v in enumerate(msg.visited) if v}
                 self.counters["telemetry"] += 1
 
-    def _on_demo(self, key: str, msg: Any) -> None:
-        if not isinstance(msg, Demonstration):
-            return
-        with self._lock:  # encoded once the flight's archive has arrived (see encode_demos)
-            self._demo_queue.append((float(msg.t), msg))
+        return on
+
+    def _on_demo(self, L: Learner) -> Callable[[str, Any], None]:
+        def on(key: str, msg: Any) -> None:
+            if not isinstance(msg, Demonstration):
+                return
+            if msg.dbs != L.index:
+                L.up.gate.count_refusal("invalid")
+                return
+            with self._lock:  # encoded once the flight's archive has arrived (see encode_demos)
+                self._demo_queue.append((float(msg.t), msg))
+
+        return on
 
     def encode_demos(self, now: float, force: bool = False) -> int:
         """Encode the queued demonstrations whose flight's reports have had ``settle_s`` to
@@ -267,18 +346,20 @@ class TwinProcess:
         self._update_world()
         added = 0
         for msg in due:
+            L = self.learners[msg.dbs]
             if len(msg.times) != len(msg.actions):  # a DBS that does not say its states: its own encoding
                 obs, masks = None, None
             else:
-                obs, masks = self.mirror.encode_demo(msg.flight, msg.actions, msg.times, msg.energies, msg.served)
+                obs, masks = self.mirror.encode_demo(msg.flight, msg.actions, msg.times, msg.energies, msg.served,
+                                                     dbs=msg.dbs)
             rec = demo_record(msg, obs, masks)
             try:
                 demo = record_demo(rec)
             except ValueError:
                 self.counters["bad_demos"] += 1
                 continue
-            if self.store.append(rec):
-                self.trainer.add_demonstrations([demo])
+            if L.store.append(rec):
+                L.trainer.add_demonstrations([demo])
                 self.counters["demos"] += 1
                 added += 1
                 self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
@@ -294,63 +375,99 @@ class TwinProcess:
         if world is None or (self._world_at >= 0 and n - self._world_at < self.world_every):
             return
         self._world_at = n
-        self.trainer.set_world(*world)
+        for L in self.learners:
+            L.trainer.set_world(*world)
 
     # ------------------------------------------------------------------ acting
     @property
     def ready(self) -> bool:
-        return self.trainer.epoch >= self.min_epochs
+        """Every DBS's learner has a policy to actuate with."""
+        return all(L.trainer.epoch >= self.min_epochs for L in self.learners)
+
+    def claimed(self, flight: int, d: int, arrive: np.ndarray) -> np.ndarray:
+        """(C,) the clusters DBS d should leave to the others in ``flight``: those another DBS's
+        telemetry says it has visited (their requests served), and those the twin sent another
+        DBS to that it reaches before d would (``arrive``: d's arrival time at each cluster).
+        Where the DBSs are and where they go is all it reads: no intent."""
+        C = self.mirror.n_clusters
+        out = np.zeros(C, bool)
+        with self._lock:
+            for o in range(len(self.learners)):
+                if o == d:
+                    continue
+                for k in self._visited.get((flight, o), ()):
+                    out[k] = True
+                head = self._heading.get((flight, o))
+                if head is not None and head[1] < arrive[head[0]]:
+                    out[head[0]] = True
+        return out
+
+    def _forget_fleet_before(self, flight: int) -> None:
+        """Drop where the DBSs were and went in flights before ``flight``."""
+        with self._lock:
+            for table in (self._heading, self._visited):
+                for key in [k for k in table if k[0] < flight]:
+                    del table[key]
 
     def actuate(self) -> int:
-        """Answer every pending telemetry with an actuation once a policy exists (until then
-        telemetry waits: the DBS may still be holding for an answer)."""
-        if not self.ready:
-            return 0
-        with self._lock:
-            pending = sorted(self._pending.items())
-            self._pending.clear()
+        """Answer every pending telemetry with an actuation once its DBS's learner has a policy
+        (until then telemetry waits: the DBS may still be holding for an answer)."""
         sent = 0
-        for (flight, step), tel in pending:
-            if (flight, step) in self._answered:
+        for L in self.learners:
+            if L.trainer.epoch < self.min_epochs:
                 continue
-            self.mirror.forget_before(flight - 1)  # the last flight's demonstration may still be queued
-            obs, mask, perceived_t = self.mirror.decision_input(tel)
-            a = int(self.trainer.policy_act(obs, mask)[0])
-            msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
-                                       perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
-            self._write_seq(msg.seq)
-            self.air_down.send(keys.actuation(self.fleet, tel.dbs), msg)
-            self._answered.add((flight, step))
-            sent += 1
+            with self._lock:
+                pending = sorted(L.pending.items())
+                L.pending.clear()
+            for (flight, step), tel in pending:
+                if (flight, step) in L.answered:
+                    continue
+                self.mirror.forget_before(flight - 1)  # the last flight's demonstration may still be queued
+                self._forget_fleet_before(flight - 1)
+                obs, mask, perceived_t, tg = self.mirror.decision(tel)
+                if self.coordinate and len(self.learners) > 1:
+                    mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0])
+                a = int(L.trainer.policy_act(obs, mask)[0])
+                if a > 0:
+                    with self._lock:
+                        self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]))
+                msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
+                                           perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
+                self._write_seq(msg.seq)
+                L.down.send(keys.actuation(self.fleet, tel.dbs), msg)
+                L.answered.add((flight, step))
+                sent += 1
         self.counters["actuations"] += sent
         return sent
 
     # ------------------------------------------------------------------ training
-    def train(self, epochs: int) -> None:
-        with self._train_lock:
-            for _ in range(epochs):
-                if len(self.trainer.demos) < self.min_demos:
-                    return
-                if self.max_epochs is not None and self.trainer.epoch >= self.max_epochs:
-                    return
-                t0 = time.monotonic()
-                m = self.trainer.train_epoch()
-                self._log_metrics(m, time.monotonic() - t0)
-                if self.trainer.epoch % self.checkpoint_every == 0:
-                    self.checkpoint()
+    def train(self, epochs: int, L: Learner | None = None) -> None:
+        """Train DBS L's learner ``epochs`` epochs (default: every DBS's, in turn)."""
+        for L in [L] if L is not None else self.learners:
+            with self._train_lock:
+                for _ in range(epochs):
+                    if len(L.trainer.demos) < self.min_demos:
+                        break
+                    if self.max_epochs is not None and L.trainer.epoch >= self.max_epochs:
+                        break
+                    t0 = time.monotonic()
+                    m = L.trainer.train_epoch()
+                    self._log_metrics(L, m, time.monotonic() - t0)
+                    if L.trainer.epoch % self.checkpoint_every == 0:
+                        self.checkpoint(L)
 
-    def _log_metrics(self, m: dict, wall: float) -> None:
-        path = self.state_dir / "metrics.csv"
+    def _log_metrics(self, L: Learner, m: dict, wall: float) -> None:
+        path = L.dir / "metrics.csv"
         new = not path.exists()
         with open(path, "a", newline="") as fh:
             w = csv.writer(fh)
             cols = ["epoch", "demos", "expert_agreement", "disc_acc", "disc_reward", "episode_length", "wall_s"]
             if new:
                 w.writerow(cols)
-            w.writerow([m.get("epoch"), len(self.trainer.demos), f"{m.get('expert_agreement', float('nan')):.4f}",
+            w.writerow([m.get("epoch"), len(L.trainer.demos), f"{m.get('expert_agreement', float('nan')):.4f}",
                         f"{m.get('disc_acc', float('nan')):.4f}", f"{m.get('disc_reward', float('nan')):.4f}",
                         f"{m.get('episode_length', float('nan')):.3f}", f"{wall:.3f}"])
-        self.echo(f"twin: epoch {m.get('epoch')} demos {len(self.trainer.demos)} expert agreement "
+        self._say(L, f"epoch {m.get('epoch')} demos {len(L.trainer.demos)} expert agreement "
                   f"{m.get('expert_agreement', float('nan')):.3f} discriminator accuracy "
                   f"{m.get('disc_acc', float('nan')):.3f} ({wall:.1f} s)")
 
@@ -361,13 +478,14 @@ class TwinProcess:
         there, and none arrived for ``quiet_s`` scenario seconds (a batch of historical flights
         is in), it runs up to ``warmup_epochs`` at once.  Demonstrations are encoded first."""
         self.encode_demos(t)
-        if (len(self.trainer.demos) >= self.min_demos and self.trainer.epoch < self.warmup_epochs
-                and t - self._last_demo_t >= self.quiet_s):
-            self._last_train_t = t
-            self.train(self.warmup_epochs - self.trainer.epoch)
-        elif t - self._last_train_t >= self.train_every_s and len(self.trainer.demos) >= self.min_demos:
-            self._last_train_t = t
-            self.train(self.epochs_per_train)
+        for L in self.learners:
+            tr = L.trainer
+            if len(tr.demos) >= self.min_demos and tr.epoch < self.warmup_epochs and t - self._last_demo_t >= self.quiet_s:
+                L.last_train_t = t
+                self.train(self.warmup_epochs - tr.epoch, L)
+            elif t - L.last_train_t >= self.train_every_s and len(tr.demos) >= self.min_demos:
+                L.last_train_t = t
+                self.train(self.epochs_per_train, L)
         self.actuate()
 
     # ------------------------------------------------------------------ running
@@ -396,10 +514,11 @@ class TwinProcess:
 
     def _train_forever(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            if len(self.trainer.demos) >= self.min_demos and (
-                    self.max_epochs is None or self.trainer.epoch < self.max_epochs):
-                self.train(1)
-            else:
+            due = [L for L in self.learners if len(L.trainer.demos) >= self.min_demos and (
+                self.max_epochs is None or L.trainer.epoch < self.max_epochs)]
+            for L in due:
+                self.train(1, L)
+            if not due:
                 stop.wait(0.2)
 
     def refusals(self) -> dict:
@@ -415,4 +534,5 @@ class TwinProcess:
         self.control.close()
         for l in self.links:
             l.close()
-        self.store.close()
+        for L in self.learners:
+            L.store.close()

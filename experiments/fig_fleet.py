@@ -1,0 +1,269 @@
+"""A fleet, live (``python -m experiments fleet``): the first 1..4 DBSs of scenarios/fleet4.toml
+(one from each corner, each with its own intent) fly the same users through the live system;
+per fleet size, the fleet's utility (the sum of each DBS's under its own intent) and each DBS's,
+and how often a DBS arrives at a cluster another had served before in that flight.
+
+Methods, on the same worlds per fleet size and seed:
+
+=================  ================================================================================
+``joint``          the joint plan with perfect knowledge and every intent (coordinate-wise best
+                   response, :func:`physical.fleet.solve_best_response`; offline on the flown worlds)
+``independent``    each DBS's own exact plan with perfect knowledge, flown together (no coordination)
+``ppo``            independent onboard PPO, one per DBS (trained alone on its own reward, from its
+                   origin), ``sensing`` link perfect
+``ppo_delayed``    the same on the scenario's delayed ``sensing`` link (each PPO trained on that view)
+``twin``           the twin in the loop: one GAIL learner per DBS from that DBS's demonstrations
+                   only, actuating each DBS on its own air link and keeping it from the clusters
+                   the others have served or will reach first (:meth:`twin.process.TwinProcess.claimed`)
+``twin_alone``     the same learners, without that coordination (``twin --no-coordinate``)
+=================  ================================================================================
+
+The twin's learners are trained once, live, in a fleet of the largest size (each learner only
+ever sees its own DBS's demonstrations, so it does not depend on the fleet's size), and restored
+in every run; the onboard fallback of the twin's DBSs is their PPO on the delayed view.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import Context, legend_below, plt, save, write_csv
+from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, paired_ratio, run_live, run_method, seed_ci, \
+    write_json, write_scenario
+
+NAME = "fleet"
+FLEET4 = ROOT / "scenarios" / "fleet4.toml"
+LIVE = ("ppo", "ppo_delayed", "twin", "twin_alone")
+METHODS = ("joint", "independent") + LIVE
+LABELS = {"joint": "joint plan (perfect knowledge)", "independent": "independent exact plans",
+          "ppo": "independent PPO", "ppo_delayed": "independent PPO, delayed sensing",
+          "twin": "twin, coordinated", "twin_alone": "twin, not coordinated"}
+#: the harness's method (its sensing link, its model's perception) each live method flies as
+AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed"}
+
+
+def sizes(ctx: Context) -> tuple:
+    return (1, 2) if ctx.size.name == "quick" else (1, 2, 3, 4)
+
+
+def scenario(ctx: Context, n: int) -> Path:
+    """The first ``n`` DBSs of scenarios/fleet4.toml, as a file of the run."""
+    from physical.scenario import load
+
+    sc = load(FLEET4)
+    tables = {"fleet": {"size": n, "origins_m": [list(o) for o in sc.fleet.origins_m[:n]]},
+              "physical.intent": {"fleet_weights": [list(w) for w in sc.intent.fleet_weights[:n - 1]]}}
+    return write_scenario(ctx.out / "scenarios" / f"fleet{n}.toml", FLEET4, tables)
+
+
+# ---------------------------------------------------------------------------- units
+def ppo_unit(ctx: Context, spec: dict) -> dict:
+    """A unit: DBS ``dbs``'s onboard PPO (trained alone, on its reward, from its origin)."""
+    return ctx.ppo(spec["seed"], scenario=scenario(ctx, max(sizes(ctx))), tag="fleet", perception=spec["perception"],
+                   dbs=spec["dbs"])
+
+
+def twin_unit(ctx: Context, spec: dict) -> dict:
+    """A unit: the twin's learners, trained live in a fleet of the largest size: the DBSs publish
+    ``historical`` expert flights each, one learner per DBS trains ``twin_epochs`` GAIL epochs on
+    its own, then they fly one flight; checkpointed.  ``{"state", "epochs"}``."""
+    from .common import _request
+
+    sz, seed = ctx.size, spec["seed"]
+    sc_path = scenario(ctx, max(sizes(ctx)))
+    d = ctx.models / f"fleet_twin_s{seed}"
+    request = _request(sc_path, seed=seed, epochs=sz.twin_epochs, historical=sz.historical,
+                       steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds)
+    with ctx.locked(d):
+        kept = ctx._kept(d, request)
+        if kept is not None:
+            return kept
+        shutil.rmtree(d, ignore_errors=True)
+        t0 = time.monotonic()
+        opts = TwinOptions(steps_per_epoch=sz.twin_steps, train_worlds=sz.twin_worlds, warmup_epochs=sz.twin_epochs,
+                           max_epochs=sz.twin_epochs, min_demos=max(1, int(0.9 * sz.historical)), seed=seed)
+        r = run_live(sc_path, d / "live", flights=1, twin=opts, historical=sz.historical, checkpoint=True,
+                     desc="fleet twin")
+        if r.twin_epochs < 1:
+            raise RuntimeError(f"the fleet's twin trained no epoch (demonstrations received: {r.twin_demos})")
+        res = {"state": str(d / "live" / "twin"), "epochs": r.twin_epochs, "wall_s": time.monotonic() - t0,
+               "request": request}
+        write_json(d / "meta.json", res)
+        return res
+
+
+def live_unit(ctx: Context, call: dict) -> dict:
+    """A unit: one live method's flights of a fleet of ``n``, training seed ``seed``."""
+    n, seed, method = call["n"], call["seed"], call["method"]
+    policies = [m["policy"] for m in call["ppo"]]
+    twin = None
+    if method.startswith("twin"):
+        twin = TwinOptions(steps_per_epoch=200, train_worlds=16, warmup_epochs=0, max_epochs=int(call["twin"]["epochs"]),
+                           min_demos=1, seed=seed, restore_fleet=Path(call["twin"]["state"]),
+                           coordinate=method == "twin")
+    r = run_method(AS[method], scenario(ctx, n), ctx.out / "live" / NAME / f"n{n}" / f"s{seed}" / method,
+                   ctx.size.flights, ppo_policy=policies if n > 1 else policies[0], twin=twin,
+                   extra_tables={"live": {"world_seed_offset": 4_000_000 + 100_000 * seed}})
+    return {"utilities": [float(u) for u in r["utilities"]], "world_seeds": r["world_seeds"],
+            "per_dbs": [[p["utility"] for p in s["dbs"]] if "dbs" in s else [s["utility"]] for s in r["summaries"]],
+            "twice": [int(s.get("twice", 0)) for s in r["summaries"]],
+            "twin_decisions": r["twin_decisions"], "onboard_decisions": r["onboard_decisions"]}
+
+
+def plan_unit(ctx: Context, call: dict) -> dict:
+    """A unit: the joint and the independent plans of a fleet of ``n`` on the given worlds."""
+    from physical.core import Batch
+    from physical.fleet import Fleet, Plans, fly, solve_best_response, solve_independent
+    from physical.scenario import load
+    from physical.world import View, make_world
+
+    sc = load(scenario(ctx, call["n"]))
+    out = {k: [] for m in ("joint", "independent") for k in (m, f"{m}_per_dbs", f"{m}_twice")}
+    for seed in call["world_seeds"]:
+        fleet = Fleet.from_scenario(sc, Batch.stack([View.truth(make_world(sc, seed))]))
+        for name, plan in (("joint", solve_best_response(fleet)), ("independent", solve_independent(fleet))):
+            out[name].append(plan.total)
+            out[f"{name}_per_dbs"].append(list(plan.utilities))
+            out[f"{name}_twice"].append(int(fly(fleet, [Plans([s]) for s in plan.sequences]).twice()[0]))
+    return out
+
+
+# ---------------------------------------------------------------------------- the figure
+def run(ctx: Context) -> dict:
+    sz = ctx.size
+    ns, seeds = sizes(ctx), sz.live_seeds
+    top = max(ns)
+    ppo_specs = [{"dbs": d, "seed": s, "perception": p} for s in seeds for d in range(top) for p in ("live", "delayed")]
+    models = dict(zip([(m["dbs"], m["seed"], m["perception"]) for m in ppo_specs],
+                      ctx.map(ppo_unit, ppo_specs, f"{NAME}: PPO per DBS")))
+    twins = dict(zip(seeds, ctx.map(twin_unit, [{"seed": s} for s in seeds], f"{NAME}: the twin's learners")))
+    calls = [{"n": n, "seed": s, "method": m, "twin": twins[s] if m.startswith("twin") else None,
+              "ppo": [models[(d, s, "live" if m == "ppo" else "delayed")] for d in range(n)]}
+             for n in ns for s in seeds for m in LIVE]
+    got = dict(zip([(c["n"], c["seed"], c["method"]) for c in calls], ctx.map(live_unit, calls, f"{NAME}: live")))
+    plans = dict(zip([(n, s) for n in ns for s in seeds],
+                     ctx.map(plan_unit, [{"n": n, "world_seeds": got[(n, s, "twin")]["world_seeds"]}
+                                         for n in ns for s in seeds], f"{NAME}: plans")))
+    for (n, s, m), r in got.items():
+        if r["world_seeds"] != got[(n, s, "twin")]["world_seeds"]:
+            raise RuntimeError(f"fleet of {n}, seed {s}: {m} flew other worlds than the twin")
+    per = {}  # (n, method) -> per seed: fleet utilities, per-DBS utilities, visits to a served cluster
+    for n in ns:
+        for m in METHODS:
+            rows = []
+            for s in seeds:
+                if m in LIVE:
+                    r = got[(n, s, m)]
+                    rows.append((r["utilities"], r["per_dbs"], r["twice"]))
+                else:
+                    p = plans[(n, s)]
+                    rows.append((p[m], p[f"{m}_per_dbs"], p[f"{m}_twice"]))
+            per[(n, m)] = rows
+    d = ctx.fig_dir(NAME)
+    write_csv(d / "flights.csv", ["fleet_size", "seed", "method", "flight", "world_seed", "fleet_utility",
+                                  "per_dbs", "visits_to_served"],
+              [(n, s, m, i, w, u, json.dumps(pd), tw[i])
+               for n in ns for m in METHODS for s, (us, pds, tw) in zip(seeds, per[(n, m)])
+               for i, (w, u, pd) in enumerate(zip(got[(n, s, "twin")]["world_seeds"], us, pds))])
+    nums = {"scenario": "scenarios/fleet4.toml", "sizes": list(ns), "seeds": list(seeds), "flights": sz.flights,
+            "mean": {}, "per_dbs": {}, "over_joint": {}, "twice": {}, "twin_over_ppo_delayed": {}, "twin_over_ppo": {},
+            "coordination_gain": {}}
+    for n in ns:
+        k = str(n)
+        flat = {m: np.concatenate([np.asarray(r[0], float) for r in per[(n, m)]]) for m in METHODS}
+        nums["mean"][k] = {m: seed_ci([np.asarray(r[0], float) for r in per[(n, m)]]) for m in METHODS}
+        nums["per_dbs"][k] = {m: [float(np.mean([x[dd] for r in per[(n, m)] for x in r[1]])) for dd in range(n)]
+                              for m in METHODS}
+        nums["over_joint"][k] = {m: paired_ratio(flat[m], flat["joint"]) for m in METHODS if m != "joint"}
+        nums["twice"][k] = {m: bootstrap_ci(np.concatenate([np.asarray(r[2], float) for r in per[(n, m)]]))
+                            for m in METHODS}
+        nums["twin_over_ppo_delayed"][k] = paired_ratio(flat["twin"], flat["ppo_delayed"])
+        nums["twin_over_ppo"][k] = paired_ratio(flat["twin"], flat["ppo"])
+        nums["coordination_gain"][k] = paired_ratio(flat["twin"], flat["twin_alone"])
+    nums["decisions"] = {f"{n}/{m}": [sum(got[(n, s, m)]["twin_decisions"] for s in seeds),
+                                      sum(got[(n, s, m)]["onboard_decisions"] for s in seeds)]
+                         for n in ns for m in LIVE}
+    aims = verdicts(nums)
+    nums["aims"] = aims
+    ctx.record(NAME, nums, section(nums))
+    draw(d)
+    log(f"{NAME}: " + "; ".join(f"{n} DBSs twin/joint {nums['over_joint'][str(n)]['twin'][0]:.2f}" for n in ns))
+    return nums
+
+
+def verdicts(nums: dict) -> dict:
+    """The issue's aims, read from the numbers: with 2-3 DBSs the coordinated twin within 10% of
+    the joint plan (the interval's lower end at 0.9 or above), and ahead of independent onboard
+    PPO (delayed sensing, the onboard alternative) by more than with one DBS alone."""
+    out = {}
+    one = nums["twin_over_ppo_delayed"].get("1")
+    for k in ("2", "3"):
+        if k not in nums["over_joint"]:
+            continue
+        r = nums["over_joint"][k]["twin"]
+        g = nums["twin_over_ppo_delayed"][k]
+        out[k] = {"within_10pct_of_joint": bool(r[1] >= 0.9), "twin_over_joint": r,
+                  "ahead_of_ppo_more_than_alone": None if one is None else bool(g[0] > one[0]),
+                  "twin_over_ppo_delayed": g, "alone": one}
+    return out
+
+
+def section(nums: dict) -> str:
+    ns = nums["sizes"]
+    lines = [f"## A fleet, live (scenarios/fleet4.toml's first 1..{max(ns)} DBSs; seeds {nums['seeds']}, "
+             f"{nums['flights']} live flights per fleet size, seed and method)", "",
+             f"![fleet]({NAME}/fleet.png)", "",
+             "Mean fleet utility (the sum over the DBSs of each one's utility under its own intent), 95% intervals:", "",
+             "| DBSs | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(nums["mean"][str(n)][m]) for m in METHODS) + " |" for n in ns]
+    lines += ["", "Over the joint plan on the same worlds (paired, bootstrap over flights):", "",
+              "| DBSs | " + " | ".join(f"{LABELS[m]} / joint" for m in METHODS[1:]) + " | "
+              "|---" * len(METHODS) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(nums["over_joint"][str(n)][m]) for m in METHODS[1:]) + " |" for n in ns]
+    lines += ["", "Visits to a cluster another DBS had visited before in the flight, per flight (bootstrap over "
+              "flights):", "", "| DBSs | " + " | ".join(LABELS[m] for m in METHODS) + " |",
+              "|---" * (len(METHODS) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(nums["twice"][str(n)][m], 2) for m in METHODS) + " |" for n in ns]
+    lines += ["", "The twin over independent onboard PPO, and the twin's coordination (coordinated over not):", "",
+              "| DBSs | twin / PPO delayed | twin / PPO | coordinated / not |", "|---|---|---|---|"]
+    lines += [f"| {n} | {fmt_ci(nums['twin_over_ppo_delayed'][str(n)])} | {fmt_ci(nums['twin_over_ppo'][str(n)])} | "
+              f"{fmt_ci(nums['coordination_gain'][str(n)])} |" for n in ns]
+    lines += ["", "Aims (with 2-3 DBSs): the coordinated twin within 10% of the joint plan (its interval's lower end "
+              "at 0.9 or above); ahead of independent onboard PPO (delayed sensing) by more than with one DBS:", ""]
+    for k, a in nums["aims"].items():
+        lines.append(f"- {k} DBSs: twin / joint {fmt_ci(a['twin_over_joint'])}: "
+                     f"{'met' if a['within_10pct_of_joint'] else 'not met'}; twin / PPO delayed "
+                     f"{fmt_ci(a['twin_over_ppo_delayed'])} against {fmt_ci(a['alone'])} alone: "
+                     f"{'met' if a['ahead_of_ppo_more_than_alone'] else 'not met'}.")
+    lines += ["", f"Decisions (twin, onboard) per fleet size and method: {json.dumps(nums['decisions'])}. "
+              f"Every flight: `{NAME}/flights.csv`.", ""]
+    return "\n".join(lines)
+
+
+def draw(d: Path) -> Path:
+    """Mean utility per DBS of the fleet vs fleet size, per method; visits to a served cluster."""
+    nums = json.loads((d / "numbers.json").read_text())
+    ns = nums["sizes"]
+    pl = plt()
+    fig, axes = pl.subplots(1, 2, figsize=(11.0, 4.8), layout="constrained")
+    panels = (("mean", np.array(ns, float), "mean fleet utility per DBS", "Utility of a fleet over shared users"),
+              ("twice", np.ones(len(ns)), "visits to a cluster already served, per flight",
+               "Serving where another DBS has been"))
+    for ax, (key, per, ylabel, title) in zip(axes, panels):
+        for i, m in enumerate(METHODS):
+            v = np.array([nums[key][str(n)][m] for n in ns]) / per[:, None]
+            x = np.array(ns) + (i - (len(METHODS) - 1) / 2) * 0.06
+            ax.errorbar(x, v[:, 0], yerr=[v[:, 0] - v[:, 1], v[:, 2] - v[:, 0]], marker="o", capsize=3,
+                        label=LABELS[m], color=f"C{i}")
+        ax.set_xticks(ns)
+        ax.set_xlabel("DBSs in the fleet")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+    legend_below(fig, axes, ncol=3, note=f"{len(nums['seeds'])} seed(s), {nums['flights']} live flights per "
+                 "point; 95% intervals (t over seeds with 3 or more, else over flights; bootstrap for the visits).")
+    return save(fig, d / "fleet.png")

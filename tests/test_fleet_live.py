@@ -1,0 +1,218 @@
+"""A fleet, live: the physical process flies every DBS of the scenario's fleet in one world over
+the same users, each on its own air link (``air.<id>``, keys ``dronetwin/<fleet>/dbs/<id>/...``);
+one twin imitates each DBS from its own demonstrations and actuates each on its own link; a DBS
+whose link is lost falls back alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bridge import keys
+from bridge.clock import ManualClock
+from bridge.control import ControlAgent, ControlClient
+from bridge.faults import LinkSpec
+from bridge.link import FaultyLink
+from bridge.transport import MemoryBus, MemoryTransport
+
+from live_fixtures import KEY, ROOT, env, flights, free_port, physical, twin
+
+FLEET_SCENARIO = """
+[scenario]
+extends = "{base}"
+name = "fleet-live-test"
+fleet = "{fleet}"
+
+[live]
+historical_flights = 8
+report_interval_s = 120.0
+actuation_timeout_s = 30.0
+hindsight_demos = true
+{extra}
+"""
+
+
+def fleet_scenario(tmp, fleet: str, extra: str = ""):
+    p = tmp / "fleet.toml"
+    p.write_text(FLEET_SCENARIO.format(base=ROOT / "scenarios" / "fleet.toml", fleet=fleet, extra=extra))
+    return p
+
+
+def replayed(sc, f: dict):
+    """Each DBS's utility when the model's fleet (physical.fleet.fly) flies the clusters the
+    live DBSs flew to, in the same world, and what it served."""
+    from physical.core import Batch
+    from physical.fleet import Fleet, Plans, fly
+    from physical.world import View, make_world
+
+    fleet = Fleet.from_scenario(sc, Batch.stack([View.truth(make_world(sc, f["world_seed"]))]))
+    fl = fly(fleet, [Plans([[a - 1 for a in p["nodes"] if a > 0]]) for p in f["dbs"]])
+    return fl.utilities(fleet)[:, 0], fl
+
+
+def test_the_physical_process_flies_the_model_s_fleet(tmp_path):
+    """No twin: each DBS decides on its own perception at once.  Every flight is the model's
+    fleet flight of its clusters (the same utilities to 1e-6: arrivals in order, what one DBS
+    served is gone for the other), no request is served twice, and the keys carry each DBS's id."""
+    from physical.scenario import load
+
+    sc_path = fleet_scenario(tmp_path, "fl0")
+    out = tmp_path / "phys"
+    p = physical(sc_path, out, free_port(), env(), 3, "--historical", "0", "--wait-twin", "0")
+    try:
+        assert p.wait(300) == 0, "\n".join(p.lines[-30:])
+    finally:
+        p.stop()
+    sc = load(sc_path)
+    fs = flights(out)
+    assert len(fs) == 3
+    twice = 0
+    for f in fs:
+        assert [d["dbs"] for d in f["dbs"]] == [0, 1]
+        assert f["utility"] == pytest.approx(sum(d["utility"] for d in f["dbs"]), abs=2e-6)
+        assert all(d["source"] == "onboard" and d["waited"] == 0 for d in f["decisions"])
+        u, fl = replayed(sc, f)
+        np.testing.assert_allclose([d["utility"] for d in f["dbs"]], u, atol=1e-6)
+        assert (np.stack(fl.served_by).sum(axis=0) <= 1).all()
+        assert f["twice"] == int(fl.twice()[0])
+        twice += f["twice"]
+        assert set(f["links"]) >= {"air.0/up", "air.0/down", "air.1/up", "air.1/down", "sensing/up", "backhaul/up"}
+        assert f["links"]["air.1/up"]["sent"] > 0 and f["links"]["air.0/up"]["sent"] > 0
+    # greedy DBSs on the same users do meet (the seeds are fixed): the interaction is exercised
+    assert twice > 0
+
+
+def test_a_dbs_that_loses_its_link_falls_back_alone(tmp_path):
+    """The scenario loses every actuation on DBS 1's link only (``[links."air.1"]``): DBS 0 flies
+    the twin's decisions, DBS 1 its onboard controller's, after the actuation timeout; the twin
+    trained one learner per DBS, each on its own demonstrations."""
+    sc_path = fleet_scenario(tmp_path, "fl1", '\n[links."air.1".down]\nloss = 1.0\n')
+    port = free_port()
+    e = env()
+    tw = twin(sc_path, tmp_path / "twin", port, e)
+    ph = physical(sc_path, tmp_path / "phys", port, e, 2)
+    try:
+        assert ph.wait(400) == 0, "\n".join(ph.lines[-30:])
+    finally:
+        ph.stop()
+        tw.stop()
+    fs = flights(tmp_path / "phys")
+    assert len(fs) == 2
+    for f in fs:
+        by = {d: [x for x in f["decisions"] if x["dbs"] == d] for d in (0, 1)}
+        assert by[0] and all(x["source"] == "twin" for x in by[0]), by[0]
+        assert by[1] and all(x["source"] == "onboard" and x["waited"] >= 30.0 - 1e-6 for x in by[1]), by[1]
+    # one learner per DBS, each with its own DBS's demonstrations only (8 historical, then 1 per flight)
+    for d in (0, 1):
+        recs = (tmp_path / "twin" / f"dbs{d}" / "metrics.csv").read_text().splitlines()
+        assert len(recs) > 1
+    assert any("DBS 1: epoch" in l for l in tw.lines) and any("DBS 0: epoch" in l for l in tw.lines)
+
+
+def test_a_link_command_for_air_reaches_every_dbs_and_air_id_one():
+    """``bridge fault set air`` sets every DBS's air link; ``air.1`` DBS 1's alone; a name outside
+    the scheme is refused by the message's own check."""
+    from bridge.messages import LinkControl, encode
+
+    bus = MemoryBus()
+    clock = ManualClock()
+    links = {n: FaultyLink(n, "down", None, clock, transport=MemoryTransport(bus)) for n in ("air.0", "air.1")}
+    agent = ControlAgent(MemoryTransport(bus), "cf", list(links.values()), endpoint="physical", clock=clock)
+    client = ControlClient(MemoryTransport(bus), "cf")
+    acks = client.set("air.1", {"down": LinkSpec(loss=1.0)}, wait=0.2)
+    assert [a.endpoint for a in acks] == ["physical/air.1/down"]
+    assert links["air.1"].spec == LinkSpec(loss=1.0) and links["air.0"].spec == LinkSpec()
+    acks = client.set("air", {"down": LinkSpec(delay=2.0)}, wait=0.2)
+    assert [a.endpoint for a in acks] == ["physical/air.0/down", "physical/air.1/down"]
+    assert all(l.spec == LinkSpec(delay=2.0) for l in links.values())
+    assert len(client.clear("air", wait=0.2)) == 2 and all(l.spec == LinkSpec() for l in links.values())
+    for bad in ("air.01", "air.64", "air.x", "air."):
+        assert not keys.is_link(bad)
+        MemoryTransport(bus).publish(keys.link_control("cf", bad), encode(LinkControl(link=bad, spec={})))
+    assert agent.gate.rejected()["invalid"] == 4
+    agent.close()
+
+
+def test_a_per_dbs_link_beyond_the_fleet_is_refused_naming_the_key(tmp_path):
+    from physical.scenario import ScenarioError, load
+
+    p = fleet_scenario(tmp_path, "fl2", '\n[links."air.2".down]\nloss = 1.0\n')
+    with pytest.raises(ScenarioError, match=r'links\.air\.2: the fleet has 2 DBSs'):
+        load(p)
+    assert keys.air_link(0, 1) == "air" and keys.air_link(1, 3) == "air.1"
+
+
+def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkeypatch):
+    """claimed(): a cluster another DBS's telemetry says it visited, or that the twin sent another
+    DBS to and that DBS reaches first; nothing else (no intent is there to read: twin role).
+    Each DBS has its own learner, store and state directory; a telemetry on DBS 1's key that
+    names DBS 0 is refused, not taken for DBS 0's."""
+    import dataclasses
+
+    from bridge.messages import Telemetry
+    from learning.gail import GAILConfig
+    from physical.scenario import load
+    from twin.process import TwinProcess
+
+    monkeypatch.setenv("DRONETWIN_KEY", KEY)
+    sc = load(fleet_scenario(tmp_path, "fl3"), role="twin")
+    assert sc.intent is None
+    cfg = GAILConfig()
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=200, train_worlds=16))
+    tw = TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "state", lockstep=False,
+                     config=cfg, echo=lambda s: None)
+    try:
+        assert [L.index for L in tw.learners] == [0, 1] and tw.learners[1].trainer.dbs == 1
+        assert [L.dir.name for L in tw.learners] == ["dbs0", "dbs1"]
+        assert [L.up.name for L in tw.learners] == ["air.0", "air.1"]
+        C = sc.clusters.count
+        far = np.full(C, 1e9)
+        assert not tw.claimed(0, 0, far).any()
+        tel = Telemetry(dbs=1, flight=0, step=1, node=3, x=0.0, y=0.0, energy_used_j=1.0, energy_return_j=1.0,
+                        t_decide=100.0, visited=[0, 0, 1, 0, 0], served=[0.0] * C)
+        tw._on_telemetry(tw.learners[1])("k", tel)
+        tw._heading[(0, 1)] = (3, 500.0)
+        assert tw.claimed(0, 0, far).tolist() == [False, False, True, True, False]
+        near = far.copy()
+        near[3] = 400.0  # DBS 0 would be there first: not left to DBS 1
+        assert tw.claimed(0, 0, near).tolist() == [False, False, True, False, False]
+        assert not tw.claimed(0, 1, far).any()  # DBS 1's own visits and heading do not bind it
+        assert not tw.claimed(1, 0, far).any()  # another flight's do not either
+        crossed = dataclasses.replace(tel, dbs=0, step=2)
+        tw._on_telemetry(tw.learners[1])("k", crossed)
+        assert tw.learners[1].up.gate.rejected()["invalid"] == 1 and (0, 2) not in tw.learners[0].pending
+        tw._forget_fleet_before(1)
+        assert not tw.claimed(0, 0, far).any()
+    finally:
+        tw.close()
+
+
+def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
+    """``python -m experiments fleet --quick``: every method on the same worlds per fleet size,
+    the joint plan never below the independent plans, the twin's runs on the twin and the
+    onboard ones on their PPOs, a figure, a report section with the aims."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "experiments", "fleet", "--quick", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    nums = json.loads((out / "fleet" / "numbers.json").read_text())
+    assert nums["sizes"] == [1, 2] and (out / "fleet" / "fleet.png").stat().st_size > 10_000
+    rows = (out / "fleet" / "flights.csv").read_text().splitlines()[1:]
+    assert len(rows) == 2 * len(nums["seeds"]) * 6 * nums["flights"]
+    by = {}
+    for row in rows:
+        n, s, m, i, w, u = row.split(",")[:6]
+        by.setdefault((n, s, i), {})[m] = (w, float(u))
+    for per in by.values():
+        assert len({w for w, _ in per.values()}) == 1  # one world for every method
+        assert per["joint"][1] >= per["independent"][1] - 1e-9
+    for n in ("1", "2"):
+        assert nums["decisions"][f"{n}/twin"][0] > 0 and nums["decisions"][f"{n}/ppo"][0] == 0
+        for m in ("joint", "independent"):  # a fleet of one: the plans are the solo optimum
+            if n == "1":
+                assert nums["over_joint"][n]["independent"][0] == pytest.approx(1.0)
+    assert "2" in nums["aims"] and "## A fleet, live" in (out / "report.md").read_text()
