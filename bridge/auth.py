@@ -47,8 +47,8 @@ import threading
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-from .errors import (AuthError, ConfigError, DecodeError, ReplayError, StaleError, UnknownKeyError, UnsignedError,
-                     WrongSourceError, BadTagError)
+from .errors import (AuthError, ConfigError, DecodeError, InvalidError, ReplayError, StaleError, UnknownKeyError,
+                     UnsignedError, WrongSourceError, BadTagError)
 from .messages import TAG_LEN, Actuation, Envelope, Limits, Message, open_envelope
 
 MIN_KEY_LEN = 16
@@ -251,16 +251,20 @@ class Gate:
         self._windows: dict[str, _Window] = {}
 
     def open(self, payload: bytes, accept: Iterable[str] | None = None,
-             unsigned_ok: Callable[[Message], bool] | None = None) -> Message | None:
+             unsigned_ok: Callable[[Message], bool] | None = None,
+             rule: Callable[[Message], bool] | None = None) -> Message | None:
         """The message, if ``payload`` passes every check for key ids ``accept``; else None
         (counted).  ``accept`` None: any key this gate's ring holds.  ``unsigned_ok(msg)``: an
         unsigned message for which it is true passes without a tag (a tag, if there, must
-        still be right)."""
+        still be right).  ``rule(msg)``: the key expression's own rule (e.g. a fleet's DBS id
+        must be its key's); false is refused as ``invalid``."""
         try:
             env = open_envelope(payload)
             if self.keys is not None and not (not env.tag and unsigned_ok is not None and unsigned_ok(env.msg)):
                 self.keys.verify(env, self.keys.kids() if accept is None else accept)
             msg = env.msg.validate(self.limits)
+            if rule is not None and not rule(msg):
+                raise InvalidError(f"{msg.kind}: not allowed on this key")
         except (DecodeError, AuthError) as exc:
             self.count_refusal(exc.reason)
             return None

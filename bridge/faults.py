@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from .errors import ConfigError
-from .keys import DIRECTIONS, LINKS, chunk, is_link
+from .keys import DIRECTIONS, LINKS, chunk, family, is_link
 from .messages import REGISTRY
 
 DELAY_DISTS = ("constant", "uniform", "normal", "pareto")
@@ -279,7 +279,9 @@ def parse_links(table: Mapping[str, Any], where: str = "links",
     """Parse the scenario's ``[links]`` table: name -> direction -> LinkSpec.
 
     Links not named in the table are absent (callers use ``LinkSpec()`` = perfect link).
-    With ``known`` set, an unknown link name is a ConfigError with a did-you-mean.
+    With ``known`` set, an unknown link name is a ConfigError with a did-you-mean.  A fleet
+    member's air link (``air.<id>``) is its table laid over ``[links.air]``'s, table by table
+    (what it does not name is ``air``'s).
     """
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
@@ -291,7 +293,19 @@ def parse_links(table: Mapping[str, Any], where: str = "links",
             chunk(name, "link name", wildcard=False)
         except ValueError as exc:
             raise ConfigError(f"{where}.{name}: {exc}") from None
+        fam = family(name)
+        if fam != name and isinstance(sub, Mapping) and isinstance(table.get(fam), Mapping):
+            sub = _layer(table[fam], sub)
         out[name] = parse_link(name, sub, f"{where}.{name}")
+    return out
+
+
+def _layer(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict:
+    """``over`` laid over ``base``: a table in both is merged (``over``'s keys win), any other
+    value of ``over`` replaces ``base``'s."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _layer(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
     return out
 
 

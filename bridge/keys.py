@@ -33,7 +33,9 @@ LINKS = ("sensing", "backhaul", "air")
 #: the link of each DBS of a fleet to the twin: ``air`` for a fleet of one, ``air.<id>`` in a
 #: larger fleet (:func:`air_link`); a link command for ``air`` reaches every DBS's
 AIR_FAMILY = "air"
-MAX_FLEET = 64
+#: the largest fleet (the scenario's ``fleet.size`` bound; a lockstep barrier message carries
+#: at most 16 links' counts: backhaul and one air link per DBS fit)
+MAX_FLEET = 8
 
 
 def air_link(dbs_id: int, fleet_size: int = 1) -> str:
@@ -48,8 +50,7 @@ def is_link(name: object) -> bool:
     if name in LINKS:
         return True
     head, _, tail = name.partition(".")
-    return head == AIR_FAMILY and tail.isdigit() and tail.isascii() and len(tail) <= 2 and int(tail) < MAX_FLEET \
-        and str(int(tail)) == tail
+    return head == AIR_FAMILY and tail.isascii() and tail.isdigit() and len(tail) == 1 and int(tail) < MAX_FLEET
 
 
 def family(name: str) -> str:

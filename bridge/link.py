@@ -310,10 +310,10 @@ class FaultyLink:
 
     # ------------------------------------------------------------------ receiving
     def subscribe(self, keyexpr: str, callback: Callable[[str, Message], object],
-                  accept: Iterable[str] | None = None) -> Any:
+                  accept: Iterable[str] | None = None, rule: Callable[[Message], bool] | None = None) -> Any:
         """Check what arrives on ``keyexpr`` (the link's :class:`~bridge.auth.Gate`, for the key
-        ids ``accept``: None means any the link's ring holds) and call ``callback(key, msg)``
-        with what passes.
+        ids ``accept``: None means any the link's ring holds; ``rule``: the key's own rule, see
+        :meth:`~bridge.auth.Gate.open`) and call ``callback(key, msg)`` with what passes.
 
         Nothing escapes: refusals are counted by cause, callback exceptions are counted
         (``callback_errors``).
@@ -323,7 +323,7 @@ class FaultyLink:
         accept = None if accept is None else tuple(accept)
 
         def on_payload(key: str, payload: bytes) -> None:
-            msg = self.gate.open(payload, accept)
+            msg = self.gate.open(payload, accept, rule=rule)
             if msg is None:
                 return
             with self._lock:

@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 import msgpack
 
 from .errors import ChecksumError, DecodeError, InvalidError, OversizeError, SchemaError
+from .keys import MAX_FLEET
 
 SCHEMA_VERSION = 2
 CRC_TRAILER = b"\xa3crc\xc4\x04"
@@ -170,8 +171,8 @@ class Limits:
     """Length of a demonstration's observation vector."""
     n_stations: int | None = None
     """Wind stations 0..n-1."""
-    n_dbs: int = 1
-    """DBS ids 0..n-1."""
+    n_dbs: int = MAX_FLEET
+    """DBS ids 0..n-1 (default: the largest fleet a scenario may have)."""
     area_m: float | None = None
     """Side of the service area: positions within [-area, 2 area]."""
     max_list: int = 100_000

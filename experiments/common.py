@@ -303,7 +303,7 @@ class Context:
         shutil.rmtree(d, ignore_errors=True)
         shutil.copytree(src, d)
         meta = json.loads((d / "meta.json").read_text())
-        for k in ("policy", "ckpt_dir"):  # paths inside the copied directory
+        for k in ("policy", "ckpt_dir", "state"):  # paths inside the copied directory
             if k in meta:
                 meta[k] = str(d / Path(meta[k]).resolve().relative_to(src.resolve()))
         (d / "meta.json").write_text(json.dumps(meta))

@@ -6,8 +6,9 @@ and how often a DBS arrives at a cluster another had served before in that fligh
 Methods, on the same worlds per fleet size and seed:
 
 =================  ================================================================================
-``joint``          the joint plan with perfect knowledge and every intent (coordinate-wise best
-                   response, :func:`physical.fleet.solve_best_response`; offline on the flown worlds)
+``joint``          the joint plan with perfect knowledge and every intent, offline on the flown worlds:
+                   exact up to 2 DBSs (:func:`physical.fleet.solve_joint`), else coordinate-wise
+                   best response (:func:`physical.fleet.solve_best_response`)
 ``independent``    each DBS's own exact plan with perfect knowledge, flown together (no coordination)
 ``ppo``            independent onboard PPO, one per DBS (trained alone on its own reward, from its
                    origin), ``sensing`` link perfect
@@ -33,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from .common import Context, legend_below, plt, save, write_csv
-from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, paired_ratio, run_live, run_method, seed_ci, \
-    write_json, write_scenario
+from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, mean_ci, run_live, run_method, seed_ci, \
+    seed_ratio, write_json, write_scenario
 
 NAME = "fleet"
 FLEET4 = ROOT / "scenarios" / "fleet4.toml"
@@ -43,6 +44,8 @@ METHODS = ("joint", "independent") + LIVE
 LABELS = {"joint": "joint plan (perfect knowledge)", "independent": "independent exact plans",
           "ppo": "independent PPO", "ppo_delayed": "independent PPO, delayed sensing",
           "twin": "twin, coordinated", "twin_alone": "twin, not coordinated"}
+#: the joint plan is exact (enumerated) up to this many DBSs, best response above
+EXACT_UP_TO = 2
 #: the harness's method (its sensing link, its model's perception) each live method flies as
 AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed"}
 
@@ -118,7 +121,7 @@ def live_unit(ctx: Context, call: dict) -> dict:
 def plan_unit(ctx: Context, call: dict) -> dict:
     """A unit: the joint and the independent plans of a fleet of ``n`` on the given worlds."""
     from physical.core import Batch
-    from physical.fleet import Fleet, Plans, fly, solve_best_response, solve_independent
+    from physical.fleet import Fleet, Plans, fly, solve_best_response, solve_independent, solve_joint
     from physical.scenario import load
     from physical.world import View, make_world
 
@@ -126,7 +129,8 @@ def plan_unit(ctx: Context, call: dict) -> dict:
     out = {k: [] for m in ("joint", "independent") for k in (m, f"{m}_per_dbs", f"{m}_twice")}
     for seed in call["world_seeds"]:
         fleet = Fleet.from_scenario(sc, Batch.stack([View.truth(make_world(sc, seed))]))
-        for name, plan in (("joint", solve_best_response(fleet)), ("independent", solve_independent(fleet))):
+        joint = solve_joint(fleet) if call["n"] <= EXACT_UP_TO else solve_best_response(fleet)
+        for name, plan in (("joint", joint), ("independent", solve_independent(fleet))):
             out[name].append(plan.total)
             out[f"{name}_per_dbs"].append(list(plan.utilities))
             out[f"{name}_twice"].append(int(fly(fleet, [Plans([s]) for s in plan.sequences]).twice()[0]))
@@ -144,8 +148,10 @@ def run(ctx: Context) -> dict:
     twins = dict(zip(seeds, ctx.map(twin_unit, [{"seed": s} for s in seeds], f"{NAME}: the twin's learners")))
     calls = [{"n": n, "seed": s, "method": m, "twin": twins[s] if m.startswith("twin") else None,
               "ppo": [models[(d, s, "live" if m == "ppo" else "delayed")] for d in range(n)]}
-             for n in ns for s in seeds for m in LIVE]
+             for n in ns for s in seeds for m in LIVE if not (n == 1 and m == "twin_alone")]
     got = dict(zip([(c["n"], c["seed"], c["method"]) for c in calls], ctx.map(live_unit, calls, f"{NAME}: live")))
+    for s in seeds:  # one DBS: nothing to coordinate, the same run
+        got[(1, s, "twin_alone")] = got[(1, s, "twin")]
     plans = dict(zip([(n, s) for n in ns for s in seeds],
                      ctx.map(plan_unit, [{"n": n, "world_seeds": got[(n, s, "twin")]["world_seeds"]}
                                          for n in ns for s in seeds], f"{NAME}: plans")))
@@ -172,19 +178,23 @@ def run(ctx: Context) -> dict:
                for i, (w, u, pd) in enumerate(zip(got[(n, s, "twin")]["world_seeds"], us, pds))])
     nums = {"scenario": "scenarios/fleet4.toml", "sizes": list(ns), "seeds": list(seeds), "flights": sz.flights,
             "mean": {}, "per_dbs": {}, "over_joint": {}, "twice": {}, "twin_over_ppo_delayed": {}, "twin_over_ppo": {},
-            "coordination_gain": {}}
+            "coordination_gain": {}, "gain_over_alone": {}, "exact_up_to": EXACT_UP_TO}
+    u = {(n, m): [np.asarray(r[0], float) for r in per[(n, m)]] for n in ns for m in METHODS}  # per seed
     for n in ns:
         k = str(n)
-        flat = {m: np.concatenate([np.asarray(r[0], float) for r in per[(n, m)]]) for m in METHODS}
-        nums["mean"][k] = {m: seed_ci([np.asarray(r[0], float) for r in per[(n, m)]]) for m in METHODS}
+        nums["mean"][k] = {m: seed_ci(u[(n, m)]) for m in METHODS}
         nums["per_dbs"][k] = {m: [float(np.mean([x[dd] for r in per[(n, m)] for x in r[1]])) for dd in range(n)]
                               for m in METHODS}
-        nums["over_joint"][k] = {m: paired_ratio(flat[m], flat["joint"]) for m in METHODS if m != "joint"}
+        nums["over_joint"][k] = {m: seed_ratio(u[(n, m)], u[(n, "joint")]) for m in METHODS if m != "joint"}
         nums["twice"][k] = {m: bootstrap_ci(np.concatenate([np.asarray(r[2], float) for r in per[(n, m)]]))
                             for m in METHODS}
-        nums["twin_over_ppo_delayed"][k] = paired_ratio(flat["twin"], flat["ppo_delayed"])
-        nums["twin_over_ppo"][k] = paired_ratio(flat["twin"], flat["ppo"])
-        nums["coordination_gain"][k] = paired_ratio(flat["twin"], flat["twin_alone"])
+        nums["twin_over_ppo_delayed"][k] = seed_ratio(u[(n, "twin")], u[(n, "ppo_delayed")])
+        nums["twin_over_ppo"][k] = seed_ratio(u[(n, "twin")], u[(n, "ppo")])
+        nums["coordination_gain"][k] = seed_ratio(u[(n, "twin")], u[(n, "twin_alone")])
+        # the twin's gain over onboard PPO (delayed) at n DBSs less its gain with one DBS alone, on
+        # the same worlds (each seed flies the same world seeds at every fleet size)
+        nums["gain_over_alone"][k] = gain_difference(u[(n, "twin")], u[(n, "ppo_delayed")], u[(1, "twin")],
+                                                     u[(1, "ppo_delayed")])
     nums["decisions"] = {f"{n}/{m}": [sum(got[(n, s, m)]["twin_decisions"] for s in seeds),
                                       sum(got[(n, s, m)]["onboard_decisions"] for s in seeds)]
                          for n in ns for m in LIVE}
@@ -196,20 +206,31 @@ def run(ctx: Context) -> dict:
     return nums
 
 
+def gain_difference(tw_n, pd_n, tw_1, pd_1) -> tuple[float, float, float]:
+    """(twin / PPO delayed at n DBSs) - (the same with one DBS), per seed then t across seeds
+    (3 or more), else a bootstrap resampling the flights, which fly the same worlds at both sizes."""
+    ratio = lambda a, b: float(np.mean(a) / max(np.mean(b), 1e-12))  # noqa: E731
+    if len(tw_n) >= 3:
+        return mean_ci([ratio(a, b) - ratio(c, d) for a, b, c, d in zip(tw_n, pd_n, tw_1, pd_1)])
+    a, b, c, d = (np.concatenate(x) for x in (tw_n, pd_n, tw_1, pd_1))
+    return bootstrap_ci(np.arange(len(a)), lambda i: ratio(a[i.astype(int)], b[i.astype(int)])
+                        - ratio(c[i.astype(int)], d[i.astype(int)]))
+
+
 def verdicts(nums: dict) -> dict:
-    """The issue's aims, read from the numbers: with 2-3 DBSs the coordinated twin within 10% of
-    the joint plan (the interval's lower end at 0.9 or above), and ahead of independent onboard
-    PPO (delayed sensing, the onboard alternative) by more than with one DBS alone."""
+    """The issue's aims, read from the numbers and their intervals: with 2-3 DBSs the coordinated
+    twin within 10% of the joint plan (the interval of twin / joint at or above 0.9), and ahead of
+    independent onboard PPO (delayed sensing, the onboard alternative) by more than with one DBS
+    alone (the interval of the difference of the two gains above 0)."""
     out = {}
-    one = nums["twin_over_ppo_delayed"].get("1")
     for k in ("2", "3"):
         if k not in nums["over_joint"]:
             continue
         r = nums["over_joint"][k]["twin"]
-        g = nums["twin_over_ppo_delayed"][k]
+        g = nums["gain_over_alone"][k]
         out[k] = {"within_10pct_of_joint": bool(r[1] >= 0.9), "twin_over_joint": r,
-                  "ahead_of_ppo_more_than_alone": None if one is None else bool(g[0] > one[0]),
-                  "twin_over_ppo_delayed": g, "alone": one}
+                  "ahead_of_ppo_more_than_alone": bool(g[1] > 0), "gain_over_alone": g,
+                  "twin_over_ppo_delayed": nums["twin_over_ppo_delayed"][k], "alone": nums["twin_over_ppo_delayed"]["1"]}
     return out
 
 
@@ -217,6 +238,9 @@ def section(nums: dict) -> str:
     ns = nums["sizes"]
     lines = [f"## A fleet, live (scenarios/fleet4.toml's first 1..{max(ns)} DBSs; seeds {nums['seeds']}, "
              f"{nums['flights']} live flights per fleet size, seed and method)", "",
+             f"The joint plan is exact up to {nums['exact_up_to']} DBSs, coordinate-wise best response above. "
+             "Ratios are on the same worlds: per seed, then t across seeds (3 or more; else a bootstrap over "
+             "the flights). With one DBS the twin has nothing to coordinate: its two columns are one run.", "",
              f"![fleet]({NAME}/fleet.png)", "",
              "Mean fleet utility (the sum over the DBSs of each one's utility under its own intent), 95% intervals:", "",
              "| DBSs | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
@@ -238,8 +262,8 @@ def section(nums: dict) -> str:
     for k, a in nums["aims"].items():
         lines.append(f"- {k} DBSs: twin / joint {fmt_ci(a['twin_over_joint'])}: "
                      f"{'met' if a['within_10pct_of_joint'] else 'not met'}; twin / PPO delayed "
-                     f"{fmt_ci(a['twin_over_ppo_delayed'])} against {fmt_ci(a['alone'])} alone: "
-                     f"{'met' if a['ahead_of_ppo_more_than_alone'] else 'not met'}.")
+                     f"{fmt_ci(a['twin_over_ppo_delayed'])} against {fmt_ci(a['alone'])} alone, difference "
+                     f"{fmt_ci(a['gain_over_alone'])}: {'met' if a['ahead_of_ppo_more_than_alone'] else 'not met'}.")
     lines += ["", f"Decisions (twin, onboard) per fleet size and method: {json.dumps(nums['decisions'])}. "
               f"Every flight: `{NAME}/flights.csv`.", ""]
     return "\n".join(lines)

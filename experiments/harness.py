@@ -302,16 +302,15 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
                              coordinate=twin.coordinate)
             if on_twin is not None:
                 on_twin(tw)
-            if twin.warmup_epochs > 0 and twin.max_epochs:
-                trained = progress_bar(total=twin.max_epochs, desc="twin GAIL", unit="epoch")
-                train_epoch = tw.trainer.train_epoch
+            if twin.warmup_epochs > 0 and twin.max_epochs:  # every learner's epochs (one per DBS)
+                trained = progress_bar(total=twin.max_epochs * len(tw.learners), desc="twin GAIL", unit="epoch")
+                for L in tw.learners:
+                    def counted(train_epoch=L.trainer.train_epoch):
+                        m = train_epoch()
+                        trained.update()
+                        return m
 
-                def counted_epoch():
-                    m = train_epoch()
-                    trained.update()
-                    return m
-
-                tw.trainer.train_epoch = counted_epoch
+                    L.trainer.train_epoch = counted
             th = threading.Thread(target=tw.run, args=(stop,), name="twin", daemon=True)
             th.start()
             if not alive.wait(30):
@@ -326,10 +325,11 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
         flown.close()
         if trained is not None:
             trained.close()
-        if tw is not None:
-            res.twin_epochs, res.twin_demos = tw.trainer.epoch, len(tw.trainer.demos)
+        if tw is not None:  # a fleet's: its least trained learner's
+            res.twin_epochs = min(L.trainer.epoch for L in tw.learners)
+            res.twin_demos = min(len(L.trainer.demos) for L in tw.learners)
             res.actuations = tw.counters["actuations"]
-            if checkpoint and tw.trainer.epoch > 0:
+            if checkpoint and res.twin_epochs > 0:
                 tw.checkpoint()
             tw.close()
         if phys is not None:
@@ -388,7 +388,9 @@ def run_method(method: str, base_scenario: str | Path, out_dir: Path, flights: i
         "twin": None if twin is None else repr(twin), "historical": int(historical), "delay": delay,
         "noise": noise, "extra_tables": extra_tables, "events": events,
         "inputs": [_stamp(ppo_policy), _stamp(None if twin is None or twin.restore_from is None
-                                              else Path(twin.restore_from) / "checkpoint.pt")]}, default=str))
+                                              else Path(twin.restore_from) / "checkpoint.pt")]
+        + ([_stamp(sorted(str(p) for p in Path(twin.restore_fleet).glob("dbs*/ckpt/checkpoint.pt")))]
+           if twin is not None and twin.restore_fleet is not None else [])}, default=str))
     cache = out_dir / "result.json"
     if cache.is_file():
         try:
@@ -563,6 +565,17 @@ def seed_ci(per_seed: list) -> tuple[float, float, float]:
     if len(per_seed) >= 3:
         return mean_ci([x.mean() for x in per_seed])
     return mean_ci(np.concatenate(per_seed))
+
+
+def seed_ratio(num_per_seed: list, den_per_seed: list) -> tuple[float, float, float]:
+    """mean(num) / mean(den) on the same worlds with a 95% interval: t across training seeds
+    (each seed's ratio of its flights' means) when there are at least 3 seeds, else the paired
+    bootstrap over the pooled flights (:func:`paired_ratio`), as :func:`seed_ci` does for means."""
+    num = [np.asarray(x, float) for x in num_per_seed]
+    den = [np.asarray(x, float) for x in den_per_seed]
+    if len(num) >= 3:
+        return mean_ci([a.mean() / max(b.mean(), 1e-12) for a, b in zip(num, den)])
+    return paired_ratio(np.concatenate(num), np.concatenate(den))
 
 
 def bootstrap_ci(x, fn=np.mean, n: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:

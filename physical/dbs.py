@@ -181,8 +181,9 @@ class Flight:
         """At :attr:`arrive_at`: serve what is left there, reach the next decision point."""
         self.sim.reach(self.dbs, [0])
         self.arrive_at = np.inf
-        if self.done:  # the energy guard sent it home from where it decided
+        if self.done:  # the energy guard sent it home from where it decided (a fleet's rare case)
             self.phase, self.decide_at = "done", np.inf
+            self.decisions[-1].overridden = True
         else:
             self.phase, self.decide_at = "deciding", float(self.sim.states[self.dbs].t[0])
 

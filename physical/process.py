@@ -57,9 +57,9 @@ log = logging.getLogger("physical")
 
 def link_spec(sc: Scenario, name: str, direction: str):
     """The scenario's spec of a link direction; a fleet member's air link (``air.<id>``) has
-    its own (``[links."air.<id>"]``) where the scenario gives one, else the ``[links.air]`` one."""
-    own = sc.links.get(name, {})
-    return own[direction] if direction in own else sc.links.get(keys.family(name), {}).get(direction)
+    its own (``[links."air.<id>"]``, laid over ``[links.air]``) where the scenario gives one,
+    else the ``[links.air]`` one."""
+    return (sc.links.get(name) or sc.links.get(keys.family(name), {})).get(direction)
 
 
 class StartError(Exception):
@@ -174,19 +174,22 @@ def limits_of(sc: Scenario) -> Limits:
                   area_m=sc.area.size_m, n_dbs=sc.fleet.size)
 
 
+def own_dbs(d: int) -> Callable[[Any], bool]:
+    """The rule of DBS d's keys (``dronetwin/<fleet>/dbs/<d>/...``): a message there names DBS d."""
+    return lambda msg: getattr(msg, "dbs", d) == d
+
+
 class Member:
     """One DBS of the fleet as a process sees it: its id, its air link (``air``, or ``air.<id>``
     in a fleet: :func:`bridge.keys.air_link`) and where it flies from (origin, battery;
     :func:`physical.fleet.member`)."""
 
-    def __init__(self, sc: Scenario, d: int, make_link: Callable[[str, str, int], FaultyLink], first: int,
-                 ident: int | None = None):
+    def __init__(self, sc: Scenario, d: int, make_link: Callable[[str, str, int], FaultyLink], first: int):
         """``make_link(name, direction, seed index)``; DBS d's links take indices ``first``,
         ``first + 1`` (plus 1000 d, so no two DBSs draw the same faults)."""
         from .fleet import member
 
-        self.index = d
-        self.id = d if ident is None else ident
+        self.index = self.id = d
         self.origin, self.battery_j, self.weights = member(sc, d)
         name = keys.air_link(d, sc.fleet.size)
         self.up = make_link(name, "up", first + 1000 * d)
@@ -203,7 +206,7 @@ class PhysicalProcess:
     """The physical side.  ``run()`` flies every flight and returns their summaries."""
 
     def __init__(self, sc: Scenario, transport: Any, clock: Any, out_dir: str | Path, onboard=None,
-                 lockstep: bool = True, twin_present: Callable[[], bool] | None = None, dbs: int = 0,
+                 lockstep: bool = True, twin_present: Callable[[], bool] | None = None,
                  flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print,
                  keys_: KeyRing | None = None, on_twin: Callable[[bool, str], None] | None = None):
         """``keys_``: the process's KeyRing (default: :func:`keyring` of the scenario).  The twin
@@ -212,10 +215,8 @@ class PhysicalProcess:
         if sc.intent is None:
             raise ValueError("the physical process needs the physical-role scenario (the intent)")
         self.sc, self.transport, self.clock = sc, transport, clock
-        self.fleet, self.dbs = sc.scenario.fleet, dbs
+        self.fleet = sc.scenario.fleet
         self.weights = np.asarray(sc.intent.weights, dtype=float)
-        if sc.fleet.size > 1 and dbs:
-            raise ValueError("a fleet's DBSs are numbered 0..size-1: no dbs id to give")
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.echo = echo
@@ -230,8 +231,8 @@ class PhysicalProcess:
         self.sense = mk("sensing", "up", 1, "sensing")  # the sensors to the DBSs' own perception
         self.back = mk("backhaul", "up", 2, "physical")
         # each DBS's air link: telemetry and demonstrations up, the twin's actuations down (received)
-        self.members = [Member(sc, d, lambda n, di, i: mk(n, di, i, "physical" if di == "up" else None), 3,
-                               ident=dbs if sc.fleet.size == 1 else None) for d in range(sc.fleet.size)]
+        self.members = [Member(sc, d, lambda n, di, i: mk(n, di, i, "physical" if di == "up" else None), 3)
+                        for d in range(sc.fleet.size)]
         self.air_up, self.air_down = self.members[0].up, self.members[0].down
         self.links = [self.sense, self.back] + [l for m in self.members for l in (m.up, m.down)]
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock, alive=False,
@@ -251,7 +252,8 @@ class PhysicalProcess:
         self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing, accept=("sensing",))
         for m in self.members:  # each DBS takes only its own actuations, on its own link
             m.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=m.down.gate)
-            m.down.subscribe(keys.actuation(self.fleet, m.id), self._on_actuation(m), accept=("twin",))
+            m.down.subscribe(keys.actuation(self.fleet, m.id), self._on_actuation(m), accept=("twin",),
+                             rule=own_dbs(m.id))
         self.verifier = self.members[0].verifier
         self.presence = Presence(transport, self.fleet, "physical", "twin", clock,
                                  "lockstep" if lockstep else "realtime", ring, on_change=on_twin,
@@ -280,22 +282,14 @@ class PhysicalProcess:
                                          msg.sizes_bits)
 
     def _on_actuation(self, m: Member) -> Callable[[str, Any], None]:
-        """DBS m's receiver: an actuation naming another DBS than its key's is refused
-        (``invalid``); then the freshness rules (:class:`bridge.auth.ActuationRules`)."""
+        """DBS m's receiver, after its gate (an actuation naming another DBS than its key's is
+        refused there, :func:`own_dbs`): the freshness rules (:class:`bridge.auth.ActuationRules`)."""
         def keep(key: str, msg: Any) -> None:
             with self._lock:
                 self._inbox[(m.id, msg.flight, msg.step)] = msg
                 self.counters["actuations"] += 1
 
-        fresh = m.verifier.guard(keep)
-
-        def on(key: str, msg: Any) -> None:
-            if getattr(msg, "dbs", m.id) != m.id:
-                m.down.gate.count_refusal("invalid")
-                return
-            fresh(key, msg)
-
-        return on
+        return m.verifier.guard(keep)
 
     def _take_actuation(self, m: Member, flight: int, step: int):
         with self._lock:
@@ -437,16 +431,32 @@ class PhysicalProcess:
                     for f, m in zip(fs, self.members):
                         self._telemetry(f, m)
                     telemetry_at = None
-                targets = [next_report, telemetry_at]
-                for f, m in zip(fs, self.members):  # same instant: the lower DBS first (physical.fleet)
-                    if f.phase == "enroute" and now_local >= f.arrive_at - 1e-9:
+                for f in fs:
+                    if f.phase == "pre" and now_local >= -1e-9:
+                        f.phase = "deciding"
+                # the events due, the earliest first (the same instant: the lower DBS first, as
+                # in physical.fleet; with the realtime clock several may be due at one wake-up);
+                # an arrival may make a decision due at once; a decision waiting for its
+                # actuation is tried once per step
+                tried: set = set()
+                while True:
+                    due = [(f.arrive_at, i, 0) for i, f in enumerate(fs)
+                           if f.phase == "enroute" and now_local >= f.arrive_at - 1e-9]
+                    due += [(f.decide_at, i, 1) for i, f in enumerate(fs)
+                            if f.phase == "deciding" and i not in tried and now_local >= f.decide_at - 1e-9]
+                    if not due:
+                        break
+                    _, i, decision = min(due)
+                    f, m = fs[i], self.members[i]
+                    if not decision:
                         f.arrived()
                         if not f.done:
                             self._telemetry(f, m)
-                    if f.phase == "pre" and now_local >= -1e-9:
-                        f.phase = "deciding"
-                    if f.phase == "deciding" and now_local >= f.decide_at - 1e-9:
+                    else:
+                        tried.add(i)
                         self._decide(f, m, now_local)
+                targets = [next_report, telemetry_at]
+                for f in fs:
                     targets += [f.arrive_at, f.decide_at]
                     if f.phase == "deciding":
                         targets.append(f.decide_at - f.waited + lv.actuation_timeout_s)

@@ -462,8 +462,8 @@ def parse(text: str, file: str | Path = "<string>", role: str = "physical") -> S
     raw_links = doc.get("links", {})
     links = _parse_links(file, raw_links)
     size = sections["fleet"].size
-    for name in links:  # a fleet member's own air link: air.<id>, id < fleet.size
-        if name.startswith("air.") and int(name[4:]) >= size:
+    for name in links:  # a fleet member's own air link: air.<id>, id < fleet.size, only in a fleet
+        if name.startswith("air.") and (size == 1 or int(name[4:]) >= size):
             raise ScenarioError(file, f"links.{name}", f"the fleet has {size} DBS{'s' if size > 1 else ''} "
                                 f"(air.0 .. air.{size - 1})" if size > 1 else "a fleet of one has the link air only")
     intent = None

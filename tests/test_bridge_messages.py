@@ -137,7 +137,7 @@ def test_keys():
     assert keys.matches("a/**/b", "a/b") and not keys.matches("a/*", "a")
 
 
-LIMITS = Limits(n_clusters=5, n_users=52, obs_dim=4, n_stations=16, area_m=20000.0)
+LIMITS = Limits(n_clusters=5, n_users=52, obs_dim=4, n_stations=16, area_m=20000.0, n_dbs=1)  # a fleet of one
 
 
 @pytest.mark.parametrize("msg, field", [
@@ -168,6 +168,15 @@ LIMITS = Limits(n_clusters=5, n_users=52, obs_dim=4, n_stations=16, area_m=20000
 def test_validate_names_the_field_out_of_range(msg, field):
     with pytest.raises(InvalidError, match=f"{msg.kind}.{field}"):
         decode(encode(msg)).validate(LIMITS)
+
+
+def test_without_a_scenario_a_dbs_id_is_held_to_the_largest_fleet():
+    """A tool that knows no scenario (``bridge record``'s derived channels) takes every DBS of any
+    fleet a scenario may have, and no more."""
+    tel = lambda d: Telemetry(d, 0, 0, 1, 0.0, 0.0, 0.0, 0.0, visited=[0] * 5, served=[0.0] * 5)  # noqa: E731
+    assert decode(encode(tel(7))).validate(None).dbs == 7
+    with pytest.raises(InvalidError, match="telemetry.dbs"):
+        decode(encode(tel(8))).validate(None)
 
 
 def test_valid_samples_pass_validation():

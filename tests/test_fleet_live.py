@@ -126,7 +126,7 @@ def test_a_link_command_for_air_reaches_every_dbs_and_air_id_one():
     assert [a.endpoint for a in acks] == ["physical/air.0/down", "physical/air.1/down"]
     assert all(l.spec == LinkSpec(delay=2.0) for l in links.values())
     assert len(client.clear("air", wait=0.2)) == 2 and all(l.spec == LinkSpec() for l in links.values())
-    for bad in ("air.01", "air.64", "air.x", "air."):
+    for bad in ("air.01", "air.8", "air.x", "air."):
         assert not keys.is_link(bad)
         MemoryTransport(bus).publish(keys.link_control("cf", bad), encode(LinkControl(link=bad, spec={})))
     assert agent.gate.rejected()["invalid"] == 4
@@ -140,13 +140,17 @@ def test_a_per_dbs_link_beyond_the_fleet_is_refused_naming_the_key(tmp_path):
     with pytest.raises(ScenarioError, match=r'links\.air\.2: the fleet has 2 DBSs'):
         load(p)
     assert keys.air_link(0, 1) == "air" and keys.air_link(1, 3) == "air.1"
+    one = tmp_path / "one.toml"  # a fleet of one has the link air only
+    one.write_text(f'[scenario]\nextends = "{ROOT / "scenarios" / "paper.toml"}"\n[links."air.0".down]\nloss = 1.0\n')
+    with pytest.raises(ScenarioError, match=r"links\.air\.0: a fleet of one has the link air only"):
+        load(one)
 
 
 def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkeypatch):
     """claimed(): a cluster another DBS's telemetry says it visited, or that the twin sent another
     DBS to and that DBS reaches first; nothing else (no intent is there to read: twin role).
     Each DBS has its own learner, store and state directory; a telemetry on DBS 1's key that
-    names DBS 0 is refused, not taken for DBS 0's."""
+    names DBS 0 is refused at DBS 1's gate (tests/test_hostile.py style, through a real link)."""
     import dataclasses
 
     from bridge.messages import Telemetry
@@ -159,7 +163,8 @@ def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkey
     assert sc.intent is None
     cfg = GAILConfig()
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=200, train_worlds=16))
-    tw = TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "state", lockstep=False,
+    bus = MemoryBus()
+    tw = TwinProcess(sc, MemoryTransport(bus), ManualClock(), tmp_path / "state", lockstep=False,
                      config=cfg, echo=lambda s: None)
     try:
         assert [L.index for L in tw.learners] == [0, 1] and tw.learners[1].trainer.dbs == 1
@@ -171,18 +176,34 @@ def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkey
         tel = Telemetry(dbs=1, flight=0, step=1, node=3, x=0.0, y=0.0, energy_used_j=1.0, energy_return_j=1.0,
                         t_decide=100.0, visited=[0, 0, 1, 0, 0], served=[0.0] * C)
         tw._on_telemetry(tw.learners[1])("k", tel)
-        tw._heading[(0, 1)] = (3, 500.0)
+        tw._heading[(0, 1)] = (3, 500.0, 1)  # the twin sent DBS 1 (step 1) to cluster 3, there at 500 s
         assert tw.claimed(0, 0, far).tolist() == [False, False, True, True, False]
         near = far.copy()
         near[3] = 400.0  # DBS 0 would be there first: not left to DBS 1
         assert tw.claimed(0, 0, near).tolist() == [False, False, True, False, False]
+        # DBS 0 decides after DBS 1 was due there, and no telemetry said it arrived: not believed
+        assert tw.claimed(0, 0, far, now=600.0).tolist() == [False, False, True, False, False]
         assert not tw.claimed(0, 1, far).any()  # DBS 1's own visits and heading do not bind it
         assert not tw.claimed(1, 0, far).any()  # another flight's do not either
-        crossed = dataclasses.replace(tel, dbs=0, step=2)
-        tw._on_telemetry(tw.learners[1])("k", crossed)
-        assert tw.learners[1].up.gate.rejected()["invalid"] == 1 and (0, 2) not in tw.learners[0].pending
+        # a late, older telemetry takes no visit away and keeps the heading; the next one ends it
+        tw._on_telemetry(tw.learners[1])("k", dataclasses.replace(tel, step=0, visited=[0] * C))
+        assert tw.claimed(0, 0, far).tolist() == [False, False, True, True, False]
+        tw._on_telemetry(tw.learners[1])("k", dataclasses.replace(tel, step=2, visited=[0, 1, 0, 0, 0]))
+        assert tw.claimed(0, 0, far).tolist() == [False, True, True, False, False]
         tw._forget_fleet_before(1)
         assert not tw.claimed(0, 0, far).any()
+        # signed by the physical process, on DBS 1's key, but naming DBS 0: refused at the gate
+        from bridge.auth import KeyRing, load_key
+        from bridge.messages import Stamper, encode
+
+        signer = KeyRing.from_secret(load_key(env="DRONETWIN_KEY")).signer("physical")
+        crossed = Stamper("physical", ManualClock(), start=10**15)(dataclasses.replace(tel, dbs=0, step=5))
+        MemoryTransport(bus).publish(keys.telemetry(sc.scenario.fleet, 1), encode(crossed, signer))
+        ok = Stamper("physical", ManualClock(), start=10**15 + 7)(dataclasses.replace(tel, step=6))
+        MemoryTransport(bus).publish(keys.telemetry(sc.scenario.fleet, 1), encode(ok, signer))
+        gate = tw.learners[1].up.gate
+        assert gate.rejected()["invalid"] == 1 and int(gate.counters["accepted"]) == 1
+        assert (0, 5) not in tw.learners[0].pending and (0, 6) in tw.learners[1].pending
     finally:
         tw.close()
 

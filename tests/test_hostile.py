@@ -134,6 +134,13 @@ def test_the_twin_counts_every_hostile_payload_and_believes_none(twin_under_fire
 def test_the_twin_still_hears_the_genuine_after_the_attack(twin_under_fire):
     sc, attacker, victim, tw, watched = twin_under_fire
     C = sc.clusters.count
+    # an attack of its own (the fuzzing test may run on another worker): every sample, unsigned
+    forged, gates = _stamped(_samples(sc), "physical"), _gates(tw)
+    before = _received(gates)
+    for m in forged:
+        for k in watched:
+            attacker.publish(k, encode(m))
+    assert wait_for(lambda: _received(gates) == before + len(forged) * len(watched), timeout=20)
     tel = Stamper("physical", ManualClock(), start=10**13)(
         Telemetry(0, 3, 0, 0, 0.0, 0.0, 0.0, 0.0, visited=[0] * C, served=[0.0] * C))
     attacker.publish(keys.telemetry(FLEET, 0), encode(tel, RING.signer("physical")))

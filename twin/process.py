@@ -49,7 +49,7 @@ from bridge.messages import Actuation, Demonstration, RequestReport, Stamper, Te
 from bridge.presence import Presence
 from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
-from physical.process import keyring, limits_of, link_spec
+from physical.process import keyring, limits_of, link_spec, own_dbs
 
 from .mirror import Mirror
 from .store import DemoStore
@@ -93,7 +93,7 @@ class TwinProcess:
                  config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
                  epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
-                 dbs: int = 0, keys_: KeyRing | None = None,
+                 keys_: KeyRing | None = None,
                  on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
                  pattern_window: int = 32, world_every: int = 8, coordinate: bool = True):
         """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
@@ -108,7 +108,7 @@ class TwinProcess:
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
-        self.fleet, self.dbs = sc.scenario.fleet, dbs
+        self.fleet = sc.scenario.fleet
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.echo = echo
@@ -149,7 +149,8 @@ class TwinProcess:
             self.learners.append(Learner(d, ld, up, down, trainer,
                                          DemoStore(ld / "demos.bin", check=self._record_ok(d), warn=echo)))
         self.counters = Counter()
-        self._heading: dict[tuple[int, int], tuple[int, float]] = {}  # (flight, dbs) -> (cluster, arrival)
+        # (flight, dbs) -> (cluster, arrival, step) of the twin's last actuation, until the DBS's next telemetry
+        self._heading: dict[tuple[int, int], tuple[int, float, int]] = {}
         self._visited: dict[tuple[int, int], set] = {}  # (flight, dbs) -> clusters its telemetry says it visited
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
@@ -162,8 +163,10 @@ class TwinProcess:
                              else max(self._read_seq() + 1, time.time_ns() // 1000))
         self.back.subscribe(keys.backhaul(self.fleet, "*"), self._on_report, accept=("physical",))
         for L in self.learners:  # each DBS's telemetry and demonstrations on its own link only
-            L.up.subscribe(keys.telemetry(self.fleet, L.index), self._on_telemetry(L), accept=("physical",))
-            L.up.subscribe(keys.demo(self.fleet, L.index), self._on_demo(L), accept=("physical",))
+            L.up.subscribe(keys.telemetry(self.fleet, L.index), self._on_telemetry(L), accept=("physical",),
+                           rule=own_dbs(L.index))
+            L.up.subscribe(keys.demo(self.fleet, L.index), self._on_demo(L), accept=("physical",),
+                           rule=own_dbs(L.index))
         self.follower = None
         self._stop = threading.Event()
         self.mismatch: str | None = None
@@ -308,12 +311,16 @@ class TwinProcess:
         def on(key: str, msg: Any) -> None:
             if not isinstance(msg, Telemetry):
                 return
-            if msg.dbs != L.index:  # on DBS L's key, about another: refused
-                L.up.gate.count_refusal("invalid")
-                return
+            self._forget_fleet_before(msg.flight - 1)
             with self._lock:
                 L.pending[(msg.flight, msg.step)] = msg
-                self._visited[(msg.flight, L.index)] = {k for k, v in enumerate(msg.visited) if v}
+                # where DBS L has been (visits only grow: a late, older telemetry takes none away),
+                # and it has reached its last heading or decided otherwise: forget the heading
+                self._visited.setdefault((msg.flight, L.index), set()).update(
+                    k for k, v in enumerate(msg.visited) if v)
+                head = self._heading.get((msg.flight, L.index))
+                if head is not None and msg.step > head[2]:
+                    del self._heading[(msg.flight, L.index)]
                 self.counters["telemetry"] += 1
 
         return on
@@ -321,9 +328,6 @@ class TwinProcess:
     def _on_demo(self, L: Learner) -> Callable[[str, Any], None]:
         def on(key: str, msg: Any) -> None:
             if not isinstance(msg, Demonstration):
-                return
-            if msg.dbs != L.index:
-                L.up.gate.count_refusal("invalid")
                 return
             with self._lock:  # encoded once the flight's archive has arrived (see encode_demos)
                 self._demo_queue.append((float(msg.t), msg))
@@ -384,11 +388,14 @@ class TwinProcess:
         """Every DBS's learner has a policy to actuate with."""
         return all(L.trainer.epoch >= self.min_epochs for L in self.learners)
 
-    def claimed(self, flight: int, d: int, arrive: np.ndarray) -> np.ndarray:
+    def claimed(self, flight: int, d: int, arrive: np.ndarray, now: float = -math.inf) -> np.ndarray:
         """(C,) the clusters DBS d should leave to the others in ``flight``: those another DBS's
-        telemetry says it has visited (their requests served), and those the twin sent another
-        DBS to that it reaches before d would (``arrive``: d's arrival time at each cluster).
-        Where the DBSs are and where they go is all it reads: no intent."""
+        telemetry says it has visited (what was there is served; the rule leaves the cluster to
+        that DBS for the rest of the flight), and the one the twin last sent another DBS to, if
+        that DBS reaches it before d would (``arrive``: d's arrival time at each cluster) and
+        after ``now`` (d's decision time: an arrival already past without its telemetry is not
+        believed; the actuation may never have reached that DBS).  A heading is forgotten with
+        the DBS's next telemetry.  Where the DBSs are and where they go is all it reads: no intent."""
         C = self.mirror.n_clusters
         out = np.zeros(C, bool)
         with self._lock:
@@ -398,16 +405,19 @@ class TwinProcess:
                 for k in self._visited.get((flight, o), ()):
                     out[k] = True
                 head = self._heading.get((flight, o))
-                if head is not None and head[1] < arrive[head[0]]:
+                if head is not None and now <= head[1] < arrive[head[0]]:
                     out[head[0]] = True
         return out
 
     def _forget_fleet_before(self, flight: int) -> None:
-        """Drop where the DBSs were and went in flights before ``flight``."""
+        """Drop where the DBSs were and went in flights before ``flight``, and which of their
+        decisions were answered."""
         with self._lock:
             for table in (self._heading, self._visited):
                 for key in [k for k in table if k[0] < flight]:
                     del table[key]
+            for L in self.learners:
+                L.answered = {k for k in L.answered if k[0] >= flight}
 
     def actuate(self) -> int:
         """Answer every pending telemetry with an actuation once its DBS's learner has a policy
@@ -426,11 +436,13 @@ class TwinProcess:
                 self._forget_fleet_before(flight - 1)
                 obs, mask, perceived_t, tg = self.mirror.decision(tel)
                 if self.coordinate and len(self.learners) > 1:
-                    mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0])
+                    mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0], float(tel.t_decide))
                 a = int(L.trainer.policy_act(obs, mask)[0])
-                if a > 0:
-                    with self._lock:
-                        self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]))
+                with self._lock:
+                    if a > 0:
+                        self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]), step)
+                    else:
+                        self._heading.pop((flight, L.index), None)
                 msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
                                            perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
                 self._write_seq(msg.seq)
