@@ -237,3 +237,17 @@ def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
             if n == "1":
                 assert nums["over_joint"][n]["independent"][0] == pytest.approx(1.0)
     assert "2" in nums["aims"] and "## A fleet, live" in (out / "report.md").read_text()
+
+
+def test_physical_takes_one_onboard_policy_or_one_per_dbs(tmp_path):
+    """``--onboard`` once for the whole fleet or once per DBS; another count is bad input (exit 2,
+    one line naming the scenario's fleet.size)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).parent / "physical")
+    r = subprocess.run([exe, "--scenario", "scenarios/fleet.toml", "--onboard", "a.pt", "--onboard", "b.pt",
+                        "--onboard", "c.pt"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--onboard given 3 times: once, or once per DBS (scenarios/fleet.toml: fleet.size 2)" in r.stderr
