@@ -14,8 +14,9 @@ Methods, on the same worlds per fleet size and seed:
                    origin), ``sensing`` link perfect
 ``ppo_delayed``    the same on the scenario's delayed ``sensing`` link (each PPO trained on that view)
 ``twin``           the twin in the loop: one GAIL learner per DBS from that DBS's demonstrations
-                   only, actuating each DBS on its own air link and keeping it from the clusters
-                   the others have served or will reach first (:meth:`twin.process.TwinProcess.claimed`)
+                   only, actuating each DBS on its own air link, on the joint mirrored state:
+                   what the others served out of its state (:meth:`twin.process.TwinProcess.taken`),
+                   the cluster another reaches first out of its mask (``claimed``)
 ``twin_alone``     the same learners, without that coordination (``twin --no-coordinate``)
 =================  ================================================================================
 
@@ -108,7 +109,7 @@ def live_unit(ctx: Context, call: dict) -> dict:
     if method.startswith("twin"):
         twin = TwinOptions(steps_per_epoch=200, train_worlds=16, warmup_epochs=0, max_epochs=int(call["twin"]["epochs"]),
                            min_demos=1, seed=seed, restore_fleet=Path(call["twin"]["state"]),
-                           coordinate=method == "twin")
+                           coordination="mirrored" if method == "twin" else "none")
     r = run_method(AS[method], scenario(ctx, n), ctx.out / "live" / NAME / f"n{n}" / f"s{seed}" / method,
                    ctx.size.flights, ppo_policy=policies if n > 1 else policies[0], twin=twin,
                    extra_tables={"live": {"world_seed_offset": 4_000_000 + 100_000 * seed}})

@@ -213,10 +213,12 @@ class Perception:
         rt = np.zeros((C, M))
         tr = np.zeros((C, M))
         kn = np.zeros((C, M), dtype=bool)
+        ids = np.full((C, M), -1, dtype=np.int64)
         for c, lst in enumerate(per):
             for j, (tu, b, u) in enumerate(lst):
                 rt[c, j] = tu
                 tr[c, j] = transfer_s_of(c, u, b) if transfer_s_of is not None else b / self.nominal_rate
                 kn[c, j] = True
+                ids[c, j] = u
         newest = float(max([t for t, _, _ in wind.values()] or [-np.inf]))
-        return View(p, self.origin, self.centers, rt, tr, kn, wf, newest, None, forecast)
+        return View(p, self.origin, self.centers, rt, tr, kn, wf, newest, None, forecast, ids)

@@ -304,6 +304,7 @@ class View:
     perceived_at: float  # scenario time of the information (inf for perfect knowledge)
     announce_t: np.ndarray | None = None  # (C, M) when each entry was announced (None: known from the start)
     forecast: object = None  # a physical.forecast.Pattern: the requests not yet announced, forecast
+    user_ids: np.ndarray | None = None  # (C, M) the user each entry is (-1: none), where the view knows it
 
     @property
     def requesting(self) -> np.ndarray:

@@ -147,14 +147,17 @@ def test_a_per_dbs_link_beyond_the_fleet_is_refused_naming_the_key(tmp_path):
 
 
 def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkeypatch):
-    """claimed(): a cluster another DBS's telemetry says it visited, or that the twin sent another
-    DBS to and that DBS reaches first; nothing else (no intent is there to read: twin role).
-    Each DBS has its own learner, store and state directory; a telemetry on DBS 1's key that
-    names DBS 0 is refused at DBS 1's gate (tests/test_hostile.py style, through a real link)."""
+    """The twin's joint mirrored state: what another DBS served is reckoned from its telemetry
+    (the visit it reported, flown in the mirror from its previous decision) and taken out of
+    this DBS's state; the cluster another DBS was sent to and reaches first is out of its mask
+    (claimed); nothing else (no intent is there to read: twin role).  Each DBS has its own
+    learner, store and state directory; a telemetry on DBS 1's key that names DBS 0 is refused
+    at DBS 1's gate."""
     import dataclasses
 
-    from bridge.messages import Telemetry
+    from bridge.messages import RequestReport, Telemetry
     from learning.gail import GAILConfig
+    from physical.core import evaluate_targets
     from physical.scenario import load
     from twin.process import TwinProcess
 
@@ -171,35 +174,48 @@ def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkey
         assert [L.dir.name for L in tw.learners] == ["dbs0", "dbs1"]
         assert [L.up.name for L in tw.learners] == ["air.0", "air.1"]
         C = sc.clusters.count
+        tel = lambda d, step, node, t: Telemetry(dbs=d, flight=0, step=step, node=node, x=0.0, y=0.0,  # noqa: E731
+                                                 energy_used_j=0.0, energy_return_j=0.0, t_decide=t,
+                                                 visited=[int(k == node - 1) for k in range(C)], served=[0.0] * C)
+        t0 = tel(1, 0, 0, 0.0)  # DBS 1 at launch, from its corner
+        arrive = float(evaluate_targets(tw.mirror.view(0, dbs=1), tw.mirror.predicted_state(t0)).arrive[0, 2])
+        # cluster 2: two requests live when DBS 1 gets there, one long after it left
+        tw.mirror.on_requests(RequestReport(cluster=2, users=[10, 11, 12], request_times=[arrive - 100.0,
+                              arrive - 50.0, arrive + 5000.0], sizes_bits=[1e6] * 3, flight=0, t_local=0.0))
+        t1 = tel(1, 1, 3, arrive + 60.0)  # it reports its arrival at cluster 2 (node 3)
+        tw._on_telemetry(tw.learners[1])("k", t1)  # the launch telemetry comes late: nothing reckoned yet
+        assert tw.taken(0, 0) == set()
+        tw._on_telemetry(tw.learners[1])("k", t0)
+        assert tw.taken(0, 0) == {(2, 10), (2, 11)} and tw.taken(0, 1) == set()  # not DBS 1's own
+        # DBS 0 decides with them gone: less to serve at cluster 2, the same elsewhere
+        d0 = tel(0, 0, 0, 0.0)
+        _, _, _, without = tw.mirror.decision(d0)
+        _, _, _, with_taken = tw.mirror.decision(d0, tw.taken(0, 0))
+        assert with_taken.served[0, 2] == without.served[0, 2] - 2
+        assert np.array_equal(np.delete(with_taken.served[0], 2), np.delete(without.served[0], 2))
+        # the heading rule: the twin sent DBS 1 (step 1) on to cluster 3, there at 5000 s
         far = np.full(C, 1e9)
-        assert not tw.claimed(0, 0, far).any()
-        tel = Telemetry(dbs=1, flight=0, step=1, node=3, x=0.0, y=0.0, energy_used_j=1.0, energy_return_j=1.0,
-                        t_decide=100.0, visited=[0, 0, 1, 0, 0], served=[0.0] * C)
-        tw._on_telemetry(tw.learners[1])("k", tel)
-        tw._heading[(0, 1)] = (3, 500.0, 1)  # the twin sent DBS 1 (step 1) to cluster 3, there at 500 s
-        assert tw.claimed(0, 0, far).tolist() == [False, False, True, True, False]
+        tw._heading[(0, 1)] = (3, 5000.0, 1)
+        assert tw.claimed(0, 0, far).tolist() == [False, False, False, True, False]
         near = far.copy()
-        near[3] = 400.0  # DBS 0 would be there first: not left to DBS 1
-        assert tw.claimed(0, 0, near).tolist() == [False, False, True, False, False]
-        # DBS 0 decides after DBS 1 was due there, and no telemetry said it arrived: not believed
-        assert tw.claimed(0, 0, far, now=600.0).tolist() == [False, False, True, False, False]
-        assert not tw.claimed(0, 1, far).any()  # DBS 1's own visits and heading do not bind it
-        assert not tw.claimed(1, 0, far).any()  # another flight's do not either
-        # a late, older telemetry takes no visit away and keeps the heading; the next one ends it
-        tw._on_telemetry(tw.learners[1])("k", dataclasses.replace(tel, step=0, visited=[0] * C))
-        assert tw.claimed(0, 0, far).tolist() == [False, False, True, True, False]
-        tw._on_telemetry(tw.learners[1])("k", dataclasses.replace(tel, step=2, visited=[0, 1, 0, 0, 0]))
-        assert tw.claimed(0, 0, far).tolist() == [False, True, True, False, False]
-        tw._forget_fleet_before(1)
+        near[3] = 4000.0  # DBS 0 would be there first: not left to DBS 1
+        assert not tw.claimed(0, 0, near).any()
+        assert not tw.claimed(0, 0, far, now=6000.0).any()  # due already, no telemetry said so: not believed
+        assert not tw.claimed(0, 1, far).any() and not tw.claimed(1, 0, far).any()  # its own; another flight
+        tw._on_telemetry(tw.learners[1])("k", tel(1, 1, 3, arrive + 60.0))  # an older one: the heading stays
+        assert tw.claimed(0, 0, far)[3]
+        tw._on_telemetry(tw.learners[1])("k", tel(1, 2, 4, 5100.0))  # the next one ends it
         assert not tw.claimed(0, 0, far).any()
+        tw._forget_fleet_before(1)
+        assert tw.taken(0, 0) == set()
         # signed by the physical process, on DBS 1's key, but naming DBS 0: refused at the gate
         from bridge.auth import KeyRing, load_key
         from bridge.messages import Stamper, encode
 
         signer = KeyRing.from_secret(load_key(env="DRONETWIN_KEY")).signer("physical")
-        crossed = Stamper("physical", ManualClock(), start=10**15)(dataclasses.replace(tel, dbs=0, step=5))
+        crossed = Stamper("physical", ManualClock(), start=10**15)(tel(0, 5, 0, 0.0))
         MemoryTransport(bus).publish(keys.telemetry(sc.scenario.fleet, 1), encode(crossed, signer))
-        ok = Stamper("physical", ManualClock(), start=10**15 + 7)(dataclasses.replace(tel, step=6))
+        ok = Stamper("physical", ManualClock(), start=10**15 + 7)(tel(1, 6, 0, 0.0))
         MemoryTransport(bus).publish(keys.telemetry(sc.scenario.fleet, 1), encode(ok, signer))
         gate = tw.learners[1].up.gate
         assert gate.rejected()["invalid"] == 1 and int(gate.counters["accepted"]) == 1

@@ -58,8 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                     help="epochs between checkpoints (default 5)")
     ap.add_argument("--no-coordinate", action="store_true",
-                    help="a fleet: let each DBS's imitated policy decide alone (default: keep each DBS from the "
-                         "clusters the others have served or will reach first)")
+                    help="a fleet: let each DBS's imitated policy decide alone (default: on the joint mirrored "
+                         "state: what the others served taken out, the cluster another reaches first left to it)")
     ap.add_argument("--exit-idle", type=positive_float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
     return ap

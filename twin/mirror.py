@@ -91,17 +91,37 @@ class Mirror:
     def view(self, flight: int, at: float | None = None, dbs: int = 0) -> Batch:
         """The mirror's view of a flight (``at``: as it was at that information time), as DBS
         ``dbs`` of the fleet flies it."""
+        return self._view(flight, at, dbs)[0]
+
+    def _view(self, flight: int, at: float | None, dbs: int):
+        """(:meth:`view`, (C, M) the user of each of its request entries, -1: none)."""
         from physical.fleet import seen_by
 
-        return seen_by(Batch.stack([self.perception.view(flight, at=at, forecast=self.pattern)]),
-                       *self.members[dbs])
+        v = self.perception.view(flight, at=at, forecast=self.pattern)
+        return seen_by(Batch.stack([v]), *self.members[dbs]), v.user_ids
 
-    def decision(self, tel):
-        """(observation (1, D), mask (1, C+1), perception time, targets) for a telemetry's decision."""
-        view = self.view(tel.flight, dbs=int(tel.dbs))
+    def decision(self, tel, taken: set | None = None):
+        """(observation (1, D), mask (1, C+1), perception time, targets) for a telemetry's
+        decision; ``taken``: the (cluster, user) requests the fleet's other DBSs have served, as
+        the twin reckons (:meth:`visit`), left out of the DBS's state (``State.taken``)."""
+        view, ids = self._view(tel.flight, None, int(tel.dbs))
         st = self.predicted_state(tel)
+        if taken:
+            st.taken = taken_mask(ids, taken)[None]
         tg = evaluate_targets(view, st)
         return observe(view, st, tg), action_mask(tg), self.perception.newest(tel.flight), tg
+
+    def visit(self, flight: int, dbs: int, before: State, k: int, taken: set | None = None) -> set:
+        """The (cluster, user) requests DBS ``dbs`` served on its visit to cluster ``k`` (0-based),
+        flown from ``before`` (its state at the decision that sent it there), as the mirror sees
+        the flight now: the one visit of the flight model (:func:`physical.core.hop`) on the
+        requests heard, without those in ``taken`` (the others' service)."""
+        from physical.core import hop
+
+        view, ids = self._view(flight, None, dbs)
+        h = hop(view, before.b, before.node, np.array([k]), before.t, before.e, counts=False,
+                taken=taken_mask(ids, taken or set())[k][None], users=True)
+        return {(k, int(ids[k, j])) for j in np.flatnonzero(h.users[0]) if ids[k, j] >= 0}
 
     def decision_input(self, tel):
         """(observation (1, D), mask (1, C+1), perception time) for a telemetry's decision."""
@@ -132,6 +152,16 @@ class Mirror:
         """The twin's model of the world (:func:`world_model` of the learned pattern); None until
         a pattern is learned."""
         return world_model(self.sc, self.pattern)
+
+
+def taken_mask(ids: np.ndarray, taken: set) -> np.ndarray:
+    """(C, M) which entries of a view (``ids``: the user of each, -1: none) are in ``taken``
+    ((cluster, user) pairs)."""
+    out = np.zeros(ids.shape, dtype=bool)
+    for c, u in taken:
+        if 0 <= c < ids.shape[0]:
+            out[c] |= ids[c] == u
+    return out
 
 
 def world_model(sc, pat):

@@ -18,9 +18,11 @@ State directory: ``demos.bin`` (the store), ``ckpt/`` (trainer checkpoint, polic
 
 A fleet: one :class:`Learner` per DBS (its store, trainer, checkpoint and metrics under
 ``STATE/dbs<id>/``; ``seq`` stays at the top), each trained on its own DBS's demonstrations and
-actuating that DBS on its own air link; the mirror of the world is shared, and each DBS's
-action mask leaves out what :meth:`TwinProcess.claimed` says the others have taken (no intent
-is read: docs/learning.md).
+actuating that DBS on its own air link; the mirror of the world is shared.  Each DBS decides
+on the joint mirrored state: the requests the others have served, as the twin reckons them from
+their telemetry (:meth:`TwinProcess.taken`), are out of its state, and the cluster another DBS
+was sent to and reaches first is out of its mask (:meth:`TwinProcess.claimed`); no intent is
+read (docs/learning.md).
 """
 
 from __future__ import annotations
@@ -102,8 +104,8 @@ class TwinProcess:
         the wall clock in microseconds, so no receiver takes a restarted twin's for replays).
         ``pattern_window``: the predictor learns from the last that many flights;
         ``world_every``: the synthetic training worlds are made again from the learned pattern
-        after that many more flights; ``coordinate``: in a fleet, keep each DBS from the clusters
-        the others have served or will reach first (:meth:`claimed`)."""
+        after that many more flights; ``coordinate``: in a fleet, decide for each DBS without what
+        the others served (:meth:`taken`) and away from where another goes first (:meth:`claimed`)."""
         self.world_every, self.coordinate = world_every, coordinate
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
@@ -151,7 +153,10 @@ class TwinProcess:
         self.counters = Counter()
         # (flight, dbs) -> (cluster, arrival, step) of the twin's last actuation, until the DBS's next telemetry
         self._heading: dict[tuple[int, int], tuple[int, float, int]] = {}
-        self._visited: dict[tuple[int, int], set] = {}  # (flight, dbs) -> clusters its telemetry says it visited
+        # (flight, dbs) -> {step: its state at that decision}, from its telemetry; and {step: the
+        # (cluster, user) requests the twin reckons it served on the visit that telemetry reported}
+        self._seen: dict[tuple[int, int], dict] = {}
+        self._served: dict[tuple[int, int], dict] = {}
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
         self._last_demo_t = -math.inf
@@ -312,12 +317,12 @@ class TwinProcess:
             if not isinstance(msg, Telemetry):
                 return
             self._forget_fleet_before(msg.flight - 1)
+            state = self.mirror.predicted_state(msg)
             with self._lock:
                 L.pending[(msg.flight, msg.step)] = msg
-                # where DBS L has been (visits only grow: a late, older telemetry takes none away),
-                # and it has reached its last heading or decided otherwise: forget the heading
-                self._visited.setdefault((msg.flight, L.index), set()).update(
-                    k for k, v in enumerate(msg.visited) if v)
+                # where DBS L is, at which decision (kept by step: a late, older telemetry is put in
+                # its place); it has reached its last heading or decided otherwise: forget the heading
+                self._seen.setdefault((msg.flight, L.index), {})[msg.step] = state
                 head = self._heading.get((msg.flight, L.index))
                 if head is not None and msg.step > head[2]:
                     del self._heading[(msg.flight, L.index)]
@@ -389,31 +394,55 @@ class TwinProcess:
         return all(L.trainer.epoch >= self.min_epochs for L in self.learners)
 
     def claimed(self, flight: int, d: int, arrive: np.ndarray, now: float = -math.inf) -> np.ndarray:
-        """(C,) the clusters DBS d should leave to the others in ``flight``: those another DBS's
-        telemetry says it has visited (what was there is served; the rule leaves the cluster to
-        that DBS for the rest of the flight), and the one the twin last sent another DBS to, if
-        that DBS reaches it before d would (``arrive``: d's arrival time at each cluster) and
-        after ``now`` (d's decision time: an arrival already past without its telemetry is not
-        believed; the actuation may never have reached that DBS).  A heading is forgotten with
-        the DBS's next telemetry.  Where the DBSs are and where they go is all it reads: no intent."""
+        """(C,) the clusters DBS d should leave to the others in ``flight``: the one the twin last
+        sent another DBS to, if that DBS reaches it before d would (``arrive``: d's arrival time
+        at each cluster) and after ``now`` (d's decision time: an arrival already past without
+        its telemetry is not believed; the actuation may never have reached that DBS).  A
+        heading is forgotten with the DBS's next telemetry.  What the others have already
+        served is not claimed: it is taken out of d's state (:meth:`taken`).  Where the DBSs are
+        and where they go is all it reads: no intent."""
         C = self.mirror.n_clusters
         out = np.zeros(C, bool)
         with self._lock:
             for o in range(len(self.learners)):
-                if o == d:
-                    continue
-                for k in self._visited.get((flight, o), ()):
-                    out[k] = True
-                head = self._heading.get((flight, o))
+                head = self._heading.get((flight, o)) if o != d else None
                 if head is not None and now <= head[1] < arrive[head[0]]:
                     out[head[0]] = True
         return out
+
+    def taken(self, flight: int, d: int) -> set:
+        """The (cluster, user) requests the fleet's DBSs other than d have served in ``flight``, as
+        the twin reckons: each visit another DBS's telemetry reported (its arrival at a cluster)
+        flown in the mirror from the decision its previous telemetry asked for
+        (:meth:`twin.mirror.Mirror.visit`), without what the others had served (as far as
+        reckoned).  A visit whose previous telemetry was lost is not counted (until it comes)."""
+        out: set = set()
+        for o in range(len(self.learners)):
+            if o != d:
+                out |= self._served_by(flight, o)
+        return out
+
+    def _served_by(self, flight: int, o: int) -> set:
+        with self._lock:
+            seen = dict(self._seen.get((flight, o), {}))
+            done = self._served.setdefault((flight, o), {})
+            others = set().union(*(v for (f, q), per in self._served.items() if f == flight and q != o
+                                   for v in per.values()))
+        for s in sorted(seen):
+            node = int(seen[s].node[0])
+            if s in done or (node > 0 and s - 1 not in seen):
+                continue
+            got = self.mirror.visit(flight, o, seen[s - 1], node - 1, others) if node > 0 else set()
+            with self._lock:
+                done[s] = got
+        with self._lock:
+            return set().union(*done.values())
 
     def _forget_fleet_before(self, flight: int) -> None:
         """Drop where the DBSs were and went in flights before ``flight``, and which of their
         decisions were answered."""
         with self._lock:
-            for table in (self._heading, self._visited):
+            for table in (self._heading, self._seen, self._served):
                 for key in [k for k in table if k[0] < flight]:
                     del table[key]
             for L in self.learners:
@@ -434,8 +463,9 @@ class TwinProcess:
                     continue
                 self.mirror.forget_before(flight - 1)  # the last flight's demonstration may still be queued
                 self._forget_fleet_before(flight - 1)
-                obs, mask, perceived_t, tg = self.mirror.decision(tel)
-                if self.coordinate and len(self.learners) > 1:
+                fleet = self.coordinate and len(self.learners) > 1
+                obs, mask, perceived_t, tg = self.mirror.decision(tel, self.taken(flight, L.index) if fleet else None)
+                if fleet:
                     mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0], float(tel.t_decide))
                 a = int(L.trainer.policy_act(obs, mask)[0])
                 with self._lock:
