@@ -120,7 +120,24 @@ def live_unit(ctx: Context, call: dict) -> dict:
 
 
 def plan_unit(ctx: Context, call: dict) -> dict:
-    """A unit: the joint and the independent plans of a fleet of ``n`` on the given worlds."""
+    """A unit: the joint and the independent plans of a fleet of ``n`` on the given worlds (kept
+    in ``plans/``, with the request that made them: an interrupted run does not plan again)."""
+    from .common import _request
+
+    path = ctx.fig_dir(NAME) / "plans" / f"n{call['n']}_w{call['world_seeds'][0]}.json"
+    request = _request(scenario(ctx, call["n"]), world_seeds=list(call["world_seeds"]), exact_up_to=EXACT_UP_TO)
+    try:
+        kept = json.loads(path.read_text())
+        if kept.get("request") == request:
+            return kept["plans"]
+    except (OSError, ValueError):
+        pass
+    out = plans_of(ctx, call)
+    write_json(path, {"request": request, "plans": out})
+    return out
+
+
+def plans_of(ctx: Context, call: dict) -> dict:
     from physical.core import Batch
     from physical.fleet import Fleet, Plans, fly, solve_best_response, solve_independent, solve_joint
     from physical.scenario import load
@@ -247,7 +264,7 @@ def section(nums: dict) -> str:
              "| DBSs | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(nums["mean"][str(n)][m]) for m in METHODS) + " |" for n in ns]
     lines += ["", "Over the joint plan on the same worlds (paired, bootstrap over flights):", "",
-              "| DBSs | " + " | ".join(f"{LABELS[m]} / joint" for m in METHODS[1:]) + " | "
+              "| DBSs | " + " | ".join(f"{LABELS[m]} / joint" for m in METHODS[1:]) + " |",
               "|---" * len(METHODS) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(nums["over_joint"][str(n)][m]) for m in METHODS[1:]) + " |" for n in ns]
     lines += ["", "Visits to a cluster another DBS had visited before in the flight, per flight (bootstrap over "
