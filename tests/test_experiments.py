@@ -83,7 +83,7 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
 
     calls = []
 
-    def fake_train(algo, scenario, out, seed, spec, progress="", perception="truth"):
+    def fake_train(algo, scenario, out, seed, spec, progress="", perception="truth", dbs=0):
         calls.append(spec.eval_every)
         out.mkdir(parents=True, exist_ok=True)
         return {"policy": str(out / "policy.pt"), "curve": [(0, 0.1), (spec.epochs, 0.2)]}

@@ -365,9 +365,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 
 def test_a_damaged_recording_stops_inspect_and_replay_at_the_damage(session, tmp_path):
+    from mcap.reader import make_reader
+
+    with open(session["file"], "rb") as fh:  # zeroes over the middle of the chunk in the middle
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 2, len(chunks)
+    c = chunks[len(chunks) // 2]
     data = bytearray(session["file"].read_bytes())
-    mid = len(data) // 2
-    data[mid:mid + 64] = bytes(64)  # zeroes over a chunk in the middle
+    mid = c.chunk_start_offset + c.chunk_length // 2
+    data[mid:mid + 64] = bytes(64)
     bad = tmp_path / "damaged.mcap"
     bad.write_bytes(bytes(data))
     rep = inspect(str(bad))
