@@ -47,6 +47,12 @@ LABELS = {"joint": "joint plan (perfect knowledge)", "independent": "independent
           "twin": "twin, coordinated", "twin_alone": "twin, not coordinated"}
 #: the joint plan is exact (enumerated) up to this many DBSs, best response above
 EXACT_UP_TO = 2
+
+
+def exact_up_to(ctx: Context) -> int:
+    """:data:`EXACT_UP_TO`; at the quick size (a smoke test) best response throughout (enumerating 2
+    DBSs' plans takes about 9 s a world at 5 clusters, the rest of the quick run less)."""
+    return 1 if ctx.size.name == "quick" else EXACT_UP_TO
 #: the harness's method (its sensing link, its model's perception) each live method flies as
 AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed"}
 
@@ -125,7 +131,8 @@ def plan_unit(ctx: Context, call: dict) -> dict:
     from .common import _request
 
     path = ctx.fig_dir(NAME) / "plans" / f"n{call['n']}_w{call['world_seeds'][0]}.json"
-    request = _request(scenario(ctx, call["n"]), world_seeds=list(call["world_seeds"]), exact_up_to=EXACT_UP_TO)
+    request = _request(scenario(ctx, call["n"]), world_seeds=list(call["world_seeds"]),
+                       exact_up_to=exact_up_to(ctx))
     try:
         kept = json.loads(path.read_text())
         if kept.get("request") == request:
@@ -147,7 +154,7 @@ def plans_of(ctx: Context, call: dict) -> dict:
     out = {k: [] for m in ("joint", "independent") for k in (m, f"{m}_per_dbs", f"{m}_twice")}
     for seed in call["world_seeds"]:
         fleet = Fleet.from_scenario(sc, Batch.stack([View.truth(make_world(sc, seed))]))
-        joint = solve_joint(fleet) if call["n"] <= EXACT_UP_TO else solve_best_response(fleet)
+        joint = solve_joint(fleet) if call["n"] <= exact_up_to(ctx) else solve_best_response(fleet)
         for name, plan in (("joint", joint), ("independent", solve_independent(fleet))):
             out[name].append(plan.total)
             out[f"{name}_per_dbs"].append(list(plan.utilities))
@@ -196,7 +203,7 @@ def run(ctx: Context) -> dict:
                for i, (w, u, pd) in enumerate(zip(got[(n, s, "twin")]["world_seeds"], us, pds))])
     nums = {"scenario": "scenarios/fleet4.toml", "sizes": list(ns), "seeds": list(seeds), "flights": sz.flights,
             "mean": {}, "per_dbs": {}, "over_joint": {}, "twice": {}, "twin_over_ppo_delayed": {}, "twin_over_ppo": {},
-            "coordination_gain": {}, "gain_over_alone": {}, "exact_up_to": EXACT_UP_TO}
+            "coordination_gain": {}, "gain_over_alone": {}, "exact_up_to": exact_up_to(ctx)}
     u = {(n, m): [np.asarray(r[0], float) for r in per[(n, m)]] for n in ns for m in METHODS}  # per seed
     for n in ns:
         k = str(n)

@@ -189,7 +189,7 @@ class Member:
         ``first + 1`` (plus 1000 d, so no two DBSs draw the same faults)."""
         from .fleet import member
 
-        self.index = self.id = d
+        self.id = d
         self.origin, self.battery_j, self.weights = member(sc, d)
         name = keys.air_link(d, sc.fleet.size)
         self.up = make_link(name, "up", first + 1000 * d)
@@ -216,7 +216,6 @@ class PhysicalProcess:
             raise ValueError("the physical process needs the physical-role scenario (the intent)")
         self.sc, self.transport, self.clock = sc, transport, clock
         self.fleet = sc.scenario.fleet
-        self.weights = np.asarray(sc.intent.weights, dtype=float)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.echo = echo
@@ -245,7 +244,6 @@ class PhysicalProcess:
             raise ValueError(f"onboard: {len(per)} policies for {len(self.members)} DBSs")
         for m, pol in zip(self.members, per):
             m.onboard = OnboardController(pol, sc.clusters.count)
-        self.onboard = self.members[0].onboard
         self._inbox: dict[tuple[int, int, int], Any] = {}
         self._lock = threading.Lock()
         self.counters = Counter()
@@ -254,7 +252,6 @@ class PhysicalProcess:
             m.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=m.down.gate)
             m.down.subscribe(keys.actuation(self.fleet, m.id), self._on_actuation(m), accept=("twin",),
                              rule=own_dbs(m.id))
-        self.verifier = self.members[0].verifier
         self.presence = Presence(transport, self.fleet, "physical", "twin", clock,
                                  "lockstep" if lockstep else "realtime", ring, on_change=on_twin,
                                  on_mismatch=lambda text: echo(f"physical: {text}"))
@@ -505,7 +502,7 @@ class PhysicalProcess:
         fleet = Fleet.of(truth, [m.weights for m in ms], [m.origin for m in ms] if ms[0].origin is not None else None,
                          [m.battery_j for m in ms] if ms[0].battery_j is not None else None)
         sim = Sim(fleet)
-        return [Flight(fi, world, np.asarray(m.weights, float), sim=sim, dbs=m.index) for m in ms]
+        return [Flight(fi, world, np.asarray(m.weights, float), sim=sim, dbs=m.id) for m in ms]
 
     def _decide(self, f: Flight, m: Member, now_local: float) -> None:
         lv = self.sc.live
