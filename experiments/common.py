@@ -399,6 +399,9 @@ STYLE: dict[str, Style] = {
     "proposed": Style("#009E73", "D", "-", LABELS["proposed"]),
     "proposed_window": Style("#CC79A7", "P", (0, (6, 2, 1, 2)), "proposed, recent demos only"),
     "proposed_detect": Style("#56B4E9", "X", (0, (2, 1.5)), "proposed, finds the change itself"),
+    # a fleet (experiments.fig_fleet): its joint plan is brute force's, its twin the proposed method's
+    "independent_plans": Style("#000000", "o", "--", "independent exact plans"),
+    "proposed_alone": Style("#009E73", "d", ":", "twin, not coordinated"),
 }
 """The one style table: a colour (the Okabe-Ito palette, which colour-blind readers can tell
 apart), a marker, a line style and a legend label per method, the same in every figure."""

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import Context, legend_below, plt, save, write_csv
+from .common import Context, errorbar_ci, legend_below, plt, save, write_csv
 from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, mean_ci, run_live, run_method, seed_ci, \
     seed_ratio, write_json, write_scenario
 
@@ -53,6 +53,9 @@ def exact_up_to(ctx: Context) -> int:
     """:data:`EXACT_UP_TO`; at the quick size (a smoke test) best response throughout (enumerating 2
     DBSs' plans takes about 9 s a world at 5 clusters, the rest of the quick run less)."""
     return 1 if ctx.size.name == "quick" else EXACT_UP_TO
+#: each method's look: the one style table's (experiments.common.STYLE)
+STYLE_OF = {"joint": "brute_force", "independent": "independent_plans", "ppo": "ppo", "ppo_delayed": "ppo_delayed",
+            "twin": "proposed", "twin_alone": "proposed_alone"}
 #: the harness's method (its sensing link, its model's perception) each live method flies as
 AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed"}
 
@@ -306,9 +309,7 @@ def draw(d: Path) -> Path:
     for ax, (key, per, ylabel, title) in zip(axes, panels):
         for i, m in enumerate(METHODS):
             v = np.array([nums[key][str(n)][m] for n in ns]) / per[:, None]
-            x = np.array(ns) + (i - (len(METHODS) - 1) / 2) * 0.06
-            ax.errorbar(x, v[:, 0], yerr=[v[:, 0] - v[:, 1], v[:, 2] - v[:, 0]], marker="o", capsize=3,
-                        label=LABELS[m], color=f"C{i}")
+            errorbar_ci(ax, ns, v, STYLE_OF[m], dx=(i - (len(METHODS) - 1) / 2) * 0.06, label=LABELS[m])
         ax.set_xticks(ns)
         ax.set_xlabel("DBSs in the fleet")
         ax.set_ylabel(ylabel)

@@ -19,7 +19,7 @@ from experiments.report import _ci
 
 ROOT = Path(__file__).resolve().parent.parent
 FIGS = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
-        "fig7_scalability", "fig8_links", "regime"]
+        "fig7_scalability", "fig8_links", "regime", "fleet"]
 
 
 def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
@@ -343,7 +343,7 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
         assert claim in report, claim
     assert "not run" not in report
     assert "The quick size is a smoke test" in report.split("## The paper's numbers")[0]
-    for f in FIGS:
+    for f in (f for f in FIGS if f != "fleet"):  # the fleet is not in `all`
         assert list((out / f).glob("*.png")) and list((out / f).glob("*.csv")), f
         assert json.loads((out / f / "numbers.json").read_text())
     # Fig. 3: every method flew the same worlds; the twin decided the proposed flights, never the others
@@ -419,7 +419,7 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
 
 
 COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium",
-             "medium_dt": ROOT / "docs" / "results" / "medium_dt"}
+             "medium_dt": ROOT / "docs" / "results" / "medium_dt", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet"}
 
 
 def _png_of(d: Path) -> Path:
