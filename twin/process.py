@@ -156,6 +156,7 @@ class TwinProcess:
         # (flight, dbs) -> {step: its state at that decision}, from its telemetry; and {step: the
         # (cluster, user) requests the twin reckons it served on the visit that telemetry reported}
         self._seen: dict[tuple[int, int], dict] = {}
+        self._forgot_before = -math.inf
         self._served: dict[tuple[int, int], dict] = {}
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
@@ -440,8 +441,12 @@ class TwinProcess:
 
     def _forget_fleet_before(self, flight: int) -> None:
         """Drop where the DBSs were and went in flights before ``flight``, and which of their
-        decisions were answered."""
+        decisions were answered (once per new flight: it is called at every telemetry and
+        decision)."""
         with self._lock:
+            if flight <= self._forgot_before:
+                return
+            self._forgot_before = flight
             for table in (self._heading, self._seen, self._served):
                 for key in [k for k in table if k[0] < flight]:
                     del table[key]
