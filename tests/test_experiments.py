@@ -455,7 +455,9 @@ def test_fig3_ratio_cdf_data_is_keyed_by_world():
     """utilities.csv holds, per flight, brute force's utility on the same world: the column matches
     the brute-force rows of the same (training seed, world), and the share of flights with
     G / G_bf > 0.8 from it is numbers.json's P(G / G_bf > 0.8) (but for ratios at 0.8 itself)."""
-    for d in COMMITTED.values():
+    runs = [d for d in COMMITTED.values() if (d / "fig3_cdf").is_dir()]  # the fleet run has no fig3
+    assert len(runs) >= 3
+    for d in runs:
         rows = _rows(d / "fig3_cdf" / "utilities.csv")
         bf = {(r["training_seed"], r["world_seed"]): float(r["utility"]) for r in rows if r["method"] == "brute_force"}
         assert all(float(r["brute_force"]) == bf[(r["training_seed"], r["world_seed"])] for r in rows)
