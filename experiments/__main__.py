@@ -10,7 +10,7 @@ number of clusters (writes Fig. 7 too: fig7 is the same run); fig6 reliability v
 clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss); regime the map of
 where the twin pays off (proposed over PPO delayed / erroneous vs the onboard view's staleness,
 the noise and the announcement lead); fleet a fleet of 1..4 DBSs over shared users, live (the
-joint plan, independent onboard PPO, the twin with and without its coordination; not in all).  Sizes: quick (a
+joint plan, independent onboard PPO, the twin with and without its coordination and planning on the intents it inferred; not in all).  Sizes: quick (a
 few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
 figure time on two cores).  Each figure's units of work (a model of one training seed, one
 method's live flights at one point) run on ``--executor``: by default one worker process per

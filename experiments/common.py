@@ -402,6 +402,7 @@ STYLE: dict[str, Style] = {
     # a fleet (experiments.fig_fleet): its joint plan is brute force's, its twin the proposed method's
     "independent_plans": Style("#000000", "o", "--", "independent exact plans"),
     "proposed_alone": Style("#009E73", "d", ":", "twin, not coordinated"),
+    "proposed_planned": Style("#CC79A7", "*", "-", "twin, planned on inferred weights"),
 }
 """The one style table: a colour (the Okabe-Ito palette, which colour-blind readers can tell
 apart), a marker, a line style and a legend label per method, the same in every figure."""

@@ -18,6 +18,11 @@ Methods, on the same worlds per fleet size and seed:
                    what the others served out of its state (:meth:`twin.process.TwinProcess.taken`),
                    the cluster another reaches first out of its mask (``claimed``)
 ``twin_alone``     the same learners, without that coordination (``twin --no-coordinate``)
+``twin_planned``   the same twin coordinating by planning (``twin --coordinate planned``,
+                   :class:`twin.fleet.Planner`): at each decision the fleet's plan on the mirror's
+                   view, with each DBS's weights inferred from its demonstrations (never its
+                   intent), by best response from what each DBS has flown; with one DBS, its own
+                   plan on those weights
 =================  ================================================================================
 
 The twin's learners are trained once, live, in a fleet of the largest size (each learner only
@@ -40,11 +45,12 @@ from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, mean_ci, run_
 
 NAME = "fleet"
 FLEET4 = ROOT / "scenarios" / "fleet4.toml"
-LIVE = ("ppo", "ppo_delayed", "twin", "twin_alone")
+LIVE = ("ppo", "ppo_delayed", "twin", "twin_alone", "twin_planned")
 METHODS = ("joint", "independent") + LIVE
 LABELS = {"joint": "joint plan (perfect knowledge)", "independent": "independent exact plans",
           "ppo": "independent PPO", "ppo_delayed": "independent PPO, delayed sensing",
-          "twin": "twin, coordinated", "twin_alone": "twin, not coordinated"}
+          "twin": "twin, coordinated", "twin_alone": "twin, not coordinated",
+          "twin_planned": "twin, planned on inferred weights"}
 #: the joint plan is exact (enumerated) up to this many DBSs, best response above
 EXACT_UP_TO = 2
 
@@ -55,9 +61,11 @@ def exact_up_to(ctx: Context) -> int:
     return 1 if ctx.size.name == "quick" else EXACT_UP_TO
 #: each method's look: the one style table's (experiments.common.STYLE)
 STYLE_OF = {"joint": "brute_force", "independent": "independent_plans", "ppo": "ppo", "ppo_delayed": "ppo_delayed",
-            "twin": "proposed", "twin_alone": "proposed_alone"}
+            "twin": "proposed", "twin_alone": "proposed_alone", "twin_planned": "proposed_planned"}
 #: the harness's method (its sensing link, its model's perception) each live method flies as
-AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed"}
+AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed", "twin_planned": "proposed"}
+#: the twin's coordination (``twin --coordinate``) each twin method flies with
+COORDINATION = {"twin": "mirrored", "twin_alone": "none", "twin_planned": "planned"}
 
 
 def sizes(ctx: Context) -> tuple:
@@ -118,7 +126,7 @@ def live_unit(ctx: Context, call: dict) -> dict:
     if method.startswith("twin"):
         twin = TwinOptions(steps_per_epoch=200, train_worlds=16, warmup_epochs=0, max_epochs=int(call["twin"]["epochs"]),
                            min_demos=1, seed=seed, restore_fleet=Path(call["twin"]["state"]),
-                           coordination="mirrored" if method == "twin" else "none")
+                           coordination=COORDINATION[method])
     r = run_method(AS[method], scenario(ctx, n), ctx.out / "live" / NAME / f"n{n}" / f"s{seed}" / method,
                    ctx.size.flights, ppo_policy=policies if n > 1 else policies[0], twin=twin,
                    extra_tables={"live": {"world_seed_offset": 4_000_000 + 100_000 * seed}})
@@ -206,7 +214,8 @@ def run(ctx: Context) -> dict:
                for i, (w, u, pd) in enumerate(zip(got[(n, s, "twin")]["world_seeds"], us, pds))])
     nums = {"scenario": "scenarios/fleet4.toml", "sizes": list(ns), "seeds": list(seeds), "flights": sz.flights,
             "mean": {}, "per_dbs": {}, "over_joint": {}, "twice": {}, "twin_over_ppo_delayed": {}, "twin_over_ppo": {},
-            "coordination_gain": {}, "gain_over_alone": {}, "exact_up_to": exact_up_to(ctx)}
+            "coordination_gain": {}, "gain_over_alone": {}, "planned_over_ppo_delayed": {}, "planned_gain_over_alone": {},
+            "planned_over_twin": {}, "exact_up_to": exact_up_to(ctx)}
     u = {(n, m): [np.asarray(r[0], float) for r in per[(n, m)]] for n in ns for m in METHODS}  # per seed
     for n in ns:
         k = str(n)
@@ -223,6 +232,10 @@ def run(ctx: Context) -> dict:
         # the same worlds (each seed flies the same world seeds at every fleet size)
         nums["gain_over_alone"][k] = gain_difference(u[(n, "twin")], u[(n, "ppo_delayed")], u[(1, "twin")],
                                                      u[(1, "ppo_delayed")])
+        nums["planned_over_ppo_delayed"][k] = seed_ratio(u[(n, "twin_planned")], u[(n, "ppo_delayed")])
+        nums["planned_over_twin"][k] = seed_ratio(u[(n, "twin_planned")], u[(n, "twin")])
+        nums["planned_gain_over_alone"][k] = gain_difference(u[(n, "twin_planned")], u[(n, "ppo_delayed")],
+                                                             u[(1, "twin_planned")], u[(1, "ppo_delayed")])
     nums["decisions"] = {f"{n}/{m}": [sum(got[(n, s, m)]["twin_decisions"] for s in seeds),
                                       sum(got[(n, s, m)]["onboard_decisions"] for s in seeds)]
                          for n in ns for m in LIVE}
@@ -251,14 +264,17 @@ def verdicts(nums: dict) -> dict:
     independent onboard PPO (delayed sensing, the onboard alternative) by more than with one DBS
     alone (the interval of the difference of the two gains above 0)."""
     out = {}
-    for k in ("2", "3"):
-        if k not in nums["over_joint"]:
-            continue
-        r = nums["over_joint"][k]["twin"]
-        g = nums["gain_over_alone"][k]
-        out[k] = {"within_10pct_of_joint": bool(r[1] >= 0.9), "twin_over_joint": r,
-                  "ahead_of_ppo_more_than_alone": bool(g[1] > 0), "gain_over_alone": g,
-                  "twin_over_ppo_delayed": nums["twin_over_ppo_delayed"][k], "alone": nums["twin_over_ppo_delayed"]["1"]}
+    for m, gain, over in (("twin", "gain_over_alone", "twin_over_ppo_delayed"),
+                          ("twin_planned", "planned_gain_over_alone", "planned_over_ppo_delayed")):
+        for k in ("2", "3"):
+            if k not in nums["over_joint"]:
+                continue
+            r = nums["over_joint"][k][m]
+            g = nums[gain][k]
+            out[k if m == "twin" else f"{k}/{m}"] = {
+                "method": m, "within_10pct_of_joint": bool(r[1] >= 0.9), "twin_over_joint": r,
+                "ahead_of_ppo_more_than_alone": bool(g[1] > 0), "gain_over_alone": g,
+                "twin_over_ppo_delayed": nums[over][k], "alone": nums[over]["1"]}
     return out
 
 
@@ -281,15 +297,19 @@ def section(nums: dict) -> str:
               "flights):", "", "| DBSs | " + " | ".join(LABELS[m] for m in METHODS) + " |",
               "|---" * (len(METHODS) + 1) + "|"]
     lines += [f"| {n} | " + " | ".join(fmt_ci(nums["twice"][str(n)][m], 2) for m in METHODS) + " |" for n in ns]
-    lines += ["", "The twin over independent onboard PPO, and the twin's coordination (coordinated over not):", "",
-              "| DBSs | twin / PPO delayed | twin / PPO | coordinated / not |", "|---|---|---|---|"]
+    lines += ["", "The twin over independent onboard PPO, and the twin's coordination (coordinated over not; planned "
+              "over coordinated):", "",
+              "| DBSs | twin / PPO delayed | twin / PPO | coordinated / not | planned / PPO delayed | planned / coordinated |",
+              "|---|---|---|---|---|---|"]
     lines += [f"| {n} | {fmt_ci(nums['twin_over_ppo_delayed'][str(n)])} | {fmt_ci(nums['twin_over_ppo'][str(n)])} | "
-              f"{fmt_ci(nums['coordination_gain'][str(n)])} |" for n in ns]
+              f"{fmt_ci(nums['coordination_gain'][str(n)])} | {fmt_ci(nums['planned_over_ppo_delayed'][str(n)])} | "
+              f"{fmt_ci(nums['planned_over_twin'][str(n)])} |" for n in ns]
     lines += ["", "Aims (with 2-3 DBSs): the coordinated twin within 10% of the joint plan (its interval's lower end "
               "at 0.9 or above); ahead of independent onboard PPO (delayed sensing) by more than with one DBS:", ""]
     for k, a in nums["aims"].items():
-        lines.append(f"- {k} DBSs: twin / joint {fmt_ci(a['twin_over_joint'])}: "
-                     f"{'met' if a['within_10pct_of_joint'] else 'not met'}; twin / PPO delayed "
+        lines.append(f"- {k.split('/')[0]} DBSs, {LABELS[a['method']]}: {LABELS[a['method']]} / joint "
+                     f"{fmt_ci(a['twin_over_joint'])}: "
+                     f"{'met' if a['within_10pct_of_joint'] else 'not met'}; over PPO delayed "
                      f"{fmt_ci(a['twin_over_ppo_delayed'])} against {fmt_ci(a['alone'])} alone, difference "
                      f"{fmt_ci(a['gain_over_alone'])}: {'met' if a['ahead_of_ppo_more_than_alone'] else 'not met'}.")
     lines += ["", f"Decisions (twin, onboard) per fleet size and method: {json.dumps(nums['decisions'])}. "
@@ -308,6 +328,8 @@ def draw(d: Path) -> Path:
                "Serving where another DBS has been"))
     for ax, (key, per, ylabel, title) in zip(axes, panels):
         for i, m in enumerate(METHODS):
+            if m not in nums[key][str(ns[0])]:  # a run from before the method existed
+                continue
             v = np.array([nums[key][str(n)][m] for n in ns]) / per[:, None]
             errorbar_ci(ax, ns, v, STYLE_OF[m], dx=(i - (len(METHODS) - 1) / 2) * 0.06, label=LABELS[m])
         ax.set_xticks(ns)

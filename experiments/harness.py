@@ -207,7 +207,7 @@ class TwinOptions:
     checkpoint_every: int = 10**9
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
     restore_fleet: Path | None = None  # a fleet twin's state directory: its dbs<d>/ckpt copied, one per DBS flown
-    coordination: str = "mirrored"  # a fleet: "mirrored" (the twin's coordination, docs/learning.md) or "none"
+    coordination: str = "mirrored"  # a fleet: twin.process.COORDINATION, docs/learning.md
 
 
 @dataclass
@@ -299,7 +299,7 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
                              seed=twin.seed, min_demos=twin.min_demos, epochs_per_train=twin.epochs_per_train,
                              train_every_s=twin.train_every_s, checkpoint_every=twin.checkpoint_every,
                              max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo,
-                             coordinate=twin.coordination != "none")
+                             coordinate=twin.coordination)
             if on_twin is not None:
                 on_twin(tw)
             if twin.warmup_epochs > 0 and twin.max_epochs:  # every learner's epochs (one per DBS)

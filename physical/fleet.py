@@ -372,20 +372,35 @@ def solve_independent(fleet: Fleet, b: int = 0) -> JointPlan:
     return JointPlan(seqs, tuple(float(x) for x in u), float(u.sum()), 1)
 
 
-def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4) -> JointPlan:
+def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequence[Sequence[int]] | None = None,
+                        done: Sequence[bool] | None = None, start: Sequence[Sequence[int]] | None = None) -> JointPlan:
     """A scalable joint planner: coordinate-wise best response, from several starts.  In a round
     each DBS in turn takes the sequence that maximises the fleet's total with the others' plans
     held (each of its candidate sequences flown with them: every sequence up to 6 clusters, else
     the local moves of :func:`_neighbours`), until a round changes nothing (a coordinate-wise
     optimum) or ``rounds`` pass.  The starts: the independent plans, and for each DBS d a start
     where d flies its solo optimum and the others stay home (d leads, the others fit around it).
-    The best result is kept, so it is never below the independent plans."""
-    ind = solve_independent(fleet, b)
-    starts = [list(ind.sequences)] + [[s if e == d else () for e, s in enumerate(ind.sequences)]
-                                      for d in range(fleet.size)]
-    best, count = None, 1
+    The best result is kept, so it is never below the independent plans.
+
+    Mid-flight (``flown``: the clusters each DBS has visited or is on its way to, in order;
+    ``done[d]``: DBS d has gone home): every candidate of DBS d begins with ``flown[d]`` (a DBS
+    that is done keeps it alone).  It starts from ``start`` (e.g. the last plan) if that begins
+    with them, with the local moves only (a plan that still holds costs a few dozen flights per
+    DBS), else from each DBS going home after what it has flown, with every sequence."""
+    if flown is None:
+        ind = solve_independent(fleet, b)
+        starts = [list(ind.sequences)] + [[s if e == d else () for e, s in enumerate(ind.sequences)]
+                                          for d in range(fleet.size)]
+        best, count = None, 1
+    else:
+        flown = [tuple(int(k) for k in f) for f in flown]
+        done = [False] * fleet.size if done is None else [bool(x) for x in done]
+        local = start is not None and all(tuple(s[:len(f)]) == f and (not o or len(s) == len(f))
+                                          for s, f, o in zip(start, flown, done))
+        starts = [[tuple(int(k) for k in s) for s in start]] if local else [list(flown)]
+        best, count = None, 0
     for seqs in starts:
-        seqs, total, n = _best_response(fleet, b, seqs, rounds)
+        seqs, total, n = _best_response(fleet, b, seqs, rounds, flown, done, local=flown is not None and local)
         count += n
         if best is None or total > best[1] + 1e-12:
             best = (seqs, total)
@@ -393,16 +408,24 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4) -> JointPlan:
     return JointPlan(tuple(best[0]), tuple(float(x) for x in u), float(u.sum()), count)
 
 
-def _best_response(fleet: Fleet, b: int, seqs: list, rounds: int) -> tuple[list, float, int]:
-    """Coordinate-wise best response from ``seqs``: (plans, total, plans evaluated)."""
+def _best_response(fleet: Fleet, b: int, seqs: list, rounds: int, flown: Sequence[tuple] | None = None,
+                   done: Sequence[bool] | None = None, local: bool = False) -> tuple[list, float, int]:
+    """Coordinate-wise best response from ``seqs``: (plans, total, plans evaluated); each DBS's
+    candidates begin with ``flown[d]`` (those of a DBS ``done`` are that alone); ``local``: its
+    candidates are the local moves of :func:`_neighbours` however few the clusters."""
     C = fleet.n_clusters
+    seqs = list(seqs)
     total = float(evaluate_joint(fleet, [tuple(seqs)], b)[0].sum())
     count = 1
-    every = sequences_of(C) if C <= 6 else None
+    every = sequences_of(C) if C <= 6 and not local else None
     for _ in range(rounds):
         changed = False
         for d in range(fleet.size):
             cands = every if every is not None else _neighbours(seqs[d], C)
+            if flown is not None:
+                if done[d]:
+                    continue
+                cands = [c for c in cands if c[:len(flown[d])] == flown[d]] or [flown[d]]
             joint = [tuple(seqs[:d]) + (c,) + tuple(seqs[d + 1:]) for c in cands]
             for s0 in range(0, len(joint), CHUNK):
                 part = joint[s0:s0 + CHUNK]

@@ -64,6 +64,18 @@ def obs_dim(n_clusters: int) -> int:
             + (PER_PAIR + PER_PAIR_NEXT) * n_clusters * n_clusters)
 
 
+def served_ahead(obs: np.ndarray, n_clusters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From observations (N, obs_dim): ``(now, then, pair)``: the requests each cluster k would
+    serve now (N, C), those each second cluster j would serve after k (N, C, C), and which pairs
+    (k, j) are feasible (N, C, C) (scaled by M, as encoded)."""
+    C = n_clusters
+    o = GLOBAL + C + 1
+    per = obs[:, o:o + PER_CLUSTER * C].reshape(-1, C, PER_CLUSTER)
+    o += PER_CLUSTER * C
+    two = obs[:, o:o + PER_PAIR * C * C].reshape(-1, C, PER_PAIR, C)
+    return per[..., 6], two[:, :, 1, :], two[:, :, 0, :] > 0
+
+
 def observe(view: Batch, state: State, targets: Targets | None = None) -> np.ndarray:
     """Encode N episodes' observations on a perceived view -> (N, obs_dim) float32."""
     return Encoder(view, tables=False).observe(state, targets)

@@ -366,3 +366,68 @@ def test_the_twin_coordinates_from_demonstrated_flights_never_the_intent():
     b = F.Fleet.of(truth, [[0.0, 5.0, 1.0], [3.0, 1.0, 0.0]], origins=[[0.0, 0.0], [20000.0, 20000.0]])
     for w in range(2):
         assert coordinate(a, demos, w) == coordinate(b, demos, w)
+
+
+def test_best_response_mid_flight_begins_every_plan_with_what_was_flown():
+    """Mid-flight (``flown``, ``done``): every DBS's plan begins with what it has flown, a DBS
+    that is done keeps that alone, a start that still holds is never made worse, and one DBS
+    with nothing flown gets its exact solo plan's utility."""
+    sc = small(4)
+    truth = truth_of(sc, range(4))
+    w = np.asarray(sc.intent.weights)
+    fleet = F.Fleet.of(truth, [w, np.roll(w, 1)], origins=[[0.0, 0.0], [20000.0, 20000.0]])
+    for b in range(truth.size):
+        ex = F.solve_joint(fleet, b)
+        for flown, done in ((((ex.sequences[0][:1]), ()), (False, False)), (((2,), (1, 3)), (True, False)),
+                            (((), ()), (False, False))):
+            p = F.solve_best_response(fleet, b, flown=flown, done=done)
+            assert all(s[:len(f)] == tuple(f) for s, f in zip(p.sequences, flown)), (flown, p.sequences)
+            assert all(s == tuple(f) for s, f, o in zip(p.sequences, flown, done) if o)
+            assert p.total <= ex.total + 1e-12
+        warm = F.solve_best_response(fleet, b, flown=(ex.sequences[0][:1], ()), start=ex.sequences)
+        assert warm.total == pytest.approx(ex.total, abs=1e-12)  # the exact plan is a coordinate-wise optimum
+        one = F.Fleet.of(truth, [w])
+        assert F.solve_best_response(one, b, flown=[()]).total == pytest.approx(solve(truth, w, b=b).utility, abs=1e-9)
+
+
+def test_the_twin_infers_each_intent_from_demonstrated_decisions_and_plans_on_it():
+    """twin.fleet.fit_intent on the planner's flights of two intents (decisions only, encoded as
+    on the truth): the plans made on the fitted weights, scored with the true intent on 30 other
+    worlds, reach at least 0.98 of the optimum, above plans on visit frequencies
+    (:func:`inferred_weights`) and on equal weights (measured: 0.99, 0.95, 0.87); the weights
+    correlate with the intent (Pearson's r at least 0.9; seeds fixed).  The live Planner fits
+    again only once a tenth more demonstrations have come, and its next hop for a DBS is the
+    next cluster of the fleet's plan that begins with what each DBS flew."""
+    from learning.experts import expert_demos
+    from twin.fleet import Planner, demonstrated_sequences, fit_intent, inferred_weights
+
+    sc = load(PAPER)
+    w = np.asarray(sc.intent.weights)
+    worlds = truth_of(sc, range(30))
+
+    def value(guess, wt):  # planned on guess, scored with wt, over the optimum
+        one = F.Fleet.of(worlds, [wt])
+        plans = F.Plans([solve(worlds, guess, b=b).sequence for b in range(worlds.size)])
+        return F.fly(one, [plans]).utilities(one)[0].mean() / np.mean(
+            [solve(worlds, wt, b=b).utility for b in range(worlds.size)])
+
+    fitted = {}
+    for name, wt in (("paper", w), ("rolled", np.roll(w, 2))):
+        demos = expert_demos(sc.with_overrides(weights=list(wt)), n=120)
+        fitted[name] = fit_intent(demos, sc.clusters.count)
+        assert fitted[name].max() == pytest.approx(1.0) and (fitted[name] >= 0).all()
+        assert np.corrcoef(fitted[name], wt)[0, 1] >= 0.9, (name, fitted[name])
+        got, freq = value(fitted[name], wt), value(inferred_weights(demonstrated_sequences(demos), len(w)), wt)
+        assert got >= 0.98 and got > freq > value(np.ones(len(w)), wt), (name, got, freq)
+    pl = Planner([((0.0, 0.0), None), ((20000.0, 20000.0), None)], sc.clusters.count)
+    demos = expert_demos(sc, n=20)
+    w0 = pl.weights(0, demos)
+    assert np.array_equal(w0, fit_intent(demos, sc.clusters.count))
+    assert pl.weights(0, demos + demos[:1]) is w0  # 21 < 22: not fitted again
+    assert pl.weights(0, demos + demos[:2]) is not w0
+    truth = truth_of(sc, [5])
+    ws = [w0, fitted["rolled"]]
+    a = pl.next_hop(truth, 0, 1, ws, [(1,), ()], [False, False])
+    plan = F.solve_best_response(F.Fleet.of(truth, np.stack(ws), [(0.0, 0.0), (20000.0, 20000.0)]),
+                                 flown=[(1,), ()], done=[False, False]).sequences
+    assert plan[0][:1] == (1,) and a == (plan[1][0] + 1 if plan[1] else 0)

@@ -239,7 +239,7 @@ def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
     nums = json.loads((out / "fleet" / "numbers.json").read_text())
     assert nums["sizes"] == [1, 2] and (out / "fleet" / "fleet.png").stat().st_size > 10_000
     rows = (out / "fleet" / "flights.csv").read_text().splitlines()[1:]
-    assert len(rows) == 2 * len(nums["seeds"]) * 6 * nums["flights"]
+    assert len(rows) == 2 * len(nums["seeds"]) * 7 * nums["flights"]
     by = {}
     for row in rows:
         n, s, m, i, w, u = row.split(",")[:6]
@@ -267,3 +267,62 @@ def test_physical_takes_one_onboard_policy_or_one_per_dbs(tmp_path):
                         "--onboard", "c.pt"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "--onboard given 3 times: once, or once per DBS (scenarios/fleet.toml: fleet.size 2)" in r.stderr
+
+
+def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, monkeypatch):
+    """``twin --coordinate planned``: what each DBS has flown comes from its telemetry (a lost
+    one's visit from the next one's visited set) and the twin's last heading; no plan before
+    every DBS has a demonstration; once they have, the actuation is the next hop of the fleet's
+    plan on the mirror's view with the weights inferred from the learners' demonstrations only
+    (the same plan made here from them); an unknown coordination is refused."""
+    import dataclasses
+
+    from bridge.messages import Telemetry
+    from learning.gail import GAILConfig
+    from physical.core import Batch
+    from physical.fleet import Fleet, solve_best_response
+    from physical.scenario import load
+    from twin.fleet import fit_intent
+    from twin.process import TwinProcess
+
+    monkeypatch.setenv("DRONETWIN_KEY", KEY)
+    sc = load(fleet_scenario(tmp_path, "fl4"), role="twin")
+    cfg = GAILConfig()
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=200, train_worlds=16))
+    with pytest.raises(ValueError, match="coordinate: 'bogus'"):
+        TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "x", config=cfg, echo=lambda s: None,
+                    coordinate="bogus")
+    tw = TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "state", lockstep=False, config=cfg,
+                     echo=lambda s: None, coordinate="planned", min_epochs=0)
+    try:
+        C = sc.clusters.count
+        tel = lambda d, step, node, t, visited: Telemetry(  # noqa: E731
+            dbs=d, flight=0, step=step, node=node, x=0.0, y=0.0, energy_used_j=0.0, energy_return_j=0.0, t_decide=t,
+            visited=[int(k in visited) for k in range(C)], served=[0.0] * C)
+        on1 = tw._on_telemetry(tw.learners[1])
+        on1("k", tel(1, 0, 0, 0.0, ()))
+        on1("k", tel(1, 2, 4, 3000.0, (1, 3)))  # step 1 (arrival at cluster 1) lost
+        assert tw.flown(0, 1) == (1, 3)
+        tw._heading[(0, 1)] = (0, 4000.0, 2)
+        assert tw.flown(0, 1) == (1, 3, 0) and tw.flown(0, 0) == ()
+        assert tw._planned(0, tw.learners[0]) == -1  # no demonstrations yet
+        demos = {0: [[3, 1, 0], [3, 0]], 1: [[5, 2, 0]]}
+        from learning.experts import Demo
+
+        from physical.observation import obs_dim
+
+        rng = np.random.default_rng(7)
+        for L in tw.learners:  # those its learners imitate (here as if restored with a checkpoint)
+            L.trainer.demos.extend(Demo(rng.random((len(a), obs_dim(C)), dtype=np.float32), np.array(a),
+                                        np.ones((len(a), C + 1), bool)) for a in demos[L.index])
+        tw.learners[1].pending.clear()  # DBS 1's decisions are not asked here
+        tw._on_telemetry(tw.learners[0])("k", tel(0, 0, 0, 0.0, ()))
+        assert tw.actuate() == 1 and tw.counters["planned_decisions"] == 1
+        view = Batch.stack([tw.mirror.perception.view(0, forecast=tw.mirror.pattern)])
+        w = [fit_intent(tw.learners[d].trainer.demos, C) for d in (0, 1)]
+        fleet = Fleet.of(view, np.stack(w), [m[0] for m in tw.mirror.members], [m[1] for m in tw.mirror.members])
+        plan = solve_best_response(fleet, flown=[(), (1, 3, 0)], done=[False, False]).sequences
+        head = tw._heading.get((0, 0))
+        assert (head[0] if head else -1) == (plan[0][0] if plan[0] else -1)
+    finally:
+        tw.close()

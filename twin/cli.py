@@ -13,6 +13,7 @@ import sys
 import threading
 
 from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int, zenoh_options
+from twin.fleet import COORDINATION
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,9 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "the clusters significantly differently) and train on the flights since the last one only")
     ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                     help="epochs between checkpoints (default 5)")
-    ap.add_argument("--no-coordinate", action="store_true",
-                    help="a fleet: let each DBS's imitated policy decide alone (default: on the joint mirrored "
-                         "state: what the others served taken out, the cluster another reaches first left to it)")
+    ap.add_argument("--coordinate", choices=COORDINATION, default="mirrored",
+                    help="a fleet: 'mirrored' (the default) decides for each DBS with its imitated policy on the joint "
+                         "mirrored state (what the others served taken out, the cluster another reaches first left to "
+                         "it); 'planned' sends each DBS where the fleet's plan on the mirror sends it (weights inferred "
+                         "from each DBS's demonstrations, best response); 'none': each policy decides alone")
+    ap.add_argument("--no-coordinate", action="store_true", help="the same as --coordinate none")
     ap.add_argument("--exit-idle", type=positive_float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
     return ap
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
                            max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
                            echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical,
-                           coordinate=not args.no_coordinate)
+                           coordinate="none" if args.no_coordinate else args.coordinate)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)

@@ -53,6 +53,7 @@ from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
 from physical.process import keyring, limits_of, link_spec, own_dbs
 
+from .fleet import COORDINATION
 from .mirror import Mirror
 from .store import DemoStore
 
@@ -97,16 +98,24 @@ class TwinProcess:
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
                  keys_: KeyRing | None = None,
                  on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
-                 pattern_window: int = 32, world_every: int = 8, coordinate: bool = True):
+                 pattern_window: int = 32, world_every: int = 8, coordinate: bool | str = True):
         """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
         ``on_physical(alive, instance)``: the physical process came or went (authenticated).
         ``seq_start``: the first actuation sequence number (default: above the persisted one and
         the wall clock in microseconds, so no receiver takes a restarted twin's for replays).
         ``pattern_window``: the predictor learns from the last that many flights;
         ``world_every``: the synthetic training worlds are made again from the learned pattern
-        after that many more flights; ``coordinate``: in a fleet, decide for each DBS without what
-        the others served (:meth:`taken`) and away from where another goes first (:meth:`claimed`)."""
-        self.world_every, self.coordinate = world_every, coordinate
+        after that many more flights; ``coordinate``: in a fleet, ``"mirrored"`` (or True) decides
+        for each DBS without what the others served (:meth:`taken`) and away from where another
+        goes first (:meth:`claimed`); ``"planned"`` sends each DBS where the fleet's plan on the
+        mirror sends it (:class:`twin.fleet.Planner`: weights inferred from each DBS's
+        demonstrations, best response), its learner's policy deciding when the plan's next cluster
+        is not in the mask; ``"none"`` (or False): each learner decides alone."""
+        mode = {True: "mirrored", False: "none"}.get(coordinate, coordinate) if isinstance(coordinate, bool) \
+            else coordinate
+        if mode not in COORDINATION:
+            raise ValueError(f"coordinate: {coordinate!r} is not one of {', '.join(COORDINATION)}")
+        self.world_every, self.coordination = world_every, mode
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
         self.sc, self.transport, self.clock = sc, transport, clock
@@ -135,6 +144,10 @@ class TwinProcess:
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False,
                                     keyring=ring)
         self.mirror = Mirror(sc, pattern_window=pattern_window)
+        from .fleet import Planner
+
+        self.planner = Planner(self.mirror.members, self.mirror.n_clusters)
+        self._home: set = set()  # (flight, dbs) the twin sent home
         self.settle_s = 10.0  # a demonstration is encoded once its flight's archive has arrived
         self._demo_queue: list[tuple[float, Demonstration]] = []
         self._world_at = -1  # flights the predictor had when the training worlds were last made
@@ -439,6 +452,42 @@ class TwinProcess:
         with self._lock:
             return set().union(*done.values())
 
+    def flown(self, flight: int, o: int) -> tuple:
+        """The clusters (0-based) DBS o has visited in ``flight``, in order, as its telemetry says
+        (a visit whose telemetry was lost where its next telemetry's visited set shows it, before
+        the others), then the one the twin last sent it to if it is not there yet."""
+        with self._lock:
+            seen = dict(self._seen.get((flight, o), {}))
+            head = self._heading.get((flight, o))
+        order = []
+        for s in sorted(seen):
+            k = int(seen[s].node[0]) - 1
+            if k >= 0 and k not in order:
+                order.append(k)
+        if seen:
+            last = seen[max(seen)].visited[0]
+            order = [int(k) for k in np.flatnonzero(last) if int(k) not in order] + order
+        if head is not None and head[0] not in order:
+            order.append(head[0])
+        return tuple(order)
+
+    def _planned(self, flight: int, L: Learner) -> int:
+        """DBS L's next action in the fleet's plan on the mirror's view of the flight
+        (:class:`twin.fleet.Planner`), from what each DBS has flown (:meth:`flown`; a DBS the twin
+        sent home, or one no telemetry of this flight came from, is done); -1 before every DBS's learner has a demonstration to infer weights
+        from (those it imitates: stored, or restored with its checkpoint)."""
+        from physical.core import Batch
+
+        if not all(len(M.trainer.demos) for M in self.learners):
+            return -1
+        weights = [self.planner.weights(M.index, M.trainer.demos) for M in self.learners]
+        view = Batch.stack([self.mirror.perception.view(flight, forecast=self.mirror.pattern)])
+        with self._lock:  # home, or not heard from in this flight (its link may be cut): no more to plan
+            done = [M is not L and ((flight, M.index) in self._home or not self._seen.get((flight, M.index)))
+                    for M in self.learners]
+        flown = [self.flown(flight, M.index) for M in self.learners]
+        return self.planner.next_hop(view, flight, L.index, weights, flown, done)
+
     def _forget_fleet_before(self, flight: int) -> None:
         """Drop where the DBSs were and went in flights before ``flight``, and which of their
         decisions were answered (once per new flight: it is called at every telemetry and
@@ -450,6 +499,7 @@ class TwinProcess:
             for table in (self._heading, self._seen, self._served):
                 for key in [k for k in table if k[0] < flight]:
                     del table[key]
+            self._home = {k for k in self._home if k[0] >= flight}
             for L in self.learners:
                 L.answered = {k for k in L.answered if k[0] >= flight}
 
@@ -468,16 +518,22 @@ class TwinProcess:
                     continue
                 self.mirror.forget_before(flight - 1)  # the last flight's demonstration may still be queued
                 self._forget_fleet_before(flight - 1)
-                fleet = self.coordinate and len(self.learners) > 1
+                fleet = self.coordination != "none" and len(self.learners) > 1
                 obs, mask, perceived_t, tg = self.mirror.decision(tel, self.taken(flight, L.index) if fleet else None)
-                if fleet:
+                if fleet and self.coordination == "mirrored":
                     mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0], float(tel.t_decide))
-                a = int(L.trainer.policy_act(obs, mask)[0])
+                a = self._planned(flight, L) if self.coordination == "planned" else -1
+                if not 0 <= a < mask.shape[1] or not mask[0, a]:
+                    a = int(L.trainer.policy_act(obs, mask)[0])
+                    self.counters["policy_decisions"] += 1
+                else:
+                    self.counters["planned_decisions"] += 1
                 with self._lock:
                     if a > 0:
                         self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]), step)
                     else:
                         self._heading.pop((flight, L.index), None)
+                        self._home.add((flight, L.index))
                 msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
                                            perception_t=float(perceived_t) if math.isfinite(perceived_t) else 0.0))
                 self._write_seq(msg.seq)
