@@ -124,8 +124,18 @@ def write_scenario(path: Path, base: str | Path, tables: dict[str, dict], events
         lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in vals.items()]
     for ev in events or []:
         lines += ["", "[[events]]"] + [f"{k} = {_toml_value(v)}" for k, v in ev.items()]
+    text = "\n".join(lines) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    try:
+        if path.read_text() == text:
+            return path
+    except OSError:
+        pass
+    # atomically: the workers of a run write and read the same scenario files at once, and a
+    # reader that saw a half-written one took a cached model for another request's
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
     return path
 
 

@@ -386,7 +386,8 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
     ``done[d]``: DBS d has gone home): every candidate of DBS d begins with ``flown[d]`` (a DBS
     that is done keeps it alone).  It starts from ``start`` (e.g. the last plan) if that begins
     with them, with the local moves only (a plan that still holds costs a few dozen flights per
-    DBS), else from each DBS going home after what it has flown, with every sequence."""
+    DBS), else from each DBS going home after what it has flown, with every sequence (up to 6
+    clusters; else the local moves)."""
     if flown is None:
         ind = solve_independent(fleet, b)
         starts = [list(ind.sequences)] + [[s if e == d else () for e, s in enumerate(ind.sequences)]

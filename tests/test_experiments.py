@@ -586,3 +586,32 @@ def _planner_utility(world_seed: int) -> float:
 
     sc = load(PAPER, role="physical")
     return solve(Batch.stack([View.truth(make_world(sc, world_seed))]), np.asarray(sc.intent.weights, float)).utility
+
+
+def test_a_scenario_file_being_written_is_never_read_half_written(tmp_path):
+    """harness.write_scenario replaces the file atomically (the workers of a run write and read
+    the same scenario files at once: a torn read made a cached model look like another
+    request's, and it was trained again): a reader sees one whole version or the other."""
+    import threading
+
+    from experiments.harness import write_scenario
+
+    path = tmp_path / "s.toml"
+    base = ROOT / "scenarios" / "paper.toml"
+    versions = [{"links.sensing": {"delay": float(i)}, "users": {"note": "x" * 20000}} for i in (1, 2)]
+    texts = set()
+    for v in versions:
+        texts.add(write_scenario(path, base, v).read_text())
+    stop, seen = threading.Event(), []
+
+    def read():
+        while not stop.is_set():
+            seen.append(path.read_text())
+
+    th = threading.Thread(target=read)
+    th.start()
+    for i in range(400):
+        write_scenario(path, base, versions[i % 2])
+    stop.set()
+    th.join()
+    assert seen and set(seen) <= texts, {len(x) for x in set(seen) - texts}

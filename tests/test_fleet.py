@@ -431,3 +431,24 @@ def test_the_twin_infers_each_intent_from_demonstrated_decisions_and_plans_on_it
     plan = F.solve_best_response(F.Fleet.of(truth, np.stack(ws), [(0.0, 0.0), (20000.0, 20000.0)]),
                                  flown=[(1,), ()], done=[False, False]).sequences
     assert plan[0][:1] == (1,) and a == (plan[1][0] + 1 if plan[1] else 0)
+
+
+def test_the_live_planner_plans_afresh_for_a_dbs_heard_from_late():
+    """A DBS left out of the plan (done: nothing heard from it yet) then heard from with
+    nothing flown gets a full plan, not the local moves from the empty one the last plan gave
+    it (from which it would be sent home at launch: the last lines show that it would)."""
+    from twin.fleet import Planner
+
+    sc = load(ROOT / "scenarios" / "fleet4.toml")
+    truth = truth_of(sc, [1])
+    fleet = F.Fleet.from_scenario(sc, truth)
+    two = F.Fleet(fleet.truths[:2], fleet.weights[:2])
+    pl = Planner([(tuple(o), None) for o in sc.fleet.origins_m[:2]], sc.clusters.count)
+    first = pl.next_hop(truth, 0, 0, list(two.weights), [(), ()], [False, True])
+    flown = [(first - 1,), ()]
+    got = pl.next_hop(truth, 0, 1, list(two.weights), flown, [False, False])
+    fresh = F.solve_best_response(two, flown=flown, done=[False, False]).sequences
+    assert got == fresh[1][0] + 1
+    stale = F.solve_best_response(two, flown=flown, done=[False, False],
+                                  start=F.solve_best_response(two, flown=[(), ()], done=[False, True]).sequences)
+    assert stale.sequences[1] == ()

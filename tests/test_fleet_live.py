@@ -270,11 +270,14 @@ def test_physical_takes_one_onboard_policy_or_one_per_dbs(tmp_path):
 
 
 def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, monkeypatch):
-    """``twin --coordinate planned``: what each DBS has flown comes from its telemetry (a lost
-    one's visit from the next one's visited set) and the twin's last heading; no plan before
-    every DBS has a demonstration; once they have, the actuation is the next hop of the fleet's
-    plan on the mirror's view with the weights inferred from the learners' demonstrations only
-    (the same plan made here from them); an unknown coordination is refused."""
+    """``twin --coordinate planned``: what each DBS has flown comes from its telemetry (the
+    telemetry of step s reports its s-th visit; a lost one's visit takes its place from a later
+    visited set) and the twin's heading at its last telemetry (not an older one's); no plan
+    before every DBS has a demonstration; once they have, the actuation is the next hop of the
+    fleet's plan on the mirror's view with the weights inferred from the learners'
+    demonstrations only (the same plan made here from them); another DBS is done once sent home
+    (until the twin sends it on), or when its heading's arrival and the wait for an answer are
+    past; an unknown coordination is refused."""
     import dataclasses
 
     from bridge.messages import Telemetry
@@ -304,8 +307,17 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         on1("k", tel(1, 2, 4, 3000.0, (1, 3)))  # step 1 (arrival at cluster 1) lost
         assert tw.flown(0, 1) == (1, 3)
         tw._heading[(0, 1)] = (0, 4000.0, 2)
-        assert tw.flown(0, 1) == (1, 3, 0) and tw.flown(0, 0) == ()
-        assert tw._planned(0, tw.learners[0]) == -1  # no demonstrations yet
+        assert tw.flown(0, 1) == (1, 3, 0) and tw.flown(0, 0) == () and tw.flown(0, 1, upto=0) == ()
+        on0 = tw._on_telemetry(tw.learners[0])  # DBS 0: visits 2, (lost), 4, at steps 1, 2, 3
+        on0("k", tel(0, 1, 3, 100.0, (2,)))
+        on0("k", tel(0, 3, 5, 900.0, (2, 0, 4)))
+        assert tw.flown(0, 0) == (2, 0, 4)  # the lost visit in its place, not first
+        tw._heading[(0, 0)] = (1, 800.0, 2)  # a heading from before its latest telemetry: not believed
+        assert tw.flown(0, 0) == (2, 0, 4)
+        del tw._heading[(0, 0)]
+        tw._seen.pop((0, 0))
+        tw.learners[0].pending.clear()
+        assert tw._planned(0, tw.learners[0], tel(0, 0, 0, 0.0, ())) == -1  # no demonstrations yet
         demos = {0: [[3, 1, 0], [3, 0]], 1: [[5, 2, 0]]}
         from learning.experts import Demo
 
@@ -324,5 +336,35 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         plan = solve_best_response(fleet, flown=[(), (1, 3, 0)], done=[False, False]).sequences
         head = tw._heading.get((0, 0))
         assert (head[0] if head else -1) == (plan[0][0] if plan[0] else -1)
+        # who is done, as DBS 0 decides at 5000 s: DBS 1 on its way to cluster 0, due at 4000 s
+        seen = []
+        monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done: seen.append(done) or 0)
+        at = lambda t: tel(0, 0, 0, t, ())  # noqa: E731
+        tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s - 1.0))
+        tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
+        assert seen == [[False, False], [False, True]]  # its arrival and the wait past, unheard: done
+        # sent home, then on (the home answer never arrived): done, then not
+        tw._heading.pop((0, 1))
+        monkeypatch.setattr(tw, "_planned", lambda f, L, t: 0 if t.step == 3 else 3)
+        for step, node in ((3, 1), (4, 1)):
+            on1("k", tel(1, step, node, 1000.0 + step, (1, 3, 0)))
+            planned = tw.counters["planned_decisions"]
+            tw.actuate()
+            assert tw.counters["planned_decisions"] == planned + 1 and ((0, 1) in tw._home) == (step == 3)
     finally:
         tw.close()
+
+
+def test_twin_takes_one_coordination():
+    """``--coordinate`` and ``--no-coordinate`` together are bad input (exit 2, one line naming
+    both); ``--coordinate`` takes only the known modes."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).parent / "twin")
+    for extra, says in ((["--coordinate", "planned", "--no-coordinate"], "not allowed with argument"),
+                        (["--coordinate", "joint"], "invalid choice: 'joint'")):
+        r = subprocess.run([exe, "--scenario", "scenarios/fleet.toml", *extra], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -58,12 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "the clusters significantly differently) and train on the flights since the last one only")
     ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                     help="epochs between checkpoints (default 5)")
-    ap.add_argument("--coordinate", choices=COORDINATION, default="mirrored",
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--coordinate", choices=COORDINATION, default="mirrored",
                     help="a fleet: 'mirrored' (the default) decides for each DBS with its imitated policy on the joint "
                          "mirrored state (what the others served taken out, the cluster another reaches first left to "
                          "it); 'planned' sends each DBS where the fleet's plan on the mirror sends it (weights inferred "
                          "from each DBS's demonstrations, best response); 'none': each policy decides alone")
-    ap.add_argument("--no-coordinate", action="store_true", help="the same as --coordinate none")
+    how.add_argument("--no-coordinate", action="store_true", help="the same as --coordinate none")
     ap.add_argument("--exit-idle", type=positive_float, default=None, metavar="S",
                     help="lockstep: exit after S wall seconds without a clock tick (default: run until stopped)")
     return ap

@@ -58,6 +58,10 @@ def fit_intent(demos: Sequence, n_clusters: int, steps: int = 400) -> np.ndarray
     obs = np.concatenate([np.asarray(d.obs, np.float32) for d in demos])
     mask = torch.as_tensor(np.concatenate([np.asarray(d.masks, bool) for d in demos]))
     act = torch.as_tensor(np.concatenate([np.asarray(d.actions, np.int64) for d in demos]))
+    keep = mask[torch.arange(len(act)), act]  # a decision its own mask forbids says nothing
+    obs, mask, act = obs[keep.numpy()], mask[keep], act[keep]
+    if not len(act):
+        return np.ones(n_clusters)
     now, then, pair = (torch.as_tensor(np.ascontiguousarray(a)) for a in served_ahead(obs, n_clusters))
     u = torch.zeros(n_clusters, requires_grad=True)  # weights: softplus(u), scaled to a largest of 1
     log_beta, home = torch.zeros(1, requires_grad=True), torch.zeros(1, requires_grad=True)
@@ -71,7 +75,7 @@ def fit_intent(demos: Sequence, n_clusters: int, steps: int = 400) -> np.ndarray
         w = weights()
         q = w * now + torch.where(pair, w * then, torch.zeros(())).amax(dim=2)
         q = torch.cat([home.expand(len(q), 1), q], dim=1) * log_beta.exp()
-        loss = torch.nn.functional.cross_entropy(torch.where(mask, q, torch.tensor(-1e9)), act)
+        loss = torch.nn.functional.cross_entropy(q.masked_fill(~mask, -torch.inf), act)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -101,21 +105,25 @@ class Planner:
     (:func:`fit_intent`, never its intent), by coordinate-wise best response
     (:func:`physical.fleet.solve_best_response`) from what each DBS has flown so far; the
     deciding DBS is sent to its plan's next cluster.  The last plan of the flight is the next
-    decision's start, so a plan that still holds costs one round."""
+    decision's start (if the same DBSs are done), so a plan that still holds costs one round of
+    local moves."""
 
     def __init__(self, members: Sequence[tuple], n_clusters: int):
         self.members, self.n_clusters = list(members), n_clusters
-        self._weights: dict[int, tuple[int, np.ndarray]] = {}  # dbs -> (demonstrations, weights)
-        self._last: dict[int, tuple] = {}  # flight -> its last plan
+        self._weights: dict[int, tuple] = {}  # dbs -> (demonstrations seen, the first fitted on, weights)
+        self._last: dict[int, tuple] = {}  # flight -> its last plan, and which DBSs were done
 
-    def weights(self, d: int, demos: Sequence) -> np.ndarray:
-        """(C,) DBS d's weights inferred from its demonstrations (:func:`fit_intent`; fitted
-        again once a tenth more have come)."""
+    def weights(self, d: int, demos: Sequence, seen: int | None = None) -> np.ndarray:
+        """(C,) DBS d's weights inferred from the demonstrations its learner trains on
+        (:func:`fit_intent`); fitted again once a tenth more have come (``seen``: how many came in
+        all, default ``len(demos)``), or when they begin elsewhere (a new regime, a window)."""
+        seen = len(demos) if seen is None else seen
         kept = self._weights.get(d)
-        if kept is None or len(demos) < kept[0] or len(demos) >= max(kept[0] + 1, 1.1 * kept[0]):
-            kept = (len(demos), fit_intent(demos, self.n_clusters))
+        if kept is None or seen < kept[0] or seen >= max(kept[0] + 1, 1.1 * kept[0]) or \
+                (demos[0] if len(demos) else None) is not kept[1]:
+            kept = (seen, demos[0] if len(demos) else None, fit_intent(demos, self.n_clusters))
             self._weights[d] = kept
-        return kept[1]
+        return kept[2]
 
     def next_hop(self, view, flight: int, d: int, weights: Sequence[np.ndarray], flown: Sequence[Sequence[int]],
                  done: Sequence[bool]) -> int:
@@ -125,7 +133,9 @@ class Planner:
         from physical.fleet import Fleet, solve_best_response
 
         fleet = Fleet.of(view, np.stack(weights), [m[0] for m in self.members], [m[1] for m in self.members])
-        plan = solve_best_response(fleet, flown=flown, done=done, start=self._last.get(flight)).sequences
-        self._last = {flight: plan}
+        last, was_done = self._last.get(flight, (None, None))
+        done = tuple(bool(x) for x in done)  # a DBS done then, heard from now: plan afresh
+        plan = solve_best_response(fleet, flown=flown, done=done, start=last if was_done == done else None).sequences
+        self._last = {flight: (plan, done)}
         rest = plan[d][len(flown[d]):]
         return int(rest[0]) + 1 if rest else 0

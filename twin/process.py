@@ -452,40 +452,57 @@ class TwinProcess:
         with self._lock:
             return set().union(*done.values())
 
-    def flown(self, flight: int, o: int) -> tuple:
+    def flown(self, flight: int, o: int, upto: int | None = None) -> tuple:
         """The clusters (0-based) DBS o has visited in ``flight``, in order, as its telemetry says
-        (a visit whose telemetry was lost where its next telemetry's visited set shows it, before
-        the others), then the one the twin last sent it to if it is not there yet."""
+        (the telemetry of step s reports its s-th visit; a visit whose telemetry was lost takes its
+        place from a later telemetry's visited set), then the one the twin sent it to at its last
+        telemetry, if no later one came.  ``upto``: as its telemetry up to that step says."""
         with self._lock:
-            seen = dict(self._seen.get((flight, o), {}))
+            seen = {s: st for s, st in self._seen.get((flight, o), {}).items() if upto is None or s <= upto}
             head = self._heading.get((flight, o))
-        order = []
-        for s in sorted(seen):
-            k = int(seen[s].node[0]) - 1
-            if k >= 0 and k not in order:
+        if not seen:
+            return ()
+        last = max(seen)
+        slots: list = [None] * last
+        for s, st in seen.items():
+            if s >= 1 and int(st.node[0]) >= 1:
+                slots[s - 1] = int(st.node[0]) - 1
+        missing = [int(k) for k in np.flatnonzero(seen[last].visited[0]) if int(k) not in slots]
+        order: list[int] = []
+        for k in slots:
+            k = missing.pop(0) if k is None and missing else k
+            if k is not None and k not in order:
                 order.append(k)
-        if seen:
-            last = seen[max(seen)].visited[0]
-            order = [int(k) for k in np.flatnonzero(last) if int(k) not in order] + order
-        if head is not None and head[0] not in order:
+        order += [k for k in missing if k not in order]
+        if head is not None and head[2] == last and head[0] not in order:
             order.append(head[0])
         return tuple(order)
 
-    def _planned(self, flight: int, L: Learner) -> int:
+    def _planned(self, flight: int, L: Learner, tel) -> int:
         """DBS L's next action in the fleet's plan on the mirror's view of the flight
-        (:class:`twin.fleet.Planner`), from what each DBS has flown (:meth:`flown`; a DBS the twin
-        sent home, or one no telemetry of this flight came from, is done); -1 before every DBS's learner has a demonstration to infer weights
-        from (those it imitates: stored, or restored with its checkpoint)."""
+        (:class:`twin.fleet.Planner`), from what each DBS has flown (:meth:`flown`, L's up to
+        this telemetry); -1 before every DBS's learner has a demonstration to infer weights from
+        (those it trains on: stored, or restored with its checkpoint).  Another DBS is done (its
+        plan ends with what it has flown) if the twin sent it home, if no telemetry of this
+        flight came from it (its link may be cut), or if the arrival the twin last sent it to and
+        the wait for an answer there (``live.actuation_timeout_s``) are past with no telemetry
+        since (it decided on its own, or its link is cut)."""
         from physical.core import Batch
 
         if not all(len(M.trainer.demos) for M in self.learners):
             return -1
-        weights = [self.planner.weights(M.index, M.trainer.demos) for M in self.learners]
+        weights = [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
+                   for M in self.learners]
         view = Batch.stack([self.mirror.perception.view(flight, forecast=self.mirror.pattern)])
-        with self._lock:  # home, or not heard from in this flight (its link may be cut): no more to plan
-            done = [M is not L and ((flight, M.index) in self._home or not self._seen.get((flight, M.index)))
-                    for M in self.learners]
-        flown = [self.flown(flight, M.index) for M in self.learners]
+        now, grace = float(tel.t_decide), float(self.sc.live.actuation_timeout_s)
+        with self._lock:
+            done = []
+            for M in self.learners:
+                key = (flight, M.index)
+                head = self._heading.get(key)
+                done.append(M is not L and (key in self._home or not self._seen.get(key)
+                                            or (head is not None and head[1] + grace < now)))
+        flown = [self.flown(flight, M.index, upto=int(tel.step) if M is L else None) for M in self.learners]
         return self.planner.next_hop(view, flight, L.index, weights, flown, done)
 
     def _forget_fleet_before(self, flight: int) -> None:
@@ -522,16 +539,19 @@ class TwinProcess:
                 obs, mask, perceived_t, tg = self.mirror.decision(tel, self.taken(flight, L.index) if fleet else None)
                 if fleet and self.coordination == "mirrored":
                     mask[0, 1:] &= ~self.claimed(flight, L.index, tg.arrive[0], float(tel.t_decide))
-                a = self._planned(flight, L) if self.coordination == "planned" else -1
+                a = self._planned(flight, L, tel) if self.coordination == "planned" else -1
                 if not 0 <= a < mask.shape[1] or not mask[0, a]:
                     a = int(L.trainer.policy_act(obs, mask)[0])
                     self.counters["policy_decisions"] += 1
                 else:
                     self.counters["planned_decisions"] += 1
-                with self._lock:
+                with self._lock:  # a later telemetry already here: this answer comes too late to count
+                    later = any(s > step for s in self._seen.get((flight, L.index), {}))
                     if a > 0:
-                        self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]), step)
-                    else:
+                        if not later:
+                            self._heading[(flight, L.index)] = (a - 1, float(tg.arrive[0, a - 1]), step)
+                        self._home.discard((flight, L.index))  # a home answer that never arrived
+                    elif not later:
                         self._heading.pop((flight, L.index), None)
                         self._home.add((flight, L.index))
                 msg = self.stamp(Actuation(dbs=tel.dbs, flight=flight, step=step, next_node=a,
