@@ -217,7 +217,7 @@ class TwinOptions:
     checkpoint_every: int = 10**9
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
     restore_fleet: Path | None = None  # a fleet twin's state directory: its dbs<d>/ckpt copied, one per DBS flown
-    coordination: str = "mirrored"  # a fleet: twin.process.COORDINATION, docs/learning.md
+    coordination: str = "mirrored"  # a fleet: one of twin.fleet.COORDINATION (twin --coordinate), docs/learning.md
 
 
 @dataclass

@@ -53,7 +53,7 @@ from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
 from physical.process import keyring, limits_of, link_spec, own_dbs
 
-from .fleet import COORDINATION
+from .fleet import COORDINATION, Planner
 from .mirror import Mirror
 from .store import DemoStore
 
@@ -111,8 +111,7 @@ class TwinProcess:
         mirror sends it (:class:`twin.fleet.Planner`: weights inferred from each DBS's
         demonstrations, best response), its learner's policy deciding when the plan's next cluster
         is not in the mask; ``"none"`` (or False): each learner decides alone."""
-        mode = {True: "mirrored", False: "none"}.get(coordinate, coordinate) if isinstance(coordinate, bool) \
-            else coordinate
+        mode = ("mirrored" if coordinate else "none") if isinstance(coordinate, bool) else coordinate
         if mode not in COORDINATION:
             raise ValueError(f"coordinate: {coordinate!r} is not one of {', '.join(COORDINATION)}")
         self.world_every, self.coordination = world_every, mode
@@ -144,8 +143,6 @@ class TwinProcess:
         self.control = ControlAgent(transport, self.fleet, self.links, endpoint="twin", clock=clock, alive=False,
                                     keyring=ring)
         self.mirror = Mirror(sc, pattern_window=pattern_window)
-        from .fleet import Planner
-
         self.planner = Planner(self.mirror.members, self.mirror.n_clusters)
         self._home: set = set()  # (flight, dbs) the twin sent home
         self.settle_s = 10.0  # a demonstration is encoded once its flight's archive has arrived
