@@ -93,9 +93,9 @@ def coordinate(fleet, demos: Sequence[Sequence[Sequence[int]]], b: int = 0):
 
 
 def demonstrated_sequences(demos: Sequence) -> list[list[int]]:
-    """The clusters (0-based) each demonstration (a :class:`learning.experts.Demo`, or a stored
-    record with its ``actions``) visited, in order: its actions without the home action."""
-    return [[int(a) - 1 for a in (d["actions"] if isinstance(d, dict) else d.actions) if int(a) > 0] for d in demos]
+    """The clusters (0-based) each demonstration (:class:`learning.experts.Demo`) visited, in
+    order: its actions without the home action."""
+    return [[int(a) - 1 for a in d.actions if int(a) > 0] for d in demos]
 
 
 class Planner:
@@ -111,7 +111,7 @@ class Planner:
     def __init__(self, members: Sequence[tuple], n_clusters: int):
         self.members, self.n_clusters = list(members), n_clusters
         self._weights: dict[int, tuple] = {}  # dbs -> (demonstrations seen, the first fitted on, weights)
-        self._last: dict[int, tuple] = {}  # flight -> its last plan, and which DBSs were done
+        self._last: tuple = (None, None, None)  # the last plan: its flight, the plan, which DBSs were done
 
     def weights(self, d: int, demos: Sequence, seen: int | None = None) -> np.ndarray:
         """(C,) DBS d's weights inferred from the demonstrations its learner trains on
@@ -133,9 +133,10 @@ class Planner:
         from physical.fleet import Fleet, solve_best_response
 
         fleet = Fleet.of(view, np.stack(weights), [m[0] for m in self.members], [m[1] for m in self.members])
-        last, was_done = self._last.get(flight, (None, None))
-        done = tuple(bool(x) for x in done)  # a DBS done then, heard from now: plan afresh
-        plan = solve_best_response(fleet, flown=flown, done=done, start=last if was_done == done else None).sequences
-        self._last = {flight: (plan, done)}
+        done = tuple(bool(x) for x in done)
+        last_flight, last, was_done = self._last  # a DBS done then, heard from now: plan afresh
+        start = last if last_flight == flight and was_done == done else None
+        plan = solve_best_response(fleet, flown=flown, done=done, start=start).sequences
+        self._last = (flight, plan, done)
         rest = plan[d][len(flown[d]):]
         return int(rest[0]) + 1 if rest else 0
