@@ -4,7 +4,10 @@ coming (within ``timeout_s``, 30 wall seconds by default: generous, so that a lo
 never makes a live peer flicker out of a lockstep run, which would change the run) and, with
 zenoh, while the peer's liveliness token is there (its going is noticed at once).  A
 liveliness token alone proves nothing: any session may declare ``alive/twin``; a peer that
-dies while someone else holds its token is noticed when its hellos stop.
+dies while someone else holds its token is noticed when its hellos stop.  The token's
+arrival is an event that can be missed (a subscriber's history is one answer to one query,
+and a loaded peer may answer it late or never): while the peer's hellos come and its token
+has not been seen, the token is asked for again, a liveliness query each ``period_s``.
 
 ::
 
@@ -53,6 +56,8 @@ class Presence:
         self._signer = keyring.signer(role) if keyring is not None else None
         self.gate = Gate(keyring, Limits())
         self._lock = threading.Lock()
+        self._change_lock = threading.Lock()  # one change reported at a time, in order
+        self._token_events = 0  # token events seen (a query's answer is stale if one came meanwhile)
         self._last_wall = -float("inf")
         self.peer_instance = ""
         self.peer_t = -float("inf")
@@ -99,6 +104,7 @@ class Presence:
     def _on_token(self, key: str, alive: bool) -> None:
         with self._lock:
             self._token = alive
+            self._token_events += 1
             if not alive:
                 self._last_wall = -float("inf")  # gone: wait for a new hello
         self._changed()
@@ -120,9 +126,30 @@ class Presence:
             time.sleep(0.05)
         return True
 
+    def _hello_fresh(self) -> bool:
+        with self._lock:
+            return time.monotonic() - self._last_wall <= self.timeout_s
+
+    def _ask_token(self) -> None:
+        """The peer's hellos come but its token was not seen: ask zenoh whether it is there
+        (the subscriber's history may have been missed).  An answer overtaken by a token event
+        is dropped."""
+        from .lockstep import alive_roles
+
+        with self._lock:
+            events = self._token_events
+        there = self.peer in alive_roles(self.transport, self.fleet, timeout=min(0.5, self.period_s)).get(
+            self.fleet, set())
+        with self._lock:
+            if there and self._token is False and self._token_events == events:
+                self._token = True
+                log.info("the %s token was there but its arrival was not seen", self.peer)
+
     def _changed(self) -> None:
-        now = self.present()
-        if now != self._was_present:
+        with self._change_lock:  # callers on zenoh's threads and this one's: compare and report as one step
+            now = self.present()
+            if now == self._was_present:
+                return
             self._was_present = now
             if self.on_change is not None:
                 try:
@@ -152,7 +179,9 @@ class Presence:
                 self.announce()
             except Exception as exc:  # the transport is closing
                 log.debug("hello not sent: %s", exc)
-            self._changed()  # a peer whose hellos stopped is gone
+            if self._token is False and self._hello_fresh():
+                self._ask_token()
+            self._changed()  # a peer whose hellos stopped is gone; one whose token was found is here
 
     def close(self) -> None:
         self._stop.set()

@@ -165,6 +165,11 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
             if resumed:
                 break
         assert resumed, "\n".join(ph.lines[-20:]) + "\n--- restarted twin:\n" + "\n".join(tw2.lines[-20:])
+        # the physical process's hellos and token, already there when the twin came back, make it present
+        try:
+            tw2.wait_for("physical appeared", timeout=60)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n--- physical:\n" + "\n".join(ph.lines[-20:])) from None
         ph.p.send_signal(signal.SIGKILL)
         ph.wait(30)
         tw2.wait_for("physical disappeared", timeout=60)
