@@ -50,9 +50,9 @@ def _common() -> argparse.ArgumentParser:
     g.add_argument("--fleet", default=None,
                    help=f"fleet namespace (default: the --scenario file's, else {DEFAULT_FLEET!r}, the demo's)")
     g.add_argument("--keys", metavar="DIR",
-                   help="keys directory holding operator.key, which fault set / clear are signed with (default: "
-                        "$DRONETWIN_KEYS, else the demo's runs/live/keys if it is there, else the single secret "
-                        "$DRONETWIN_KEY)")
+                   help="the run's keys directory: its operator.key signs fault set / clear, its physical.key and "
+                        "twin.key authenticate what record derives channels from (default: $DRONETWIN_KEYS, else the "
+                        "demo's runs/live/keys if it is there, else the single secret $DRONETWIN_KEY)")
     g.add_argument("--wait", type=positive_float, default=0.5, metavar="S",
                    help="seconds to collect endpoint replies (default 0.5)")
     g.add_argument("--expect", type=positive_int, metavar="N", help="stop waiting once N endpoints replied")
@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record", parents=[common], help="record every message on the fleet's keys to an MCAP file",
                          description="Record every payload on the fleet's keys (default all of them) as zenoh "
                                      "delivers it, unchanged, to an MCAP file: one channel per key, and derived "
-                                     "channels in Foxglove's schemas beside them (docs/live.md). Runs until "
+                                     "channels in Foxglove's schemas beside them, from what the run's keys "
+                                     "authenticate (docs/live.md). Runs until "
                                      "Ctrl-C / SIGTERM or --duration; a killed recorder leaves a file readable "
                                      "up to its last flushed chunk.")
     rec.add_argument("keyexprs", nargs="*", metavar="KEYEXPR",
@@ -252,25 +253,36 @@ KEYS_ENV = "DRONETWIN_KEYS"
 
 
 SECRET_ENV = "DRONETWIN_KEY"
+DERIVED_FROM = ("physical", "twin")
+"""The roles whose messages `bridge record` derives channels from: their keys are needed to check them."""
 
 
-def operator_keys(args: argparse.Namespace) -> Any:
-    """The operator's KeyRing for fault set / clear: --keys DIR, else $DRONETWIN_KEYS, else the
-    demo's runs/live/keys, else the single secret $DRONETWIN_KEY (every role's key derived from it)."""
+def run_keys(args: argparse.Namespace, need: tuple[str, ...]) -> tuple[str, Any]:
+    """Where the run's keys are and their KeyRing, holding every key id in ``need``: --keys DIR,
+    else $DRONETWIN_KEYS, else the demo's runs/live/keys, else the single secret $DRONETWIN_KEY
+    (every role's key derived from it); ``("", None)`` if none of them is there."""
     import os
 
     from .auth import KeyRing, load_key
 
     where = args.keys or os.environ.get(KEYS_ENV, "").strip() or (DEMO_KEYS if os.path.isdir(DEMO_KEYS) else "")
     if not where and os.environ.get(SECRET_ENV):
-        return KeyRing.from_secret(load_key(env=SECRET_ENV), f"${SECRET_ENV}")
+        return f"${SECRET_ENV}", KeyRing.from_secret(load_key(env=SECRET_ENV), f"${SECRET_ENV}")
     if not where:
-        raise ConfigError("fault set / clear are signed with the operator's key: pass --keys DIR (the demo's is "
-                          f"{DEMO_KEYS}; `bridge keys new DIR` makes one)")
+        return "", None
     try:
-        return KeyRing.from_dir(where).require(("operator",))
+        return where, KeyRing.from_dir(where).require(need)
     except ConfigError as exc:
         raise ConfigError(f"--keys {where}: {exc}") from None
+
+
+def operator_keys(args: argparse.Namespace) -> Any:
+    """The operator's KeyRing for fault set / clear (:func:`run_keys`)."""
+    ring = run_keys(args, ("operator",))[1]
+    if ring is None:
+        raise ConfigError("fault set / clear are signed with the operator's key: pass --keys DIR (the demo's is "
+                          f"{DEMO_KEYS}; `bridge keys new DIR` makes one)")
+    return ring
 
 
 def _open(args: argparse.Namespace, default_mode: str = "client") -> Any:
@@ -499,11 +511,21 @@ def _keyexprs(args: argparse.Namespace) -> list[str]:
 def cmd_record(args: argparse.Namespace, tr: Any, out: Any) -> int:
     from .record import Recorder, Tap
 
-    derive = None
+    derive, derived_from = None, "raw channels only (--raw-only)"
     if not args.raw_only:
-        from .derive import Deriver
+        # what the derived channels show is what the run's own keys vouch for: a forged position or
+        # actuation is recorded raw like everything else, and drawn nowhere
+        where, ring = run_keys(args, ())
+        missing = [k + ".key" for k in DERIVED_FROM if ring is not None and k not in ring]
+        if ring is None or missing:
+            why = (f"{where} has no {' or '.join(missing)}" if missing else
+                   f"no keys were found (--keys DIR, ${KEYS_ENV}, {DEMO_KEYS} or ${SECRET_ENV})")
+            derived_from = f"raw channels only: derived channels show only authenticated messages, and {why}"
+        else:
+            from .derive import Deriver
 
-        derive = Deriver(args.fleet_name)
+            derive = Deriver(args.fleet_name, keyring=ring)
+            derived_from = f"derived channels from what the keys of {where} authenticate"
     rec = args.recorder = Recorder(args.out, fleet=args.fleet_name, keyexprs=tuple(args.exprs), flush_s=args.flush,
                                    derive=derive, source="bridge record")
     stop = threading.Event()
@@ -512,7 +534,7 @@ def cmd_record(args: argparse.Namespace, tr: Any, out: Any) -> int:
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     tap = Tap(tr, args.exprs, rec.add)
     try:
-        out.write(f"bridge: recording {' '.join(args.exprs)} to {args.out}\n")
+        out.write(f"bridge: recording {' '.join(args.exprs)} to {args.out}; {derived_from}\n")
         out.flush()
         try:
             stop.wait(args.duration)
@@ -521,8 +543,9 @@ def cmd_record(args: argparse.Namespace, tr: Any, out: Any) -> int:
     finally:
         tap.close()
         rec.close()
-    out.write(f"bridge: recorded {rec.messages} messages on {len(rec.counts)} keys (+{rec.derived} derived) to "
-              f"{args.out}\n")
+    refused = f", {derive.refused} payloads not derived (not authenticated or not decoded)" if derive else ""
+    out.write(f"bridge: recorded {rec.messages} messages on {len(rec.counts)} keys (+{rec.derived} derived{refused}) "
+              f"to {args.out}\n")
     return 0
 
 

@@ -117,7 +117,8 @@ def main(argv=None) -> int:
     env["OMP_NUM_THREADS"] = "1"
     py = sys.executable
     br = bridge_command()
-    # the tools find the operator's key of a run in runs/live/keys (the default) by themselves
+    # the tools find a run's keys in runs/live/keys (the default) by themselves: the operator's signs
+    # fault set / clear, the processes' authenticate what `bridge record` derives channels from
     kd = "" if out.resolve() == (Path.cwd() / "runs" / "live").resolve() else f" --keys {out / 'keys'}"
     print(f"live: {sc.scenario.name}: {args.flights} flights after {args.historical} historical demonstrations; "
           f"zenoh on {ep}, fleet {sc.scenario.fleet}, key {out / 'keys'}")
@@ -128,7 +129,7 @@ def main(argv=None) -> int:
              f"alone\n" if sc.fleet.size > 1 else "") +
           f"live:   {br} fault clear air --connect {ep}{kd}\n"
           f"live:   {br} stats --connect {ep}\n"
-          f"live:   {br} record --scenario {args.scenario} --out runs/session.mcap --connect {ep}    "
+          f"live:   {br} record --scenario {args.scenario} --out runs/session.mcap --connect {ep}{kd}    "
           f"# then bridge inspect / replay it (docs/live.md)\n"
           + (f"live:   Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:{args.view}"
              if args.view is not None else "live:   a live view in Foxglove: run the demo with --view 8765"),

@@ -52,8 +52,8 @@ def env(key: str = KEY) -> dict:
 class Proc:
     """A subprocess whose output lines are collected; ``wait_for(text)`` blocks until a line has it."""
 
-    def __init__(self, args: list[str], environ: dict):
-        self.p = subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, env=environ, stdout=subprocess.PIPE,
+    def __init__(self, args: list[str], environ: dict, cwd: Path = ROOT):
+        self.p = subprocess.Popen([sys.executable, "-m", *args], cwd=cwd, env=environ, stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True, bufsize=1)
         self.lines: list[str] = []
         self._cond = threading.Condition()

@@ -364,6 +364,48 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
         assert r.returncode == 0 and "usage: bridge " + cmd[0] in r.stdout
 
 
+@pytest.mark.parametrize("keys_given", [True, False])
+def test_record_derives_channels_only_from_what_the_run_s_keys_authenticate(tmp_path, keys_given):
+    """A genuine telemetry and a forged one (signed with another run's physical key) reach `bridge
+    record`: both are recorded raw, only the genuine one is drawn; without the run's keys nothing is."""
+    from bridge_fixtures import wait_routed
+
+    from bridge import keys as K
+    from bridge.auth import KeyRing, new_keys
+    from bridge.messages import Telemetry, encode
+    from bridge.transport import ZenohTransport, zenoh_config
+
+    own, other = new_keys(tmp_path / "keys"), new_keys(tmp_path / "other")
+    environ = {k: v for k, v in env().items() if k not in ("DRONETWIN_KEY", "DRONETWIN_KEYS")}
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "r.mcap"
+    rec = Proc(["bridge.cli", "record", "--fleet", "auth", "--out", str(out), "--listen", ep, "--mode", "peer",
+                *(["--keys", str(own)] if keys_given else [])], {**environ, "PYTHONPATH": str(ROOT)},
+               cwd=tmp_path)  # not the repository: no demo keys in runs/live/keys
+    key = K.telemetry("auth", 0)
+    try:
+        line = rec.wait_for("bridge: recording", 30)
+        assert ("derived channels from what the keys of" in line) == keys_given, line
+        assert keys_given or "raw channels only" in line and "no keys were found" in line, line
+        with ZenohTransport(zenoh_config(connect=[ep]), name="pub") as tr:
+            wait_routed(tr, key)
+            for i, ring in enumerate((KeyRing.from_dir(own), KeyRing.from_dir(other))):
+                m = Telemetry(dbs=0, flight=0, step=i, node=1, x=100.0 * (i + 1), y=0.0, energy_used_j=1.0,
+                              energy_return_j=2.0, seq=i + 1, src="physical")
+                tr.publish(key, encode(m, ring.signer("physical")))
+            time.sleep(1.0)
+        rec.p.send_signal(signal.SIGTERM)
+        assert rec.wait(30) == 0
+    finally:
+        rec.stop()
+    assert _counts(out).get(key) == 2  # both recorded raw
+    fixes = [e for e in read(str(out)) if e.key == "/dronetwin/auth/dbs/0/position"]
+    assert len(fixes) == (1 if keys_given else 0)
+    last = rec.wait_for("bridge: recorded")
+    assert ("1 payloads not derived" in last) == keys_given, last
+
+
 def test_a_damaged_recording_stops_inspect_and_replay_at_the_damage(session, tmp_path):
     from mcap.reader import make_reader
 
