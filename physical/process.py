@@ -245,6 +245,7 @@ class PhysicalProcess:
         for m, pol in zip(self.members, per):
             m.onboard = OnboardController(pol, sc.clusters.count)
         self._inbox: dict[tuple[int, int, int], Any] = {}
+        self._arrived = threading.Event()  # an actuation came in (realtime: wake the flight's wait)
         self._lock = threading.Lock()
         self.counters = Counter()
         self.sense.subscribe(keys.sensing(self.fleet, "*"), self._on_sensing, accept=("sensing",))
@@ -285,6 +286,7 @@ class PhysicalProcess:
             with self._lock:
                 self._inbox[(m.id, msg.flight, msg.step)] = msg
                 self.counters["actuations"] += 1
+            self._arrived.set()
 
         return m.verifier.guard(keep)
 
@@ -374,7 +376,10 @@ class PhysicalProcess:
         self.counters["demos"] += 1
 
     # ------------------------------------------------------------------ time
-    def _advance(self, t_next: float) -> None:
+    def _advance(self, t_next: float, wake: bool = False) -> None:
+        """Move the clock to ``t_next``: lockstep, one barrier step; realtime, wait for the wall
+        clock, or with ``wake`` (a flight's step) until an actuation comes in, whichever is first
+        (a DBS waiting for the twin takes its answer when it arrives, not at its next event)."""
         if t_next > self.clock.now():
             self.clock.set(t_next) if hasattr(self.clock, "set") else None
         if self.lockstep is not None:
@@ -382,7 +387,12 @@ class PhysicalProcess:
         else:  # realtime: announce the clock, wait for the wall clock
             self.announcer.publish()
             while self.clock.now() < t_next:
-                time.sleep(min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9))))
+                left = min(0.02, max(0.0, (t_next - self.clock.now()) / max(self.sc.live.time_scale, 1e-9)))
+                if not wake:
+                    time.sleep(left)
+                elif self._arrived.wait(left):
+                    break
+            self._arrived.clear()
 
     def _next_time(self, t: float, candidates: list[float], origin: float) -> float:
         """The next step (flight-local time): the earliest own event, link delivery (ours or,
@@ -460,7 +470,7 @@ class PhysicalProcess:
                 if all(f.done for f in fs):
                     break
                 nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
-                self._advance(launch + nxt)
+                self._advance(launch + nxt, wake=any(f.phase == "deciding" for f in fs))
             self._finish(fs)
             self._archive(fi, world, last_report)  # the rest of the flight's requests, for the twin
             if lv.hindsight_demos:

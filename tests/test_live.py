@@ -203,6 +203,29 @@ def test_realtime_clock_twin_actuates_and_clocks_agree(tmp_path):
     assert fl[0]["auth"]["stale"] == 0 and fl[0]["auth"]["accepted"] >= fl[0]["twin"]
 
 
+def test_realtime_a_waiting_dbs_takes_an_actuation_when_it_arrives():
+    """The realtime flight loop's wait (PhysicalProcess._advance) ends when an actuation comes in,
+    not at the next event (up to live.max_step_s later: a twin's answer a moment late used to
+    cost the DBS the whole actuation timeout); without a decision waiting it sleeps on."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from bridge.clock import RealtimeClock
+    from physical.process import PhysicalProcess
+
+    for wake in (True, False):
+        me = SimpleNamespace(clock=RealtimeClock(time_scale=60.0), lockstep=None, _arrived=threading.Event(),
+                             announcer=SimpleNamespace(publish=lambda: None),
+                             sc=SimpleNamespace(live=SimpleNamespace(time_scale=60.0)))
+        threading.Timer(0.2, me._arrived.set).start()  # an actuation, 12 scenario seconds in
+        t0 = time.monotonic()
+        PhysicalProcess._advance(me, me.clock.now() + 60.0, wake=wake)  # the next event a wall second away
+        took = time.monotonic() - t0
+        assert (0.15 <= took <= 0.6) if wake else took >= 0.95, (wake, took)
+        assert not me._arrived.is_set()
+
+
 def test_onboard_on_zero_delay_sensing_is_deterministic(tmp_path):
     """The DBS's own sensing loop goes through zenoh too: a decision waits for the reports it
     already put on the wire, so two runs decide alike even with a zero-delay link."""
