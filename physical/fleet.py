@@ -27,6 +27,7 @@ tests' random fleets).
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
@@ -373,7 +374,8 @@ def solve_independent(fleet: Fleet, b: int = 0) -> JointPlan:
 
 
 def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequence[Sequence[int]] | None = None,
-                        done: Sequence[bool] | None = None, start: Sequence[Sequence[int]] | None = None) -> JointPlan:
+                        done: Sequence[bool] | None = None, start: Sequence[Sequence[int]] | None = None,
+                        first: int | None = None, deadline: float | None = None) -> JointPlan:
     """A scalable joint planner: coordinate-wise best response, from several starts.  In a round
     each DBS in turn takes the sequence that maximises the fleet's total with the others' plans
     held (each of its candidate sequences flown with them: every sequence up to 6 clusters, else
@@ -387,7 +389,11 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
     that is done keeps it alone).  It starts from ``start`` (e.g. the last plan) if that begins
     with them, with the local moves only (a plan that still holds costs a few dozen flights per
     DBS), else from each DBS going home after what it has flown, with every sequence (up to 6
-    clusters; else the local moves)."""
+    clusters; else the local moves).
+
+    Anytime: ``first`` (a DBS) takes its best response first in every round; past ``deadline``
+    (a ``time.monotonic()`` instant) the search stops after ``first``'s first best response and
+    keeps the best plan found so far (every plan it holds is a whole one, never below its start)."""
     if flown is None:
         ind = solve_independent(fleet, b)
         starts = [list(ind.sequences)] + [[s if e == d else () for e, s in enumerate(ind.sequences)]
@@ -400,8 +406,11 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
                                           for s, f, o in zip(start, flown, done))
         starts = [[tuple(int(k) for k in s) for s in start]] if local else [list(flown)]
         best, count = None, 0
-    for seqs in starts:
-        seqs, total, n = _best_response(fleet, b, seqs, rounds, flown, done, local=flown is not None and local)
+    for i, seqs in enumerate(starts):
+        if i and _past(deadline):
+            break
+        seqs, total, n = _best_response(fleet, b, seqs, rounds, flown, done, local=flown is not None and local,
+                                        first=first, deadline=deadline)
         count += n
         if best is None or total > best[1] + 1e-12:
             best = (seqs, total)
@@ -409,19 +418,30 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
     return JointPlan(tuple(best[0]), tuple(float(x) for x in u), float(u.sum()), count)
 
 
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and time.monotonic() > deadline
+
+
 def _best_response(fleet: Fleet, b: int, seqs: list, rounds: int, flown: Sequence[tuple] | None = None,
-                   done: Sequence[bool] | None = None, local: bool = False) -> tuple[list, float, int]:
+                   done: Sequence[bool] | None = None, local: bool = False, first: int | None = None,
+                   deadline: float | None = None) -> tuple[list, float, int]:
     """Coordinate-wise best response from ``seqs``: (plans, total, plans evaluated); each DBS's
     candidates begin with ``flown[d]`` (those of a DBS ``done`` are that alone); ``local``: its
-    candidates are the local moves of :func:`_neighbours` however few the clusters."""
+    candidates are the local moves of :func:`_neighbours` however few the clusters; ``first``
+    responds first in each round, and past ``deadline`` only its first response is finished."""
     C = fleet.n_clusters
     seqs = list(seqs)
     total = float(evaluate_joint(fleet, [tuple(seqs)], b)[0].sum())
     count = 1
     every = sequences_of(C) if C <= 6 and not local else None
-    for _ in range(rounds):
+    order = list(range(fleet.size))
+    if first is not None:
+        order = order[first:] + order[:first]
+    for r in range(rounds):
         changed = False
-        for d in range(fleet.size):
+        for d in order:
+            if (r or d != order[0]) and _past(deadline):
+                return seqs, total, count
             cands = every if every is not None else _neighbours(seqs[d], C)
             if flown is not None:
                 if done[d]:

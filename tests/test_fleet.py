@@ -390,6 +390,31 @@ def test_best_response_mid_flight_begins_every_plan_with_what_was_flown():
         assert F.solve_best_response(one, b, flown=[()]).total == pytest.approx(solve(truth, w, b=b).utility, abs=1e-9)
 
 
+def test_best_response_cut_at_its_deadline_keeps_the_deciding_dbs_own_best_response():
+    """Anytime (``first``, ``deadline``): past the deadline only the deciding DBS's first best
+    response is made, the others keep their start, and that is exactly d's best response with
+    the others held; with time to spare the same search as without a deadline (d first)."""
+    import time
+
+    sc = load(ROOT / "scenarios" / "fleet4.toml")
+    truth = truth_of(sc, [1, 2])
+    fleet = F.Fleet.from_scenario(sc, truth)
+    n = fleet.size
+    for b in range(truth.size):
+        for d in (0, n - 1):
+            flown = [(k,) if e != d else () for e, k in enumerate(range(n))]
+            cut = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
+                                        deadline=time.monotonic() - 1.0)
+            held = F.solve_best_response(fleet, b, flown=flown, done=[e != d for e in range(n)])
+            assert cut.sequences[d] == held.sequences[d] and cut.total == pytest.approx(held.total, abs=1e-12)
+            assert all(cut.sequences[e] == flown[e] for e in range(n) if e != d)
+            full = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d)
+            spare = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
+                                          deadline=time.monotonic() + 600.0)
+            assert spare.sequences == full.sequences and full.total >= cut.total - 1e-12
+            assert cut.evaluated < full.evaluated
+
+
 def test_the_twin_infers_each_intent_from_demonstrated_decisions_and_plans_on_it():
     """twin.fleet.fit_intent on the planner's flights of two intents (decisions only, encoded as
     on the truth): the plans made on the fitted weights, scored with the true intent on 30 other

@@ -5,6 +5,8 @@ whose link is lost falls back alone."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -338,11 +340,27 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         assert (head[0] if head else -1) == (plan[0][0] if plan[0] else -1)
         # who is done, as DBS 0 decides at 5000 s: DBS 1 on its way to cluster 0, due at 4000 s
         seen = []
-        monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done: seen.append(done) or 0)
+        deadlines = []
+        monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done, deadline=None:
+                            seen.append(done) or deadlines.append(deadline) or 0)
         at = lambda t: tel(0, 0, 0, t, ())  # noqa: E731
         tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s - 1.0))
         tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
         assert seen == [[False, False], [False, True]]  # its arrival and the wait past, unheard: done
+        # a clock that waits for it (here a manual one) sets no deadline; a realtime one sets it a
+        # quarter of the actuation timeout after the DBS began to wait, in wall seconds, and now
+        # when that is past
+        assert deadlines == [None, None]
+        from bridge.clock import RealtimeClock
+
+        from twin.process import PLAN_SHARE
+
+        monkeypatch.setattr(tw, "clock", RealtimeClock(time_scale=60.0, start=100.0))
+        share = PLAN_SHARE * sc.live.actuation_timeout_s
+        for began, left in ((100.0, share), (100.0 - share / 2, share / 2), (100.0 - 2 * share, 0.0)):
+            t0 = time.monotonic()
+            tw._planned(0, tw.learners[0], at(began))
+            assert left / 60.0 - 0.05 <= deadlines[-1] - t0 <= left / 60.0 + 0.01, (began, deadlines[-1] - t0)
         # sent home, then on (the home answer never arrived): done, then not
         tw._heading.pop((0, 1))
         monkeypatch.setattr(tw, "_planned", lambda f, L, t: 0 if t.step == 3 else 3)

@@ -127,8 +127,10 @@ def main(argv=None) -> int:
 
         epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
         demos = "/".join(str(len(L.store)) for L in proc.learners)
+        planned = (f" ({proc.counters['planned_decisions']} as planned; {proc.planner.cut} plans cut at "
+                   f"the realtime deadline)" if proc.coordination == "planned" else "")
         print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
-              f"actuations {proc.counters['actuations']}; refused {json.dumps(proc.refusals())}", flush=True)
+              f"actuations {proc.counters['actuations']}{planned}; refused {json.dumps(proc.refusals())}", flush=True)
     finally:
         if proc is not None:
             proc.close()

@@ -20,6 +20,7 @@ own intent then scores.
 
 from __future__ import annotations
 
+import time
 from typing import Sequence
 
 import numpy as np
@@ -112,6 +113,7 @@ class Planner:
         self.members, self.n_clusters = list(members), n_clusters
         self._weights: dict[int, tuple] = {}  # dbs -> (demonstrations seen, the first fitted on, weights)
         self._last: tuple = (None, None, None)  # the last plan: its flight, the plan, which DBSs were done
+        self.cut = 0  # plans cut at their deadline
 
     def weights(self, d: int, demos: Sequence, seen: int | None = None) -> np.ndarray:
         """(C,) DBS d's weights inferred from the demonstrations its learner trains on
@@ -126,17 +128,22 @@ class Planner:
         return kept[2]
 
     def next_hop(self, view, flight: int, d: int, weights: Sequence[np.ndarray], flown: Sequence[Sequence[int]],
-                 done: Sequence[bool]) -> int:
+                 done: Sequence[bool], deadline: float | None = None) -> int:
         """DBS d's next action (0: home, k + 1: cluster k) in the fleet's plan on ``view`` (one
         world, as the mirror sees the flight from the scenario's origin) with ``weights`` per DBS,
-        every DBS's plan beginning with what it has ``flown``."""
+        every DBS's plan beginning with what it has ``flown``.  ``deadline`` (a
+        ``time.monotonic()`` instant): the plan is cut there, d's own best response first
+        (:func:`physical.fleet.solve_best_response`); ``self.cut`` counts the plans cut."""
         from physical.fleet import Fleet, solve_best_response
 
         fleet = Fleet.of(view, np.stack(weights), [m[0] for m in self.members], [m[1] for m in self.members])
         done = tuple(bool(x) for x in done)
         last_flight, last, was_done = self._last  # a DBS done then, heard from now: plan afresh
         start = last if last_flight == flight and was_done == done else None
-        plan = solve_best_response(fleet, flown=flown, done=done, start=start).sequences
+        plan = solve_best_response(fleet, flown=flown, done=done, start=start,
+                                   first=d if deadline is not None else None, deadline=deadline).sequences
+        if deadline is not None and time.monotonic() > deadline:
+            self.cut += 1
         self._last = (flight, plan, done)
         rest = plan[d][len(flown[d]):]
         return int(rest[0]) + 1 if rest else 0

@@ -59,6 +59,10 @@ from .store import DemoStore
 
 log = logging.getLogger("twin")
 
+PLAN_SHARE = 0.25
+"""With the realtime clock, the share of ``live.actuation_timeout_s`` a fleet's plan may take (the
+link's delay both ways and the DBS's own wait are the rest)."""
+
 
 def demo_record(msg: Demonstration, obs=None, masks=None) -> dict:
     """The stored record of a demonstration: the decisions as the twin encoded them (``obs``,
@@ -383,6 +387,8 @@ class TwinProcess:
                 self.counters["demos"] += 1
                 added += 1
                 self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
+        if added and self.coordination == "planned":
+            self._fit_weights()  # here, not on the next decision's path
         return added
 
     def _update_world(self) -> None:
@@ -486,10 +492,9 @@ class TwinProcess:
         since (it decided on its own, or its link is cut)."""
         from physical.core import Batch
 
-        if not all(len(M.trainer.demos) for M in self.learners):
+        weights = self._fit_weights()
+        if weights is None:
             return -1
-        weights = [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
-                   for M in self.learners]
         view = Batch.stack([self.mirror.perception.view(flight, forecast=self.mirror.pattern)])
         now, grace = float(tel.t_decide), float(self.sc.live.actuation_timeout_s)
         with self._lock:
@@ -500,7 +505,28 @@ class TwinProcess:
                 done.append(M is not L and (key in self._home or not self._seen.get(key)
                                             or (head is not None and head[1] + grace < now)))
         flown = [self.flown(flight, M.index, upto=int(tel.step) if M is L else None) for M in self.learners]
-        return self.planner.next_hop(view, flight, L.index, weights, flown, done)
+        return self.planner.next_hop(view, flight, L.index, weights, flown, done, deadline=self._plan_deadline(now))
+
+    def _fit_weights(self) -> list | None:
+        """Each DBS's inferred weights (:meth:`twin.fleet.Planner.weights`: fitted again only when
+        its rule says so), or None before every learner has a demonstration.  Called as
+        demonstrations come in and when serving starts, so that a decision finds them fitted."""
+        if not all(len(M.trainer.demos) for M in self.learners):
+            return None
+        return [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
+                for M in self.learners]
+
+    def _plan_deadline(self, t_decide: float) -> float | None:
+        """When the plan of a decision the DBS began waiting for at scenario time ``t_decide`` must
+        be done (a ``time.monotonic()`` instant): never with the lockstep clock (it waits); with
+        the realtime one, once :data:`PLAN_SHARE` of the actuation timeout has passed since
+        ``t_decide`` (the rest is the link's and the margin), so that a fleet's plan does not make
+        the DBS give up on the twin; when that is past already (several DBSs decided at once) only
+        the DBS's own best response is made.  A cut plan is whole, the DBS's own part first."""
+        if self.follower is not None or not hasattr(self.clock, "wall_seconds"):
+            return None
+        left = t_decide + PLAN_SHARE * float(self.sc.live.actuation_timeout_s) - self.clock.now()
+        return time.monotonic() + self.clock.wall_seconds(max(left, 0.0))
 
     def _forget_fleet_before(self, flight: int) -> None:
         """Drop where the DBSs were and went in flights before ``flight``, and which of their
@@ -615,6 +641,8 @@ class TwinProcess:
         self._run_stop = stop
         if self.mismatch is not None:
             stop.set()
+        if self.coordination == "planned":
+            self._fit_weights()  # the restored demonstrations' weights, before the first decision
         last = time.monotonic()
         if self.follower is None:
             self._thread = threading.Thread(target=self._train_forever, args=(stop,), daemon=True)
@@ -626,9 +654,9 @@ class TwinProcess:
                 elif idle_exit_s is not None and time.monotonic() - last > idle_exit_s:
                     break
             else:
-                self.encode_demos(self.clock.now())
-                self.actuate()
-                time.sleep(0.02)
+                self.actuate()  # a DBS waiting for an answer first; then what came in to learn from
+                if not self.encode_demos(self.clock.now()):
+                    time.sleep(0.02)
         if self._thread is not None:
             self._thread.join(timeout=60)
 
