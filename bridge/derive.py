@@ -1,6 +1,7 @@
 """Derived channels in Foxglove's own schemas, for a recording and for a live view.
 
-From the fleet's messages (decoded and checked; with a KeyRing also authenticated) a
+From the fleet's messages (decoded and checked; with a KeyRing also authenticated, each kind
+from the role that sends it, :data:`SIGNED_BY`: an operator's key draws nothing) a
 :class:`Deriver` makes, per message, Foxglove messages (``foxglove.messages``, protobuf) on these
 topics, with ``F`` the fleet and ``D`` the DBS id:
 
@@ -51,6 +52,10 @@ LINK_SCHEMA = {
 
 Sink = Callable[[str, Any, str, bytes, int], None]
 
+#: with a KeyRing, who (a message's ``src``, which its key vouches for) may send each kind drawn
+SIGNED_BY = {"telemetry": ("physical",), "requests": ("physical",), "actuation": ("twin",),
+             "clock_tick": ("physical",), "clock_ack": ("twin",), "link_stats": ("physical", "twin")}
+
 
 def latlon(x: float, y: float) -> tuple[float, float]:
     """Local metres (x east, y north) to degrees around :data:`ORIGIN_LATLON` (equirectangular)."""
@@ -92,7 +97,10 @@ class Deriver:
         from .messages import decode
 
         if self._gate is not None:
-            return self._gate.open(payload)
+            msg = self._gate.open(payload, ("physical", "sensing", "twin"))
+            if msg is not None and msg.src not in SIGNED_BY.get(msg.kind, (msg.src,)):
+                return None  # authentic, but not from the role that sends this kind
+            return msg
         try:
             return decode(payload).validate(self.limits)
         except DecodeError:

@@ -348,15 +348,21 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
         assert seen == [[False, False], [False, True]]  # its arrival and the wait past, unheard: done
         # a clock that waits for it (here a manual one) sets no deadline; a realtime one sets it a
-        # quarter of the actuation timeout after the DBS began to wait, in wall seconds, and now
-        # when that is past
+        # quarter of the actuation timeout after the DBS began to wait (flight-local: the flight's
+        # reports place it on the clock), in wall seconds, and now when that is past
         assert deadlines == [None, None]
         from bridge.clock import RealtimeClock
+        from bridge.messages import RequestReport
 
         from twin.process import PLAN_SHARE
 
-        monkeypatch.setattr(tw, "clock", RealtimeClock(time_scale=60.0, start=100.0))
         share = PLAN_SHARE * sc.live.actuation_timeout_s
+        monkeypatch.setattr(tw, "clock", RealtimeClock(time_scale=60.0, start=5100.0))
+        t0 = time.monotonic()
+        tw._planned(0, tw.learners[0], at(100.0))  # no report of the flight yet: the share from now
+        assert share / 60.0 - 0.05 <= deadlines[-1] - t0 <= share / 60.0 + 0.01
+        tw._on_report("k", RequestReport(cluster=0, users=[], request_times=[], sizes_bits=[], flight=0, t_local=50.0,
+                                         t=5050.0))  # flight 0 launched at 5000 s
         for began, left in ((100.0, share), (100.0 - share / 2, share / 2), (100.0 - 2 * share, 0.0)):
             t0 = time.monotonic()
             tw._planned(0, tw.learners[0], at(began))

@@ -83,7 +83,7 @@ def test_a_peer_whose_token_arrival_was_missed_is_found_by_asking(monkeypatch, l
             if not late:
                 ph.start()
             assert wait_for(lambda: tw.present(), 10.0)
-            assert changes.seen == [True]
+            assert wait_for(lambda: changes.seen == [True], 5.0), changes.seen
             b.close()
             assert wait_for(lambda: changes.seen == [True, False], 5.0), changes.seen
         finally:

@@ -366,8 +366,9 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
 
 @pytest.mark.parametrize("keys_given", [True, False])
 def test_record_derives_channels_only_from_what_the_run_s_keys_authenticate(tmp_path, keys_given):
-    """A genuine telemetry and a forged one (signed with another run's physical key) reach `bridge
-    record`: both are recorded raw, only the genuine one is drawn; without the run's keys nothing is."""
+    """A genuine telemetry, a forged one (signed with another run's physical key) and one signed
+    with the run's operator key reach `bridge record`: all are recorded raw, only the genuine one
+    is drawn; without the run's keys nothing is."""
     from bridge_fixtures import wait_routed
 
     from bridge import keys as K
@@ -390,20 +391,22 @@ def test_record_derives_channels_only_from_what_the_run_s_keys_authenticate(tmp_
         assert keys_given or "raw channels only" in line and "no keys were found" in line, line
         with ZenohTransport(zenoh_config(connect=[ep]), name="pub") as tr:
             wait_routed(tr, key)
-            for i, ring in enumerate((KeyRing.from_dir(own), KeyRing.from_dir(other))):
+            # the run's physical key; another run's; the run's operator key, which vouches for no telemetry
+            for i, (ring, kid) in enumerate(((KeyRing.from_dir(own), "physical"), (KeyRing.from_dir(other), "physical"),
+                                             (KeyRing.from_dir(own), "operator"))):
                 m = Telemetry(dbs=0, flight=0, step=i, node=1, x=100.0 * (i + 1), y=0.0, energy_used_j=1.0,
-                              energy_return_j=2.0, seq=i + 1, src="physical")
-                tr.publish(key, encode(m, ring.signer("physical")))
+                              energy_return_j=2.0, seq=i + 1, src=kid)
+                tr.publish(key, encode(m, ring.signer(kid)))
             time.sleep(1.0)
         rec.p.send_signal(signal.SIGTERM)
         assert rec.wait(30) == 0
     finally:
         rec.stop()
-    assert _counts(out).get(key) == 2  # both recorded raw
+    assert _counts(out).get(key) == 3  # all recorded raw
     fixes = [e for e in read(str(out)) if e.key == "/dronetwin/auth/dbs/0/position"]
     assert len(fixes) == (1 if keys_given else 0)
     last = rec.wait_for("bridge: recorded")
-    assert ("1 payloads not derived" in last) == keys_given, last
+    assert ("2 payloads not derived" in last) == keys_given, last
 
 
 def test_a_damaged_recording_stops_inspect_and_replay_at_the_damage(session, tmp_path):

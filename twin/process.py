@@ -172,6 +172,7 @@ class TwinProcess:
         self._seen: dict[tuple[int, int], dict] = {}
         self._forgot_before = -math.inf
         self._served: dict[tuple[int, int], dict] = {}
+        self._origin: dict[int, float] = {}  # flight -> its flight-local 0 on the clock (from its reports)
         self._lock = threading.Lock()
         self._train_lock = threading.Lock()
         self._last_demo_t = -math.inf
@@ -326,6 +327,9 @@ class TwinProcess:
             self.mirror.on_wind(msg)
         elif isinstance(msg, RequestReport):
             self.mirror.on_requests(msg)
+        if isinstance(msg, (WindReport, RequestReport)):  # its scenario time less its flight-local time
+            with self._lock:
+                self._origin[msg.flight] = float(msg.t) - float(msg.t_local)
 
     def _on_telemetry(self, L: Learner) -> Callable[[str, Any], None]:
         def on(key: str, msg: Any) -> None:
@@ -387,8 +391,8 @@ class TwinProcess:
                 self.counters["demos"] += 1
                 added += 1
                 self._last_demo_t = max(self._last_demo_t, float(msg.t))  # sender's time: deterministic
-        if added and self.coordination == "planned":
-            self._fit_weights()  # here, not on the next decision's path
+        if added and self.coordination == "planned" and self.follower is None:
+            self._fit_weights()  # realtime: here, not on the next decision's path (lockstep waits for it there)
         return added
 
     def _update_world(self) -> None:
@@ -505,7 +509,8 @@ class TwinProcess:
                 done.append(M is not L and (key in self._home or not self._seen.get(key)
                                             or (head is not None and head[1] + grace < now)))
         flown = [self.flown(flight, M.index, upto=int(tel.step) if M is L else None) for M in self.learners]
-        return self.planner.next_hop(view, flight, L.index, weights, flown, done, deadline=self._plan_deadline(now))
+        return self.planner.next_hop(view, flight, L.index, weights, flown, done,
+                                     deadline=self._plan_deadline(flight, now))
 
     def _fit_weights(self) -> list | None:
         """Each DBS's inferred weights (:meth:`twin.fleet.Planner.weights`: fitted again only when
@@ -516,17 +521,21 @@ class TwinProcess:
         return [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
                 for M in self.learners]
 
-    def _plan_deadline(self, t_decide: float) -> float | None:
-        """When the plan of a decision the DBS began waiting for at scenario time ``t_decide`` must
-        be done (a ``time.monotonic()`` instant): never with the lockstep clock (it waits); with
-        the realtime one, once :data:`PLAN_SHARE` of the actuation timeout has passed since
-        ``t_decide`` (the rest is the link's and the margin), so that a fleet's plan does not make
-        the DBS give up on the twin; when that is past already (several DBSs decided at once) only
-        the DBS's own best response is made.  A cut plan is whole, the DBS's own part first."""
+    def _plan_deadline(self, flight: int, t_decide: float) -> float | None:
+        """When the plan of a decision the DBS begins waiting for at flight-local time ``t_decide``
+        must be done (a ``time.monotonic()`` instant): never with the lockstep clock (it waits);
+        with the realtime one, once :data:`PLAN_SHARE` of the actuation timeout has passed since
+        then (the rest is the link's and the margin), so that a fleet's plan does not make the DBS
+        give up on the twin; when that is past already (several DBSs decided at once) only the
+        DBS's own best response is made.  The flight's origin on the clock comes from its reports
+        (scenario time less flight-local time); before one has come, the share counts from now."""
         if self.follower is not None or not hasattr(self.clock, "wall_seconds"):
             return None
-        left = t_decide + PLAN_SHARE * float(self.sc.live.actuation_timeout_s) - self.clock.now()
-        return time.monotonic() + self.clock.wall_seconds(max(left, 0.0))
+        share = PLAN_SHARE * float(self.sc.live.actuation_timeout_s)
+        with self._lock:
+            origin = self._origin.get(flight)
+        left = share if origin is None else origin + t_decide + share - self.clock.now()
+        return time.monotonic() + self.clock.wall_seconds(min(max(left, 0.0), share))
 
     def _forget_fleet_before(self, flight: int) -> None:
         """Drop where the DBSs were and went in flights before ``flight``, and which of their
@@ -540,6 +549,7 @@ class TwinProcess:
                 for key in [k for k in table if k[0] < flight]:
                     del table[key]
             self._home = {k for k in self._home if k[0] >= flight}
+            self._origin = {f: t for f, t in self._origin.items() if f >= flight}
             for L in self.learners:
                 L.answered = {k for k in L.answered if k[0] >= flight}
 
@@ -641,8 +651,8 @@ class TwinProcess:
         self._run_stop = stop
         if self.mismatch is not None:
             stop.set()
-        if self.coordination == "planned":
-            self._fit_weights()  # the restored demonstrations' weights, before the first decision
+        if self.coordination == "planned" and self.follower is None:
+            self._fit_weights()  # realtime: the restored demonstrations' weights, before the first decision
         last = time.monotonic()
         if self.follower is None:
             self._thread = threading.Thread(target=self._train_forever, args=(stop,), daemon=True)
