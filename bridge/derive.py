@@ -73,7 +73,9 @@ class Deriver:
         self.fleet = fleet
         self.sinks: list[Sink] = []
         self._lock = threading.Lock()
-        self._gate = Gate(keyring, limits) if keyring is not None else None
+        # authentic is enough to be drawn: a sender numbers each of its links on its own, so one
+        # replay window per source (a receiver's) would refuse one link's numbers after another's
+        self._gate = Gate(keyring, limits, replay=False) if keyring is not None else None
         self.limits = limits
         self.sites: dict[int, tuple[float, float]] = {}  # node (1..C) -> x, y
         if sites is not None:

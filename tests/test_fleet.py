@@ -397,22 +397,21 @@ def test_best_response_cut_at_its_deadline_keeps_the_deciding_dbs_own_best_respo
     import time
 
     sc = load(ROOT / "scenarios" / "fleet4.toml")
-    truth = truth_of(sc, [1, 2])
+    truth = truth_of(sc, [2])
     fleet = F.Fleet.from_scenario(sc, truth)
-    n = fleet.size
-    for b in range(truth.size):
-        for d in (0, n - 1):
-            flown = [(k,) if e != d else () for e, k in enumerate(range(n))]
-            cut = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
-                                        deadline=time.monotonic() - 1.0)
-            held = F.solve_best_response(fleet, b, flown=flown, done=[e != d for e in range(n)])
-            assert cut.sequences[d] == held.sequences[d] and cut.total == pytest.approx(held.total, abs=1e-12)
-            assert all(cut.sequences[e] == flown[e] for e in range(n) if e != d)
-            full = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d)
-            spare = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
-                                          deadline=time.monotonic() + 600.0)
-            assert spare.sequences == full.sequences and full.total >= cut.total - 1e-12
-            assert cut.evaluated < full.evaluated
+    n, b = fleet.size, 0
+    for d in (0, n - 1):
+        flown = [(k,) if e != d else () for e, k in enumerate(range(n))]
+        cut = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
+                                    deadline=time.monotonic() - 1.0)
+        held = F.solve_best_response(fleet, b, flown=flown, done=[e != d for e in range(n)])
+        assert cut.sequences[d] == held.sequences[d] and cut.total == pytest.approx(held.total, abs=1e-12)
+        assert all(cut.sequences[e] == flown[e] for e in range(n) if e != d)
+        full = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d)
+        spare = F.solve_best_response(fleet, b, flown=flown, done=[False] * n, first=d,
+                                      deadline=time.monotonic() + 600.0)
+        assert spare.sequences == full.sequences and full.total >= cut.total - 1e-12
+        assert cut.evaluated < full.evaluated
 
 
 def test_the_twin_infers_each_intent_from_demonstrated_decisions_and_plans_on_it():

@@ -364,6 +364,26 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
         assert r.returncode == 0 and "usage: bridge " + cmd[0] in r.stdout
 
 
+def test_derived_channels_draw_each_link_s_messages_however_the_sender_numbers_them():
+    """A process numbers each link's messages on its own: a telemetry numbered below the same
+    sender's last clock tick is still drawn (a receiver's replay window per source would refuse it)."""
+    from bridge.auth import KeyRing
+    from bridge.derive import Deriver
+    from bridge.messages import ClockTick, Telemetry, encode
+
+    ring = KeyRing.from_secret(b"derive-test-secret-0123456789abcdef")
+    out = []
+    dv = Deriver("f", keyring=ring)
+    dv.add_sink(lambda topic, schema, enc, data, t_ns: out.append(topic))
+    sign = ring.signer("physical")
+    dv.feed("dronetwin/f/clock/tick", encode(ClockTick(n=1, sent={}, seq=10**9, src="physical"), sign), 1)
+    for i in (1, 2):
+        tel = Telemetry(dbs=0, flight=0, step=i, node=1, x=10.0 * i, y=0.0, energy_used_j=1.0, energy_return_j=2.0,
+                        seq=i, src="physical")
+        dv.feed("dronetwin/f/dbs/0/telemetry", encode(tel, sign), 2)
+    assert out.count("/dronetwin/f/dbs/0/position") == 2 and dv.refused == 0, (out, dv.refused)
+
+
 @pytest.mark.parametrize("keys_given", [True, False])
 def test_record_derives_channels_only_from_what_the_run_s_keys_authenticate(tmp_path, keys_given):
     """A genuine telemetry, a forged one (signed with another run's physical key) and one signed
