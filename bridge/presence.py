@@ -113,8 +113,8 @@ class Presence:
         """The peer announced itself, authenticated, within ``timeout_s`` wall seconds (and its
         liveliness token is there)."""
         with self._lock:
-            fresh = time.monotonic() - self._last_wall <= self.timeout_s
-            return fresh and self._token is not False
+            token = self._token
+        return self._hello_fresh() and token is not False
 
     def wait(self, timeout: float) -> bool:
         """Wait up to ``timeout`` wall seconds for the peer; True if it is there (False at once
@@ -127,6 +127,7 @@ class Presence:
         return True
 
     def _hello_fresh(self) -> bool:
+        """An authenticated hello came within ``timeout_s`` wall seconds."""
         with self._lock:
             return time.monotonic() - self._last_wall <= self.timeout_s
 
