@@ -191,8 +191,10 @@ def test_realtime_clock_twin_actuates_and_clocks_agree(tmp_path):
     sc = write_scenario(tmp_path, fleet="rt")
     port = free_port()
     e = env()
-    tw = twin(sc, tmp_path / "twin", port, e, "--clock", "realtime", "--time-scale", "600")
-    ph = physical(sc, tmp_path / "phys", port, e, 1, "--clock", "realtime", "--time-scale", "600")
+    # at 200x the default actuation age limit (60 s) is 0.3 s of wall time: at 600x its 0.1 s was once
+    # exceeded by the delivery of one actuation on a machine loaded by the rest of the suite
+    tw = twin(sc, tmp_path / "twin", port, e, "--clock", "realtime", "--time-scale", "200")
+    ph = physical(sc, tmp_path / "phys", port, e, 1, "--clock", "realtime", "--time-scale", "200")
     try:
         assert ph.wait() == 0, "\n".join(ph.lines[-20:])
     finally:
