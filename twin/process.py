@@ -514,8 +514,9 @@ class TwinProcess:
 
     def _fit_weights(self) -> list | None:
         """Each DBS's inferred weights (:meth:`twin.fleet.Planner.weights`: fitted again only when
-        its rule says so), or None before every learner has a demonstration.  Called as
-        demonstrations come in and when serving starts, so that a decision finds them fitted."""
+        its rule says so), or None before every learner has a demonstration.  With the realtime
+        clock also called as demonstrations come in and when serving starts, so that a decision
+        finds them fitted (lockstep fits at the decision only, as it always did)."""
         if not all(len(M.trainer.demos) for M in self.learners):
             return None
         return [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
