@@ -51,8 +51,9 @@ def _common() -> argparse.ArgumentParser:
                    help=f"fleet namespace (default: the --scenario file's, else {DEFAULT_FLEET!r}, the demo's)")
     g.add_argument("--keys", metavar="DIR",
                    help="the run's keys directory: its operator.key signs fault set / clear, its physical.key and "
-                        "twin.key authenticate what record derives channels from (default: $DRONETWIN_KEYS, else the "
-                        "demo's runs/live/keys if it is there, else the single secret $DRONETWIN_KEY)")
+                        "twin.key authenticate what record derives channels from (default: the directory "
+                        "$DRONETWIN_KEYS, else the single secret $DRONETWIN_KEY, else the demo's runs/live/keys if it "
+                        "is there)")
     g.add_argument("--wait", type=positive_float, default=0.5, metavar="S",
                    help="seconds to collect endpoint replies (default 0.5)")
     g.add_argument("--expect", type=positive_int, metavar="N", help="stop waiting once N endpoints replied")
@@ -249,39 +250,58 @@ def _fleet(args: argparse.Namespace) -> str:
 
 
 DEMO_KEYS = "runs/live/keys"
+"""Where the demo writes its keys: the tools' last resort, taken only if nothing names keys."""
 KEYS_ENV = "DRONETWIN_KEYS"
-
-
+"""A keys directory (``bridge keys new DIR``)."""
 SECRET_ENV = "DRONETWIN_KEY"
+"""A single secret every role's key is derived from."""
 DERIVED_FROM = ("physical", "twin")
 """The roles whose messages `bridge record` derives channels from: their keys are needed to check them."""
 
 
 def run_keys(args: argparse.Namespace, need: tuple[str, ...]) -> tuple[str, Any]:
-    """Where the run's keys are and their KeyRing, holding every key id in ``need``: --keys DIR,
-    else $DRONETWIN_KEYS, else the demo's runs/live/keys, else the single secret $DRONETWIN_KEY
-    (every role's key derived from it); ``("", None)`` if none of them is there."""
+    """Where the run's keys are and their KeyRing, holding every key id in ``need``, in this
+    order: ``--keys DIR``; the directory ``$DRONETWIN_KEYS``; the single secret ``$DRONETWIN_KEY``
+    (every role's key derived from it); only then the demo's ``runs/live/keys``, if it is there.
+    What is named wins over what is merely found: a directory an earlier demo left behind never
+    overrides a key the user set.  The first string says where the keys came from (``--keys
+    DIR``, ``$DRONETWIN_KEYS (DIR)``, ``$DRONETWIN_KEY``, ``runs/live/keys (found on disk)``) and
+    is also the ring's ``source``; ``("", None)`` if none of them is there.  A named source that
+    is unusable is a ConfigError naming it (it is never skipped for the next one)."""
     import os
 
     from .auth import KeyRing, load_key
 
-    where = args.keys or os.environ.get(KEYS_ENV, "").strip() or (DEMO_KEYS if os.path.isdir(DEMO_KEYS) else "")
-    if not where and os.environ.get(SECRET_ENV):
-        return f"${SECRET_ENV}", KeyRing.from_secret(load_key(env=SECRET_ENV), f"${SECRET_ENV}")
-    if not where:
+    env_dir = os.environ.get(KEYS_ENV, "").strip()
+    if args.keys:
+        where, d = f"--keys {args.keys}", args.keys
+    elif env_dir:
+        where, d = f"${KEYS_ENV} ({env_dir})", env_dir
+    elif os.environ.get(SECRET_ENV):
+        where = f"${SECRET_ENV}"
+        try:
+            return where, KeyRing.from_secret(load_key(env=SECRET_ENV), where)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    elif os.path.isdir(DEMO_KEYS):
+        where, d = f"{DEMO_KEYS} (found on disk)", DEMO_KEYS
+    else:
         return "", None
     try:
-        return where, KeyRing.from_dir(where).require(need)
+        ring = KeyRing.from_dir(d)
     except ConfigError as exc:
-        raise ConfigError(f"--keys {where}: {exc}") from None
+        raise ConfigError(f"{where}: {exc}") from None
+    ring.source = where
+    return where, ring.require(need)
 
 
 def operator_keys(args: argparse.Namespace) -> Any:
-    """The operator's KeyRing for fault set / clear (:func:`run_keys`)."""
+    """The operator's KeyRing for fault set / clear (:func:`run_keys`; its ``source`` says where
+    it came from, for the message of a command nobody acknowledged)."""
     ring = run_keys(args, ("operator",))[1]
     if ring is None:
-        raise ConfigError("fault set / clear are signed with the operator's key: pass --keys DIR (the demo's is "
-                          f"{DEMO_KEYS}; `bridge keys new DIR` makes one)")
+        raise ConfigError(f"fault set / clear are signed with the operator's key: pass --keys DIR (or set "
+                          f"${KEYS_ENV} or ${SECRET_ENV}; the demo's is {DEMO_KEYS}; `bridge keys new DIR` makes one)")
     return ring
 
 
@@ -367,7 +387,9 @@ def cmd_fault(args: argparse.Namespace, tr: Any, out: Any) -> int:
     _print_acks(acks, out)
     if not acks:
         _nobody(args, tr, f"no endpoint of link {args.link!r} in fleet {args.fleet_name!r} acknowledged "
-                          f"within {args.wait:g} s")
+                          f"within {args.wait:g} s; it was signed with the operator key from {args.keyring.source}, "
+                          f"and an endpoint holding another operator key ignores it (a key mismatch: pass the run's "
+                          f"--keys DIR)")
         return 1
     out.write(f"{len(acks)} endpoint(s) acknowledged\n")
     if any(a.error for a in acks):
@@ -519,7 +541,7 @@ def cmd_record(args: argparse.Namespace, tr: Any, out: Any) -> int:
         missing = [k + ".key" for k in DERIVED_FROM if ring is not None and k not in ring]
         if ring is None or missing:
             why = (f"{where} has no {' or '.join(missing)}" if missing else
-                   f"no keys were found (--keys DIR, ${KEYS_ENV}, {DEMO_KEYS} or ${SECRET_ENV})")
+                   f"no keys were found (--keys DIR, ${KEYS_ENV}, ${SECRET_ENV} or {DEMO_KEYS})")
             derived_from = f"raw channels only: derived channels show only authenticated messages, and {why}"
         else:
             from .derive import Deriver

@@ -117,9 +117,10 @@ def main(argv=None) -> int:
     env["OMP_NUM_THREADS"] = "1"
     py = sys.executable
     br = bridge_command()
-    # the tools find a run's keys in runs/live/keys (the default) by themselves: the operator's signs
-    # fault set / clear, the processes' authenticate what `bridge record` derives channels from
-    kd = "" if out.resolve() == (Path.cwd() / "runs" / "live").resolve() else f" --keys {out / 'keys'}"
+    # the run's own keys, named: the operator's signs fault set / clear, the processes' authenticate
+    # what `bridge record` derives channels from (a $DRONETWIN_KEY set for other runs would win over
+    # the demo's runs/live/keys found on disk)
+    kd = f" --keys {os.path.relpath(out / 'keys')}" if out.is_relative_to(Path.cwd()) else f" --keys {out / 'keys'}"
     print(f"live: {sc.scenario.name}: {args.flights} flights after {args.historical} historical demonstrations; "
           f"zenoh on {ep}, fleet {sc.scenario.fleet}, key {out / 'keys'}")
     print(f"live: in another terminal, while it runs:\n"

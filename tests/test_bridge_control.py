@@ -202,3 +202,103 @@ def test_help_for_every_subcommand():
     for args in ([], ["fault"], ["fault", "set"], ["fault", "clear"], ["fault", "show"], ["watch"], ["stats"]):
         res = subprocess.run(BRIDGE + args + ["--help"], capture_output=True, text=True, timeout=30)
         assert res.returncode == 0 and "usage: bridge" in res.stdout
+
+
+def _operator_tag(ring):
+    """What a ring's operator key makes of a fixed text: equal tags, the same key."""
+    return ring.signer("operator").tag(b"which operator key")
+
+
+def test_tools_find_keys_flag_then_environment_then_disk(tmp_path, monkeypatch):
+    """The order a user expects: --keys DIR, then $DRONETWIN_KEYS, then $DRONETWIN_KEY, and only
+    then a runs/live/keys an earlier demo left in the working directory."""
+    from bridge.auth import KeyRing, new_keys
+    from bridge.cli import build_parser, operator_keys, run_keys
+    from bridge.errors import ConfigError
+
+    made = subprocess.run(BRIDGE + ["keys", "new", "runs/live/keys"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=30, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert made.returncode == 0, made.stderr
+    disk = KeyRing.from_dir(tmp_path / "runs" / "live" / "keys")
+    flag, env_dir = new_keys(tmp_path / "flag"), new_keys(tmp_path / "env")
+    secret = "hex:" + "5a" * 32
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("DRONETWIN_KEYS", str(env_dir))
+    monkeypatch.setenv("DRONETWIN_KEY", secret)
+    fault = ["fault", "set", "air", "--loss", "1"]
+
+    def found(*extra):
+        where, ring = run_keys(build_parser().parse_args(fault + list(extra)), ("operator",))
+        assert ring is None or ring.source == where
+        return where, ring
+
+    where, ring = found("--keys", str(flag))
+    assert where == f"--keys {flag}" and _operator_tag(ring) == _operator_tag(KeyRing.from_dir(flag))
+    where, ring = found()
+    assert where == f"$DRONETWIN_KEYS ({env_dir})" and _operator_tag(ring) == _operator_tag(KeyRing.from_dir(env_dir))
+    monkeypatch.delenv("DRONETWIN_KEYS")
+    where, ring = found()  # the user's own secret, not the demo's keys on disk
+    assert where == "$DRONETWIN_KEY"
+    assert _operator_tag(ring) == _operator_tag(KeyRing.from_secret(bytes.fromhex("5a" * 32)))
+    assert _operator_tag(ring) != _operator_tag(disk)
+    monkeypatch.delenv("DRONETWIN_KEY")
+    where, ring = found()
+    assert where == "runs/live/keys (found on disk)" and _operator_tag(ring) == _operator_tag(disk)
+    # a source that is named but unusable is an error naming it, never passed over for the next one
+    monkeypatch.setenv("DRONETWIN_KEYS", str(tmp_path / "nowhere"))
+    with pytest.raises(ConfigError, match=r"^\$DRONETWIN_KEYS \(.*nowhere\): .*not a keys directory"):
+        found()
+    monkeypatch.delenv("DRONETWIN_KEYS")
+    monkeypatch.setenv("DRONETWIN_KEY", "short")
+    with pytest.raises(ConfigError, match=r"^\$DRONETWIN_KEY: .*at least 16 bytes"):
+        found()
+    monkeypatch.delenv("DRONETWIN_KEY")
+    monkeypatch.chdir(flag)  # nothing named, nothing on disk
+    assert found() == ("", None)
+    with pytest.raises(ConfigError, match="pass --keys DIR"):
+        operator_keys(build_parser().parse_args(fault))
+
+
+@pytest.mark.timeout(120)
+def test_cli_signs_with_the_named_key_and_an_unacknowledged_command_says_which(tmp_path):
+    """A run on the single secret $DRONETWIN_KEY, in a directory where an earlier demo left
+    runs/live/keys: `bridge fault set` signs with the user's secret and is applied; without the
+    variable it signs with the keys on disk, which the run ignores, and the one line on stderr
+    names that key and a key mismatch."""
+    from bridge.auth import KeyRing
+
+    secret = bytes(range(32))
+    base = {k: v for k, v in os.environ.items() if k not in ("DRONETWIN_KEYS", "DRONETWIN_KEY")}
+    base["OMP_NUM_THREADS"] = "1"
+    made = subprocess.run(BRIDGE + ["keys", "new", "runs/live/keys"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=30, env=base)
+    assert made.returncode == 0, made.stderr
+
+    def run(args, endpoint, **environ):
+        return subprocess.run(BRIDGE + args + ["--connect", endpoint, "--fleet", FLEET], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=60, env={**base, **environ})
+
+    with zenoh_pair() as (a, b, endpoint):
+        clock = ManualClock()
+        link = FaultyLink("air", "up", None, clock, transport=a, endpoint="physical")
+        agent = ControlAgent(a, FLEET, [link], endpoint="physical", clock=clock, keyring=KeyRing.from_secret(secret))
+        try:
+            user = {"DRONETWIN_KEY": "hex:" + secret.hex()}
+            r = run(["fault", "set", "air", "--loss", "1", "--expect", "1", "--wait", "5"], endpoint, **user)
+            assert r.returncode == 0 and "1 endpoint(s) acknowledged" in r.stdout, r.stdout + r.stderr
+            assert link.spec == LinkSpec(loss=1.0)
+            r = run(["fault", "clear", "air", "--wait", "1"], endpoint)  # signed with the keys on disk
+            assert r.returncode == 1 and link.spec == LinkSpec(loss=1.0), r.stdout + r.stderr
+            lines = r.stderr.strip().splitlines()
+            assert len(lines) == 1 and "no endpoint of link 'air'" in lines[0], r.stderr
+            assert "signed with the operator key from runs/live/keys (found on disk)" in lines[0], lines[0]
+            assert "key mismatch" in lines[0] and "--keys DIR" in lines[0], lines[0]
+            # the flag wins over the variable, and the message names it
+            r = run(["fault", "clear", "air", "--keys", "runs/live/keys", "--wait", "1"], endpoint, **user)
+            assert r.returncode == 1 and "operator key from --keys runs/live/keys," in r.stderr, r.stderr
+            assert link.spec == LinkSpec(loss=1.0)
+            # refused at the gate and counted (the client republishes until a reply or its --wait ends)
+            assert agent.gate.rejected()["bad_tag"] >= 2
+        finally:
+            agent.close()
+            link.close()

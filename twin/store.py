@@ -2,8 +2,10 @@
 
 An append-only file (``demos.bin``): the 8-byte magic ``DTDEMO2\\n``, then records of
 ``length (4 bytes, big-endian) | CRC32 of the body (4 bytes, big-endian) | body`` (a msgpack
-map).  Each append is flushed and fsync'd before it counts, so a ``kill -9`` loses nothing that
-was stored.
+map; the twin's is :func:`twin.process.demo_record`: ``dbs flight world_seed obs actions masks
+times energies served seed``).  Each append is flushed and fsync'd before it counts, so a
+``kill -9`` loses nothing that was stored.  docs/protocol.md ("The demonstrations store") is the
+format's reference, for a reader written without this code.
 
 A store never loses good data.  On open, every record whose length, CRC and content check
 out is reloaded; a damaged stretch (a flipped byte, a torn last record after a crash, bytes of
