@@ -46,8 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true", help="the smoke-test size (same as --size quick)")
     ap.add_argument("--size", default=None, help="quick, medium or full (default full)")
     ap.add_argument("--scenario", default="paper", metavar="SET",
-                    help="the scenarios the figures fly: paper (scenarios/paper.toml, Table I) or paper_dt "
-                         "(scenarios/paper_dt.toml, the digital-twin regime); default paper")
+                    help="the scenarios the figures fly: paper (scenarios/paper.toml, Table I), paper_dt "
+                         "(scenarios/paper_dt.toml, a recurring request pattern) or paper_late "
+                         "(scenarios/paper_late.toml, short-lived requests the ground network hears of ahead, the "
+                         "DBS's own view late); default paper")
     ap.add_argument("--out", default=None, metavar="DIR",
                     help="run directory (default results/<size>, results/<size>_<set> for another --scenario)")
     ap.add_argument("--clusters", default=None, metavar="N,N,...",

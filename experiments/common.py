@@ -37,12 +37,16 @@ class ScenarioSet:
     shift: Path
     what: str
     offline_views: bool = False
-    """Fig. 2's learners each train on their live view (PPO its onboard view ``shift_ppo``, the
-    twin the backhaul plus its learned pattern's forecast); False: both on the truth."""
-    shift_ppo: str = "truth"
-    """The perception (:func:`harness.perception_of`) of Fig. 2's PPO."""
+    """Fig. 2's twin trains on its live view (the backhaul plus its learned pattern's forecast)
+    and a PPO trained on its onboard view (``shift_ppo``) is drawn beside the paper's PPO (which
+    sees the truth in every set); False: every learner on the truth."""
+    shift_ppo: str = "delayed"
+    """The perception (:func:`harness.perception_of`) of Fig. 2's PPO trained on its onboard view."""
     change_t_s: float = 600.0
     """Fig. 6: the time the changed clusters' requests move (0: their pattern moves)."""
+    regime_age: str = "delay"
+    """The regime map's axis of the onboard view's age: the `sensing` link's ``delay``, or its
+    ``contact_period`` (a set whose DBS hears the sensors in contact windows)."""
 
 
 SCENARIO_SETS = {
@@ -51,7 +55,12 @@ SCENARIO_SETS = {
     "paper_dt": ScenarioSet("paper_dt", ROOT / "scenarios" / "paper_dt.toml", ROOT / "scenarios" / "clusters10_dt.toml",
                             ROOT / "scenarios" / "shift_pattern_dt.toml",
                             "scenarios/paper_dt.toml: recurring request patterns, short leads and lifetimes, "
-                            "sensing in contact windows", offline_views=True, shift_ppo="delayed", change_t_s=0.0),
+                            "sensing in contact windows", offline_views=True, shift_ppo="delayed", change_t_s=0.0,
+                            regime_age="contact_period"),
+    "paper_late": ScenarioSet("paper_late", ROOT / "scenarios" / "paper_late.toml",
+                              ROOT / "scenarios" / "clusters10_late.toml", ROOT / "scenarios" / "shift_late.toml",
+                              "scenarios/paper_late.toml: short-lived requests the ground network hears of 15 min "
+                              "ahead, the DBS's own view 30 min late", offline_views=True),
 }
 
 
@@ -107,7 +116,10 @@ class Size:
     regime_leads: tuple = (60.0, 120.0, 300.0, 900.0)
     """The regime map's announcement leads (s)."""
     regime_periods: tuple = (0.0, 300.0, 900.0, 1800.0)
-    """... its sensing contact periods (s; 0: always connected)."""
+    """... its sensing contact periods (s; 0: always connected), for a set whose onboard view's
+    age is a contact period (``ScenarioSet.regime_age``)."""
+    regime_delays: tuple = (0.0, 600.0, 1800.0, 3600.0)
+    """... its sensing delays (s), for the other sets."""
     regime_window: float = 60.0
     """... the contact window in each period (s)."""
     regime_noises: tuple = (0.0, 0.5, 1.0, 2.0)
@@ -131,7 +143,8 @@ SIZES = {
                    clusters=(2, 4, 6, 8, 10), live_seeds=(0, 1, 2), sweep_seeds=(0, 1, 2), sweep_epochs=25,
                    cluster_flights=10, sweep_demos=150, portions=(0.0, 0.2, 0.6, 1.0), delays=(0.0, 900.0, 1800.0),
                    noises=(0.0, 1.0, 3.0), air_losses=(0.0, 1.0), regime_leads=(60.0, 300.0, 900.0),
-                   regime_periods=(0.0, 900.0, 1800.0), regime_noises=(0.0, 1.0, 2.0), regime_flights=30,
+                   regime_periods=(0.0, 900.0, 1800.0), regime_delays=(0.0, 900.0, 1800.0),
+                   regime_noises=(0.0, 1.0, 2.0), regime_flights=30,
                    regime_seeds=(0,)),
     "full": Size("full", ppo=TrainSpec(epochs=150, eval_every=5, eval_seeds=200), twin_epochs=150),
 }
@@ -197,9 +210,10 @@ class Context:
 
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path | None = None, tag: str = "paper", spec: TrainSpec | None = None,
-            perception: str = "live", dbs: int = 0) -> dict:
-        """A PPO policy trained on ``perception`` (what its method's sensing link brings live:
-        :data:`harness.METHOD_PERCEPTION`), once per run and cached: ``{"policy", "curve", ...}``.
+            perception: str = "truth", dbs: int = 0) -> dict:
+        """A PPO policy trained on ``perception`` (:func:`harness.perception_of`: the truth for
+        the paper's PPO, a method's own view for ours, :attr:`harness.Method.policy`), once per
+        run and cached: ``{"policy", "curve", ...}``.
         ``dbs``: for DBS ``dbs`` of the scenario's fleet (alone: its origin, battery, intent)."""
         scenario = scenario or self.base
         spec = spec or self.size.ppo
@@ -397,12 +411,17 @@ STYLE: dict[str, Style] = {
     "ppo_erroneous": Style("#D55E00", "v", "-.", LABELS["ppo_erroneous"]),
     "ppo_delayed": Style("#E69F00", "^", "--", LABELS["ppo_delayed"]),
     "proposed": Style("#009E73", "D", "-", LABELS["proposed"]),
+    # beyond the paper: a PPO on a perfect current link, the baselines retrained on their own view
+    # (each in its paper counterpart's colour, dotted), the twin planning on its inferred intent
+    "ppo_current": Style("#56B4E9", "o", (0, (1, 1)), LABELS["ppo_current"]),
+    "ppo_erroneous_own": Style("#D55E00", "<", ":", LABELS["ppo_erroneous_own"]),
+    "ppo_delayed_own": Style("#E69F00", ">", ":", LABELS["ppo_delayed_own"]),
     "proposed_window": Style("#CC79A7", "P", (0, (6, 2, 1, 2)), "proposed, recent demos only"),
     "proposed_detect": Style("#56B4E9", "X", (0, (2, 1.5)), "proposed, finds the change itself"),
     # a fleet (experiments.fig_fleet): its joint plan is brute force's, its twin the proposed method's
     "independent_plans": Style("#000000", "o", "--", "independent exact plans"),
     "proposed_alone": Style("#009E73", "d", ":", "twin, not coordinated"),
-    "proposed_planned": Style("#CC79A7", "*", "-", "twin, planned on inferred weights"),
+    "proposed_planned": Style("#CC79A7", "*", "-", LABELS["proposed_planned"]),
 }
 """The one style table: a colour (the Okabe-Ito palette, which colour-blind readers can tell
 apart), a marker, a line style and a legend label per method, the same in every figure."""
@@ -486,30 +505,32 @@ def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: 
                      events: list | None = None, delay: float | None = None, noise: float | None = None,
                      ppo_tag: str | None = None, twin_tag: str | None = None, twin_info: dict | None = None,
                      ppo_info: dict | None = None) -> dict:
-    """Every method (default: all five) on the same ``flights`` live worlds with the models of
-    training seed ``seed``; each onboard method's PPO was trained on the view its sensing link
-    gives it (:data:`harness.METHOD_PERCEPTION`; ``ppo_info``: {method: model} given instead).
-    ``world_block`` shifts the world seeds (distinct realisations per block).  Models trained
-    here are named by ``ppo_tag`` / ``twin_tag`` (default: "paper" on the run's base scenario,
-    else the scenario file's name).  Returns ``{method: result dict}`` (see
-    :func:`harness.run_method`)."""
-    from .harness import METHOD_PERCEPTION, METHODS, run_method
+    """Every method (default: all, :data:`harness.METHODS`) on the same ``flights`` live worlds
+    with the models of training seed ``seed``; each onboard method flies the PPO its
+    :class:`harness.Method` names (trained on the truth for the paper's, on its own view for
+    ours; ``ppo_info``: {training perception: model} given instead).  ``world_block`` shifts the
+    world seeds (distinct realisations per block).  Models trained here are named by
+    ``ppo_tag`` / ``twin_tag`` (default: "paper" on the run's base scenario, else the scenario
+    file's name).  Returns ``{method: result dict}`` (see :func:`harness.run_method`)."""
+    from .harness import ALL_METHODS, METHODS, run_method
 
-    methods = methods or METHODS
+    methods = methods or ALL_METHODS
     scenario, _, _ = _own_tags(ctx, scenario, ppo_tag, twin_tag)
     specs = model_specs(ctx, seed, scenario, methods, ppo_tag, twin_tag, ppo_info, twin_info)
     tables = dict(extra_tables or {})
     if world_block is not None:
         tables["live"] = {**tables.get("live", {}), "world_seed_offset": 3_000_000 + 100_000 * world_block}
-    ppo = {m: (ppo_info or {}).get(m) or model_unit(ctx, specs[m]) for m in methods if m in METHOD_PERCEPTION}
+    views = {METHODS[m].policy for m in methods} - {None}
+    ppo = {v: (ppo_info or {}).get(v) or model_unit(ctx, specs[f"ppo_{v}"]) for v in views}
     tw = None
-    if "proposed" in methods:
+    if any(METHODS[m].twin for m in methods):
         tw = twin_info or model_unit(ctx, specs["twin"])
     out = {}
     for m in methods:
         d = ctx.out / "live" / tag / f"s{seed}" / m
-        r = run_method(m, scenario, d, flights, ppo_policy=ppo[m]["policy"] if m in ppo else None,
-                       twin=ctx.twin_eval_options(tw, seed) if m == "proposed" else None,
+        pol = METHODS[m].policy
+        r = run_method(m, scenario, d, flights, ppo_policy=ppo[pol]["policy"] if pol else None,
+                       twin=ctx.twin_eval_options(tw, seed) if METHODS[m].twin else None,
                        delay=delay, noise=noise, extra_tables=tables, events=events)
         out[m] = r
         if flights >= 20:
@@ -531,14 +552,16 @@ def model_specs(ctx: Context, seed: int, scenario: Path | None = None, methods=N
                 twin_tag: str | None = None, ppo_info: dict | None = None, twin_info: dict | None = None,
                 **_flown) -> dict:
     """The models :func:`evaluate_methods` flies for those arguments and is not given
-    (``ppo_info`` / ``twin_info``): ``{method: PPO spec, "twin": twin spec}`` (:meth:`Context.trained`)."""
-    from .harness import METHOD_PERCEPTION, METHODS
+    (``ppo_info`` / ``twin_info``): ``{"ppo_<training perception>": PPO spec, "twin": twin spec}``
+    (:meth:`Context.trained`)."""
+    from .harness import ALL_METHODS, METHODS
 
-    methods = methods or METHODS
+    methods = methods or ALL_METHODS
     scenario, ppo_tag, twin_tag = _own_tags(ctx, scenario, ppo_tag, twin_tag)
-    out = {m: {"kind": "ppo", "seed": seed, "scenario": scenario, "tag": ppo_tag, "perception": METHOD_PERCEPTION[m]}
-           for m in methods if m in METHOD_PERCEPTION and not (ppo_info or {}).get(m)}
-    if "proposed" in methods and twin_info is None:
+    views = sorted({METHODS[m].policy for m in methods} - {None} - set(ppo_info or {}))
+    out = {f"ppo_{v}": {"kind": "ppo", "seed": seed, "scenario": scenario, "tag": ppo_tag, "perception": v}
+           for v in views}
+    if any(METHODS[m].twin for m in methods) and twin_info is None:
         out["twin"] = {"kind": "twin", "seed": seed, "scenario": scenario, "tag": twin_tag}
     return out
 
@@ -559,10 +582,10 @@ def evaluate_many(ctx: Context, calls: list[dict], desc: str) -> list[dict]:
     """:func:`evaluate_methods` for each of ``calls`` (its keyword arguments), fanned out by the
     run's executor: first every model they need (one unit each), then one unit per call and
     method.  Returns one ``{method: result}`` per call, in order."""
-    from .harness import METHODS
+    from .harness import ALL_METHODS
 
     ctx.trained([s for c in calls for s in model_specs(ctx, **c).values()], f"{desc}: models")
-    units = [(i, m) for i, c in enumerate(calls) for m in (c.get("methods") or METHODS)]
+    units = [(i, m) for i, c in enumerate(calls) for m in (c.get("methods") or ALL_METHODS)]
     got = ctx.map(method_unit, [{**calls[i], "methods": (m,)} for i, m in units], desc)
     out: list[dict] = [{} for _ in calls]
     for (i, m), r in zip(units, got):

@@ -2,9 +2,9 @@
 realisations, beside the CDF of G / G_bf (each flight over brute force's utility on the same
 world); P(G > 0.8) and the mean per method.
 
-Every training seed flies its own block of distinct worlds (``cdf_flights`` in total), the five
-methods on the same worlds.  Means get a t-interval across the training seeds; probabilities a
-bootstrap interval over the pooled flights.  Because our utility scale is lower than the paper's
+Every training seed flies its own block of distinct worlds (``cdf_flights`` in total), every
+method (the paper's and ours, :data:`harness.METHODS`) on the same worlds.  Means get a
+t-interval across the training seeds; probabilities a bootstrap interval over the pooled flights.  Because our utility scale is lower than the paper's
 (the exact planner averages about 0.41 on this scenario), P(G / G_brute-force > 0.8) is reported
 beside P(G > 0.8).
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, read_csv, save, write_csv
-from .harness import LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
+from .harness import ALL_METHODS, LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
 
 NAME = "fig3_cdf"
 
@@ -30,16 +30,17 @@ def run(ctx: Context) -> dict:
                                                  for s in sz.seeds], NAME)))
     d = ctx.fig_dir(NAME)
     rows = []
+    methods = [m for m in ALL_METHODS if all(m in res[s] for s in sz.seeds)]
     for s in sz.seeds:
         bf = res[s]["brute_force"]["utilities"]
-        for m in METHODS:
+        for m in methods:
             for ws, u, b in zip(res[s][m]["world_seeds"], res[s][m]["utilities"], bf):
                 rows.append((m, s, ws, float(u), float(b)))
     write_csv(d / "utilities.csv", ["method", "training_seed", "world_seed", "utility", "brute_force"], rows)
-    pooled = {m: np.concatenate([res[s][m]["utilities"] for s in sz.seeds]) for m in METHODS}
+    pooled = {m: np.concatenate([res[s][m]["utilities"] for s in sz.seeds]) for m in methods}
     bfp = pooled["brute_force"]
     nums = {"flights_per_method": int(len(bfp)), "seeds": list(sz.seeds), "methods": {}}
-    for m in METHODS:
+    for m in methods:
         u = pooled[m]
         ratio = np.where(bfp > 0, u / np.where(bfp > 0, bfp, 1), 1.0)
         nums["methods"][m] = {
@@ -55,17 +56,17 @@ def run(ctx: Context) -> dict:
              f"{list(sz.seeds)})", "", f"![CDF]({NAME}/fig3_cdf.png)", "",
              "| method | mean utility (95% CI over seeds) | P(G > 0.8) | P(G / G_bf > 0.8) | mean / brute force |"
              " decisions twin / onboard |", "|---|---|---|---|---|---|"]
-    for m in METHODS:
+    for m in methods:
         q = nums["methods"][m]
         lines.append(f"| {LABELS[m]} | {fmt_ci(q['mean'])} | {fmt_ci(q['p_gt_0.8'])} | "
                      f"{fmt_ci(q['p_ratio_gt_0.8'])} | {fmt_ci(q['mean_ratio_to_brute_force'])} | "
                      f"{q['twin_decisions']} / {q['onboard_decisions']} |")
     nums["live_vs_held_out"] = gap = live_vs_held_out(ctx, res)
     lines += ["", "**Live vs held-out, paired on the live worlds**: each policy flown offline on the worlds it flew "
-              "live, seen as it sees live (its training view: PPO its sensing link's, the twin the backhaul and "
-              "its learned forecast); live / offline, ratio of means [95% bootstrap over flights]. Live, the "
-              "proposed method's twin learns on (its pattern from each flight) and its DBS falls back to PPO "
-              "delayed where an actuation comes late.", "",
+              "live, seen as it sees live (a PPO its onboard view: the truth, its sensing link's; the twin the "
+              "backhaul and its learned forecast); live / offline, ratio of means [95% bootstrap over flights]. "
+              "Live, the proposed method's twin learns on (its pattern from each flight) and its DBS falls back "
+              "to its onboard PPO on its delayed view where an actuation comes late.", "",
               "| method | live | offline, same worlds | live / offline |", "|---|---|---|---|"]
     lines += [f"| {LABELS[m]} | {g['live']:.3f} | {g['offline']:.3f} | {fmt_ci(g['ratio'])} |" for m, g in gap.items()]
     lines += ["", f"Data: `{NAME}/utilities.csv`.", ""]
@@ -79,20 +80,22 @@ def live_vs_held_out(ctx: Context, res: dict) -> dict:
     worlds (:func:`harness.held_out_on`): ``{method: {live, offline, ratio (paired)}}``."""
     from physical.scenario import load
 
-    from .harness import METHOD_PERCEPTION, held_out_on, paired_ratio, perception_of, twin_view
+    from .harness import held_out_on, paired_ratio, perception_of, twin_view
 
     sc = load(ctx.base, role="physical")
     out = {}
-    for m in ("ppo", "ppo_delayed", "ppo_erroneous", "proposed"):
+    # every policy file flown (the planning twin has none: it plans at each decision)
+    learned = [m for m in METHODS if m in res[ctx.size.seeds[0]] and METHODS[m].policy and METHODS[m].twin != "planned"]
+    for m in learned:
         live, off = [], []
         for s in ctx.size.seeds:
             seeds = res[s][m]["world_seeds"]
-            if m == "proposed":
+            if METHODS[m].twin:
                 ck = Path(ctx.twin(s)["ckpt_dir"])
                 u = held_out_on(ctx.base, seeds, ck / "policy.pt", twin_view(ctx.base, ck))
             else:
-                u = held_out_on(ctx.base, seeds, ctx.ppo(s, perception=METHOD_PERCEPTION[m])["policy"],
-                                perception_of(sc, METHOD_PERCEPTION[m]))
+                u = held_out_on(ctx.base, seeds, ctx.ppo(s, perception=METHODS[m].policy)["policy"],
+                                perception_of(sc, METHODS[m].view))
             live.append(np.asarray(res[s][m]["utilities"], float))
             off.append(u)
         live, off = np.concatenate(live), np.concatenate(off)
@@ -105,13 +108,14 @@ def draw(d: Path, size=None) -> Path:
     planner's on the same world; a world where that is 0 counts as 1, as in numbers.json), from
     ``utilities.csv``."""
     rows = read_csv(d / "utilities.csv")
-    u = {m: np.array([float(r["utility"]) for r in rows if r["method"] == m]) for m in METHODS}
-    bf = {m: np.array([float(r["brute_force"]) for r in rows if r["method"] == m]) for m in METHODS}
+    methods = [m for m in ALL_METHODS if any(r["method"] == m for r in rows)]
+    u = {m: np.array([float(r["utility"]) for r in rows if r["method"] == m]) for m in methods}
+    bf = {m: np.array([float(r["brute_force"]) for r in rows if r["method"] == m]) for m in methods}
     seeds = sorted({int(r["training_seed"]) for r in rows})
     n = len(u["brute_force"])
     p = plt()
     fig, (ax, ax2) = p.subplots(1, 2, figsize=(11, 4.6), sharey=True, layout="constrained")
-    for i, m in enumerate(METHODS):
+    for i, m in enumerate(methods):
         ratio = np.where(bf[m] > 0, u[m] / np.where(bf[m] > 0, bf[m], 1), 1.0)
         for a, x in ((ax, u[m]), (ax2, ratio)):
             if a is ax2 and m == "brute_force":
@@ -119,7 +123,7 @@ def draw(d: Path, size=None) -> Path:
             x = np.sort(x)
             every = max(1, len(x) // 8)
             a.step(x, np.arange(1, len(x) + 1) / len(x), where="post", lw=1.4, ms=5, label=STYLE[m].label,
-                   markevery=(i * every // len(METHODS), every), **STYLE[m].kw())
+                   markevery=(i * every // len(methods), every), **STYLE[m].kw())
     for a, what in ((ax, "G = 0.8"), (ax2, "G / G_bf = 0.8")):
         a.axvline(0.8, color=REFERENCE, ls=":", lw=1)
         a.annotate(what, (0.8, 0.03), xycoords=("data", "axes fraction"), rotation=90, ha="right", va="bottom",

@@ -14,8 +14,13 @@ import numpy as np
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below,
                      plt, read_csv, save, write_csv, write_flights_csv)
-from .harness import (LABELS, METHOD_PERCEPTION, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci,
+from .harness import (ALL_METHODS, LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci,
                       write_scenario)
+
+#: the baselines the twin's methods are compared with, the paper's first
+BASELINES = ("ppo_delayed", "ppo_erroneous", "ppo", "ppo_delayed_own", "ppo_erroneous_own", "ppo_current")
+#: the twin's methods and the key of their ratios over the baselines in numbers.json
+TWINS = {"proposed": "proposed_over", "proposed_planned": "planned_over"}
 
 NAME5, NAME7 = "fig5_clusters", "fig7_scalability"
 
@@ -39,25 +44,26 @@ def sweep(ctx: Context) -> dict:
     spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
     points = [(n, s) for n in sz.clusters for s in sz.sweep_seeds]
     paths = {n: variant(ctx, n) for n in sz.clusters}
-    onboard = ("ppo", "ppo_delayed", "ppo_erroneous")
+    views = sorted({m.policy for m in METHODS.values()} - {None})  # each PPO flown: its training view
     specs = []
     for n, s in points:
-        specs += [{"kind": "ppo", "seed": s, "scenario": paths[n], "tag": f"c{n}", "spec": spec,
-                   "perception": METHOD_PERCEPTION[m]} for m in onboard]
+        specs += [{"kind": "ppo", "seed": s, "scenario": paths[n], "tag": f"c{n}", "spec": spec, "perception": v}
+                  for v in views]
         specs.append({"kind": "twin", "seed": s, "scenario": paths[n], "tag": f"c{n}", "epochs": sz.sweep_epochs,
                       "historical": sz.sweep_demos, "eval_every": sz.sweep_eval_every})
     log(f"[clusters] {len(points)} points (clusters {list(sz.clusters)} x seeds {list(sz.sweep_seeds)})")
     models = ctx.trained(specs, "clusters: models")
     calls, kept = [], {}
+    k = len(views) + 1
     for j, (n, s) in enumerate(points):
-        got = models[j * 4:(j + 1) * 4]
-        ppo = dict(zip(onboard, got[:3]))
-        ppo["proposed"] = ppo["ppo_delayed"]  # the fallback flies on the scenario's sensing link
-        kept[(n, s)] = (ppo, got[3])
+        got = models[j * k:(j + 1) * k]
+        ppo = dict(zip(views, got[:-1]))
+        kept[(n, s)] = (ppo, got[-1])
         calls.append({"tag": f"clusters/c{n}", "seed": s, "flights": sz.cluster_flights, "scenario": paths[n],
-                      "world_block": s, "ppo_info": ppo, "twin_info": got[3]})
+                      "world_block": s, "ppo_info": ppo, "twin_info": got[-1]})
     live = evaluate_many(ctx, calls, "clusters")
-    return {k: {"ppo_curve": kept[k][0]["ppo"]["curve"], "twin_curve": kept[k][1]["curve"], "live": r}
+    # Fig. 7: the paper's PPO (trained on the truth) beside the twin
+    return {k: {"ppo_curve": kept[k][0]["truth"]["curve"], "twin_curve": kept[k][1]["curve"], "live": r}
             for k, r in zip(points, live)}
 
 
@@ -68,33 +74,41 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     def u(n, s, m):  # the live utilities of method m, n clusters, training seed s
         return data[(n, s)]["live"][m]["utilities"]
 
+    methods = [m for m in ALL_METHODS if all(m in data[k]["live"] for k in data)]
     rows = [(n, s, m, float(np.mean(u(n, s, m)))) for n in sz.clusters for s in sz.sweep_seeds
-            for m in METHODS]
+            for m in methods]
     write_csv(d5 / "utility_vs_clusters.csv", ["clusters", "seed", "method", "mean_utility"], rows)
     write_flights_csv(d5 / "flights.csv", ["clusters", "seed"], {k: v["live"] for k, v in data.items()})
-    mean = {m: {n: seed_ci([u(n, s, m) for s in sz.sweep_seeds]) for n in sz.clusters} for m in METHODS}
-    ratio = {}
-    for b in ("ppo_delayed", "ppo_erroneous", "ppo"):
-        r = [mean["proposed"][n][0] / max(mean[b][n][0], 1e-9) for n in sz.clusters]
-        ratio[b] = {"per_n": dict(zip(sz.clusters, r)), "mean": float(np.mean(r)), "max": float(np.max(r)),
-                    "min": float(np.min(r))}
+    mean = {m: {n: seed_ci([u(n, s, m) for s in sz.sweep_seeds]) for n in sz.clusters} for m in methods}
+
     # each seed flies its own worlds, so the intervals above include how hard those worlds were;
     # a ratio on the same worlds (per seed, then t across seeds) leaves that out
     def paired(m, b, n):
         return mean_ci([np.mean(u(n, s, m)) / max(np.mean(u(n, s, b)), 1e-9) for s in sz.sweep_seeds])
 
-    rel = {m: {n: paired(m, "brute_force", n) for n in sz.clusters} for m in METHODS if m != "brute_force"}
-    for b in ratio:
-        ratio[b]["paired"] = {str(n): paired("proposed", b, n) for n in sz.clusters}
-    nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in METHODS}, "proposed_over": ratio,
+    over = {}
+    for t, key in TWINS.items():
+        if t not in methods:
+            continue
+        over[key] = {}
+        for b in (b for b in BASELINES if b in methods):
+            r = [mean[t][n][0] / max(mean[b][n][0], 1e-9) for n in sz.clusters]
+            over[key][b] = {"per_n": dict(zip(sz.clusters, r)), "mean": float(np.mean(r)), "max": float(np.max(r)),
+                            "min": float(np.min(r)), "paired": {str(n): paired(t, b, n) for n in sz.clusters}}
+    rel = {m: {n: paired(m, "brute_force", n) for n in sz.clusters} for m in methods if m != "brute_force"}
+    nums5 = {"mean": {m: {str(n): v for n, v in mean[m].items()} for m in methods}, **over,
              "over_brute_force": {m: {str(n): v for n, v in rel[m].items()} for m in rel}}
+    ratio = over.get("proposed_over", {})
     lines = [f"## Fig. 5: utility vs number of clusters (seeds {list(sz.sweep_seeds)}, {sz.cluster_flights} live flights "
              f"per point and method)", "", f"![clusters]({NAME5}/fig5_clusters.png)", "",
-             "| clusters | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---" * (len(METHODS) + 1) + "|"]
-    lines += [f"| {n} | " + " | ".join(fmt_ci(mean[m][n]) for m in METHODS) + " |" for n in sz.clusters]
-    lines += ["", "Proposed / baseline (ratio of the means above; mean over n, min..max): " + "; ".join(
-        f"{LABELS[b]} {ratio[b]['mean']:.2f} ({ratio[b]['min']:.2f}..{ratio[b]['max']:.2f})" for b in ratio), "",
-              "On the same worlds: each seed's mean utility over its own brute force's, and the proposed "
+             "| clusters | " + " | ".join(LABELS[m] for m in methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(fmt_ci(mean[m][n]) for m in methods) + " |" for n in sz.clusters]
+    for t, key in TWINS.items():
+        if key in over:
+            lines += ["", f"{LABELS[t]} / baseline (ratio of the means above; mean over n, min..max): " + "; ".join(
+                f"{LABELS[b]} {over[key][b]['mean']:.2f} ({over[key][b]['min']:.2f}..{over[key][b]['max']:.2f})"
+                for b in over[key])]
+    lines += ["", "On the same worlds: each seed's mean utility over its own brute force's, and the proposed "
               "method's over each baseline's (95% t across seeds; each seed flies its own worlds, which widens "
               "the intervals of the table above but not these):", "",
               "| clusters | " + " | ".join(f"{LABELS[m]} / brute force" for m in rel) + " | "
@@ -143,8 +157,9 @@ def draw5(d: Path, size) -> Path:
     utility over brute force's on the same worlds (a run that kept no ``over_brute_force``:
     the same ratio from each seed's means in ``utility_vs_clusters.csv``)."""
     nums = json.loads((d / "numbers.json").read_text())
-    mean = {m: {int(n): v for n, v in nums["mean"][m].items()} for m in METHODS}
-    ns = sorted(mean["ppo"])
+    methods = [m for m in ALL_METHODS if m in nums["mean"]]
+    mean = {m: {int(n): v for n, v in nums["mean"][m].items()} for m in methods}
+    ns = sorted(mean["brute_force"])
     if "over_brute_force" in nums:
         rel = {m: {int(n): v for n, v in nums["over_brute_force"][m].items()} for m in nums["over_brute_force"]}
     else:
@@ -152,14 +167,14 @@ def draw5(d: Path, size) -> Path:
                for r in read_csv(d / "utility_vs_clusters.csv")}
         seeds = sorted({s for _, s, _ in per})
         rel = {m: {n: mean_ci([per[(n, s, m)] / max(per[(n, s, "brute_force")], 1e-9) for s in seeds]) for n in ns}
-               for m in METHODS if m != "brute_force"}
+               for m in methods if m != "brute_force"}
     n_seeds, flights = kept_flights(d / "flights.csv", ["clusters", "seed"]) or \
         (len({r["seed"] for r in read_csv(d / "utility_vs_clusters.csv")}), size.cluster_flights)
     p = plt()
     fig, (ax, ax2) = p.subplots(1, 2, figsize=(11.5, 4.9), layout="constrained")
-    dx = dict(zip(METHODS, dodge(ns, len(METHODS))))  # a method sits at the same side in both panels
+    dx = dict(zip(methods, dodge(ns, len(methods))))  # a method sits at the same side in both panels
     for a, src in ((ax, mean), (ax2, rel)):
-        for m in (m for m in METHODS if m in src):
+        for m in (m for m in methods if m in src):
             errorbar_ci(a, ns, [src[m][n] for n in ns], m, dx=dx[m])
         a.set_xlabel("number of clusters")
         a.set_xticks(ns)
@@ -179,8 +194,8 @@ def draw5(d: Path, size) -> Path:
 def draw7(d: Path, size) -> Path:
     """Fig. 7 from ``numbers.json``: epochs to converge per cluster count (``epochs``)."""
     nums = json.loads((d / "numbers.json").read_text())
-    ep = {a: {int(n): v for n, v in nums["epochs"][a].items()} for a in ("ppo", "proposed")}
-    ns = sorted(ep["ppo"])
+    ep = {a: {int(n): v for n, v in nums["epochs"][a].items()} for a in nums["epochs"]}  # PPO, then the twin
+    ns = sorted(ep["proposed"])
     n_seeds = len({r["seed"] for r in read_csv(d / "epochs_to_converge.csv")})
     p = plt()
     fig, ax = p.subplots(figsize=(6.4, 4.8), layout="constrained")

@@ -52,7 +52,8 @@ def draw(d: Path, size) -> Path:
     seeds = sorted({int(r["seed"]) for r in rows})
     p = plt()
     fig, ax = p.subplots(figsize=(6.4, 4.8), layout="constrained")
-    for i, m in enumerate(("ppo", "proposed")):
+    methods = list(dict.fromkeys(r["method"] for r in rows))  # PPO, then the twin
+    for i, m in enumerate(methods):
         by = {s: [(int(r["epoch"]), float(r["eval_utility"])) for r in rows if r["method"] == m and int(r["seed"]) == s]
               for s in seeds}
         ep = np.array([e for e, _ in by[seeds[0]]])

@@ -60,10 +60,13 @@ def exact_up_to(ctx: Context) -> int:
     DBSs' plans takes about 9 s a world at 5 clusters, the rest of the quick run less)."""
     return 1 if ctx.size.name == "quick" else EXACT_UP_TO
 #: each method's look: the one style table's (experiments.common.STYLE)
-STYLE_OF = {"joint": "brute_force", "independent": "independent_plans", "ppo": "ppo", "ppo_delayed": "ppo_delayed",
-            "twin": "proposed", "twin_alone": "proposed_alone", "twin_planned": "proposed_planned"}
-#: the harness's method (its sensing link, its model's perception) each live method flies as
-AS = {"ppo": "ppo", "ppo_delayed": "ppo_delayed", "twin": "proposed", "twin_alone": "proposed", "twin_planned": "proposed"}
+STYLE_OF = {"joint": "brute_force", "independent": "independent_plans", "ppo": "ppo_current",
+            "ppo_delayed": "ppo_delayed_own", "twin": "proposed", "twin_alone": "proposed_alone",
+            "twin_planned": "proposed_planned"}
+#: the harness's method (its sensing link) each live method flies as: a fleet's PPOs are each
+#: trained on the view they fly on (a perfect current link, the scenario's delayed one)
+AS = {"ppo": "ppo_current", "ppo_delayed": "ppo_delayed_own", "twin": "proposed", "twin_alone": "proposed",
+      "twin_planned": "proposed"}
 #: the twin's coordination (``twin --coordinate``) each twin method flies with
 COORDINATION = {"twin": "mirrored", "twin_alone": "none", "twin_planned": "planned"}
 

@@ -10,7 +10,9 @@ from pathlib import Path
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt, save,
                      write_csv, write_flights_csv)
-from .harness import LABELS, METHODS, fmt_ci, seed_ci
+from .harness import ALL_METHODS, LABELS, SWEEP_METHODS, fmt_ci, seed_ci
+
+METHODS = ALL_METHODS
 
 NAME = "fig8_links"
 
@@ -22,12 +24,15 @@ def _calls(ctx, kind, values) -> list[tuple[tuple, dict]]:
     for v, s in [(v, s) for v in values for s in sz.live_seeds]:
         call = {"seed": s, "flights": sz.flights, "world_block": s}
         if kind == "delay":
-            call.update(tag=f"links/delay{v:g}", delay=v, methods=("brute_force", "ppo_delayed", "proposed"))
+            call.update(tag=f"links/delay{v:g}", delay=v,
+                        methods=("brute_force", "ppo_delayed", "ppo_delayed_own", "proposed"))
         elif kind == "noise":
-            call.update(tag=f"links/noise{v:g}", noise=v, methods=("brute_force", "ppo_erroneous", "proposed"),
+            call.update(tag=f"links/noise{v:g}", noise=v,
+                        methods=("brute_force", "ppo_erroneous", "ppo_erroneous_own", "proposed"),
                         extra_tables={"links.sensing": {"noise": _noise(ctx, v)}})
         else:
-            call.update(tag=f"links/airloss{v:g}", extra_tables={"links.air": {"loss": float(v)}})
+            call.update(tag=f"links/airloss{v:g}", extra_tables={"links.air": {"loss": float(v)}},
+                        methods=SWEEP_METHODS)
         out.append(((v, s), call))
     return out
 
@@ -35,8 +40,6 @@ def _calls(ctx, kind, values) -> list[tuple[tuple, dict]]:
 def _sweeps(ctx, sweeps: dict) -> dict:
     """Every point of every sweep, flown in one fan-out: ``{kind: {(value, seed): {method:
     result or None (not flown in that sweep)}}}``."""
-    from .harness import METHODS
-
     calls = [(kind, key, call) for kind, vals in sweeps.items() for key, call in _calls(ctx, kind, vals)]
     got = evaluate_many(ctx, [c for _, _, c in calls], NAME)
     res: dict = {kind: {} for kind in sweeps}
@@ -59,9 +62,10 @@ def run(ctx: Context) -> dict:
     nums, rows, flights = {}, [], {}
     lines = [f"## Beyond the paper: utility vs link faults (seeds {list(sz.live_seeds)}, {sz.flights} live flights per "
              "point and method)", "", f"![links]({NAME}/fig8_links.png)", "",
-             "In the delay sweep PPO delayed (trained on the scenario's own sensing view) flies with that `sensing` "
-             "delay; in the noise sweep PPO erroneous with that noise and no delay; the proposed method keeps the twin and "
-             "its `sensing` link (fallback only) gets the same fault. In the `air` loss sweep only the proposed "
+             "In the delay sweep PPO delayed (the paper's: the PPO trained on the truth) and PPO delayed trained on "
+             "its view (the scenario's own sensing view) fly with that `sensing` delay; in the noise sweep the two PPO "
+             "erroneous with that noise and no delay; the proposed method keeps the twin and its `sensing` link "
+             "(fallback only) gets the same fault. In the `air` loss sweep only the proposed "
              "method uses `air` (the twin's actuations), so the onboard baselines do not change with it. Values: "
              "delay in s, noise in multiples of the scenario's sigmas (`perception.wind_noise_mps`, "
              "`perception.request_time_noise_s`), `air` loss as the probability a message is dropped.", ""]
@@ -87,8 +91,8 @@ def run(ctx: Context) -> dict:
     return nums
 
 
-TITLES = {"delay": "(a) sensing delay: PPO delayed flies with it",
-          "noise": "(b) sensing noise: PPO erroneous flies with it",
+TITLES = {"delay": "(a) sensing delay: both PPO delayed fly with it",
+          "noise": "(b) sensing noise: both PPO erroneous fly with it",
           "air_loss": "(c) air loss: only the proposed method uses air"}
 XLABELS = {"delay": "sensing delay (s)", "noise": "noise (x scenario sigmas)", "air_loss": "air loss rate"}
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt,
                      read_csv, save, write_csv, write_flights_csv)
-from .harness import LABELS, METHODS, fmt_ci, fmt_pct, seed_ci
+from .harness import ALL_METHODS, LABELS, SWEEP_METHODS, fmt_ci, fmt_pct, seed_ci
 
 NAME = "fig6_reliability"
 PEAK_SHIFT_S = 1200.0
@@ -33,9 +33,10 @@ def run(ctx: Context) -> dict:
         ev = [{"kind": "request_shift", "t_s": t_change, "clusters": list(range(k)), "peak_shift_s": PEAK_SHIFT_S}] \
             if k else None
         calls.append({"tag": f"reliability/p{int(p * 100)}", "seed": s, "flights": sz.flights, "world_block": s,
-                      "events": ev})
+                      "events": ev, "methods": SWEEP_METHODS})
     res = dict(zip(points, evaluate_many(ctx, calls, NAME)))
     d = ctx.fig_dir(NAME)
+    METHODS = SWEEP_METHODS
     write_csv(d / "utility_vs_portion.csv", ["portion", "seed", "method", "mean_utility"],
               [(p, s, m, float(np.mean(res[(p, s)][m]["utilities"]))) for p in sz.portions for s in sz.live_seeds
                for m in METHODS])
@@ -45,8 +46,9 @@ def run(ctx: Context) -> dict:
     p0, p1 = sz.portions[0], sz.portions[-1]
     deg = {m: 1 - mean[m][p1][0] / max(mean[m][p0][0], 1e-9) for m in METHODS}
     nums = {"mean": {m: {str(p): v for p, v in mean[m].items()} for m in METHODS}, "degradation": deg,
-            "delayed_below_proposed": float(np.mean([1 - mean["ppo_delayed"][p][0] / max(mean["proposed"][p][0], 1e-9)
-                                                     for p in sz.portions]))}
+            **{f"{b.removeprefix('ppo_')}_below_proposed": float(np.mean(
+                [1 - mean[b][p][0] / max(mean["proposed"][p][0], 1e-9) for p in sz.portions]))
+               for b in ("ppo_delayed", "ppo_delayed_own") if b in mean}}
     lines = [f"## Fig. 6: reliability vs portion of changed clusters (seeds {list(sz.live_seeds)}, {sz.flights} live "
              f"flights per point and method; peaks moved {PEAK_SHIFT_S:g} s "
              + (f"from t = {t_change:g} s)" if t_change > 0 else "from launch on: the pattern moved)"), "",
@@ -63,14 +65,15 @@ def run(ctx: Context) -> dict:
 def draw(d: Path, size) -> Path:
     """Each method's mean live utility per portion of changed clusters, from ``numbers.json``."""
     nums = json.loads((d / "numbers.json").read_text())
-    mean = {m: {float(p): v for p, v in nums["mean"][m].items()} for m in METHODS}
-    portions = sorted(mean["ppo"])
+    methods = [m for m in ALL_METHODS if m in nums["mean"]]
+    mean = {m: {float(p): v for p, v in nums["mean"][m].items()} for m in methods}
+    portions = sorted(mean["brute_force"])
     seeds, flights = kept_flights(d / "flights.csv", ["portion", "seed"]) or \
         (len({r["seed"] for r in read_csv(d / "utility_vs_portion.csv")}), size.flights)
     xs = [100 * p for p in portions]
     pl = plt()
     fig, ax = pl.subplots(figsize=(6.8, 5.0), layout="constrained")
-    for m, dx in zip(METHODS, dodge(xs, len(METHODS))):
+    for m, dx in zip(methods, dodge(xs, len(methods))):
         errorbar_ci(ax, xs, [mean[m][p] for p in portions], m, dx=dx)
     ax.set_xticks(xs)
     ax.set_xlabel("clusters with changed request times (%)")

@@ -60,25 +60,37 @@ def scenarios(ctx: Context, kind: str):
     return before, intent_after(before), load(base, role="twin")  # the world itself does not change
 
 
-LEARNERS = {"ppo": "ppo", "proposed": "gail", "proposed_window": "gail", "proposed_detect": "gail"}
+LEARNERS = {"ppo": "ppo", "ppo_delayed_own": "ppo_delayed_own", "proposed": "gail", "proposed_window": "gail",
+            "proposed_detect": "gail"}
 """The learner behind each curve: the GAIL variants differ only in what they do with the
-demonstrations that arrive at the change."""
+demonstrations that arrive at the change.  ``ppo`` is the paper's (it sees the truth);
+``ppo_delayed_own`` (beyond the paper, in a set whose learners see their live views) decides on
+its onboard view (``ScenarioSet.shift_ppo``)."""
+
+
+def learners_of(ctx: Context) -> list[str]:
+    """The run's learners: PPO trained on its onboard view only where the set's learners see
+    their live views."""
+    return [lr for lr in sorted(set(LEARNERS.values())) if lr != "ppo_delayed_own" or ctx.scenarios.offline_views]
 
 
 class Sight:
     """How a learner of Fig. 2 sees its worlds.  Where the run's scenario set trains each
-    learner on its live view (``ScenarioSet.offline_views``), PPO decides on its onboard view
-    (the scenario's sensing link, ``ScenarioSet.shift_ppo``) and the twin on the backhaul plus
+    learner on its live view (``ScenarioSet.offline_views``), the PPO trained on its onboard view
+    decides on it (the scenario's sensing link, ``ScenarioSet.shift_ppo``) and the twin on the backhaul plus
     the forecast of the pattern it learned from the demonstrations' flights
     (:class:`twin.offline.OfflineTwin`: it watches the flights before the change, and the
     demonstrations' flights after it), and trains in synthetic worlds of that pattern.
-    Otherwise both see the truth (the paper set, as the paper's Fig. 2)."""
+    Otherwise both see the truth (the paper set, as the paper's Fig. 2).  The paper's PPO
+    (``ppo``) sees the truth in every set."""
 
     def __init__(self, ctx: Context, algo: str):
         from learning.vec_env import demo_seeds
         from physical.scenario import load
 
-        self.ctx, self.ppo, self.on = ctx, LEARNERS[algo] == "ppo", ctx.scenarios.offline_views
+        self.ctx, self.on = ctx, ctx.scenarios.offline_views
+        self.ppo = LEARNERS[algo] in ("ppo", "ppo_delayed_own")
+        self.view = ctx.scenarios.shift_ppo if LEARNERS[algo] == "ppo_delayed_own" else "truth"
         self.twin = None
         if self.on and not self.ppo:
             from twin.offline import OfflineTwin
@@ -93,7 +105,7 @@ class Sight:
 
         if not self.on:
             return None
-        return perception_of(sc, self.ctx.scenarios.shift_ppo) if self.ppo else self.twin.view(sc)
+        return perception_of(sc, self.view) if self.ppo else self.twin.view(sc)
 
     def demos(self, sc):
         """The ``shift_demos`` demonstrations flown in ``sc``, as the twin sees them."""
@@ -122,7 +134,7 @@ def _trainer(algo: str, seed: int, ctx: Context):
     base = ctx.scenarios.base
     cfg = dataclasses.replace(PPOConfig(), epochs=sz.shift_pre + sz.shift_post, steps_per_epoch=sz.ppo.steps_per_epoch,
                               train_worlds=sz.ppo.train_worlds)
-    if LEARNERS[algo] == "ppo":
+    if sight.ppo:
         return PPOTrainer(load(base), cfg, seed=seed, perception=sight.of(load(base))), sight
     window = sz.shift_demos if algo == "proposed_window" else 0
     tr = GailTrainer(load(base, role="twin"), GAILConfig(ppo=cfg, reward=TwinOptions.reward, demo_window=window,
@@ -136,7 +148,7 @@ def _settings(ctx: Context, seed: int) -> dict:
     sz = ctx.size
     return {"seed": seed, "shift_pre": sz.shift_pre, "shift_demos": sz.shift_demos, "eval_seeds": sz.eval_seeds,
             "steps_per_epoch": sz.ppo.steps_per_epoch, "train_worlds": sz.ppo.train_worlds,
-            "views": ctx.scenarios.offline_views, "ppo_view": ctx.scenarios.shift_ppo}
+            "views": ctx.scenarios.offline_views, "ppo_view": ctx.scenarios.shift_ppo, "paper_ppo_sees": "truth"}
 
 
 def _before_dir(ctx: Context, learner: str, seed: int):
@@ -169,7 +181,7 @@ def _before_change(ctx: Context, d: Path, request: dict, learner: str, seed: int
     # the twin's epochs before the change are the same with or without the change test (its
     # first batch of demonstrations has nothing to be compared with): train them with it, so
     # that the checkpoint knows those demonstrations were tested, and the other variants ignore that
-    tr, sight = _trainer("ppo" if learner == "ppo" else "proposed_detect", seed, ctx)
+    tr, sight = _trainer(learner if learner != "gail" else "proposed_detect", seed, ctx)
     if learner == "gail":
         tr.add_demonstrations(sight.demos(load(base)))
     pool = eval_pool(load(base), sz.eval_seeds, sight.of(load(base)))
@@ -194,7 +206,7 @@ def change(tr, sight: Sight, algo: str, kind: str, ctx: Context):
     from learning.vec_env import WorldPool, train_seeds
 
     _, after, twin_after = scenarios(ctx, kind)
-    if LEARNERS[algo] == "ppo":
+    if sight.ppo:
         tr.env.set_pool(WorldPool(after, train_seeds(after, tr.cfg.train_worlds), sight.of(after), after.intent.weights))
     else:
         demos = sight.demos(after)
@@ -301,17 +313,17 @@ def less_loss_text(nums: dict, key: str = "less_loss", a: str = "proposed") -> s
     return "undefined (PPO lost nothing)" if nums[key] != nums[key] else fmt_pct(nums[key])
 
 
-def algos_of(kind: str) -> tuple:
-    return ("ppo", "proposed") + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
+def algos_of(kind: str, ctx: Context | None = None) -> tuple:
+    own = ("ppo_delayed_own",) if ctx is not None and ctx.scenarios.offline_views else ()
+    return ("ppo",) + own + ("proposed",) + (("proposed_window",) if kind == "intent" else ()) + ("proposed_detect",)
 
 
 def run(ctx: Context) -> dict:
     """Both changes: the learners' epochs before the change (one unit per learner and seed),
     then every curve of both changes (one unit per change, algorithm and seed)."""
     sz = ctx.size
-    ctx.map(_before_unit, [(lr, s) for lr in sorted(set(LEARNERS.values())) for s in sz.seeds],
-            f"{NAME}: before the change")
-    items = [(a, s, kind) for kind in ("requests", "intent") for a in algos_of(kind) for s in sz.seeds]
+    ctx.map(_before_unit, [(lr, s) for lr in learners_of(ctx) for s in sz.seeds], f"{NAME}: before the change")
+    items = [(a, s, kind) for kind in ("requests", "intent") for a in algos_of(kind, ctx) for s in sz.seeds]
     got = dict(zip(items, ctx.map(_curve_unit, items, f"{NAME}: curves")))
     return {kind: run_kind(ctx, kind, {k[:2]: v for k, v in got.items() if k[2] == kind}) for kind in ("requests", "intent")}
 
@@ -321,7 +333,7 @@ def run_kind(ctx: Context, kind: str, got: dict | None = None) -> dict:
     made here, one after the other)."""
     sz = ctx.size
     name = NAME if kind == "requests" else NAME_INTENT
-    algos = algos_of(kind)
+    algos = algos_of(kind, ctx)
     found = {s: [] for s in sz.seeds}
     cs = {}
     for a in algos:
@@ -347,7 +359,7 @@ def run_kind(ctx: Context, kind: str, got: dict | None = None) -> dict:
     nums["planner"] = levels
     nums["post_points"] = len(cs["ppo"][sz.seeds[0]]) - sz.shift_pre  # evaluations from the change on
     nums["per_seed"] = per
-    labels = {"ppo": "PPO", "proposed": "proposed (GAIL twin)",
+    labels = {"ppo": "PPO", "ppo_delayed_own": "PPO trained on its onboard view", "proposed": "proposed (GAIL twin)",
               "proposed_window": f"proposed, last {sz.shift_demos} demos only",
               "proposed_detect": "proposed, finds the change itself"}
     rows = [("drop", "drop of R = U / U_planner (fraction of R_pre)"), ("recover_epochs", "epochs to recover (R)"),
@@ -416,7 +428,7 @@ def draw(d: Path, size, kind: str = "requests") -> Path:
     ax.set_title("Training across an environment shift (requests)" if kind == "requests" else
                  "Training across an intent change (weights rolled by one cluster)")
     same = [(a, b) for i, a in enumerate(algos) for b in algos[i + 1:] if np.array_equal(means[a], means[b])]
-    before = [a for a in algos if a != "ppo" and np.array_equal(means[a][:pre], means["proposed"][:pre])]
+    before = [a for a in algos if a.startswith("proposed") and np.array_equal(means[a][:pre], means["proposed"][:pre])]
     note = (f"Lines: the mean over the {len(seeds)} training seeds of the held-out utility on the current "
             "environment's worlds; bands: the lowest and highest seed at each epoch (min-max, not a confidence "
             "interval)."

@@ -11,7 +11,7 @@ import numpy as np
 
 from .common import (REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, save, scenario_key, scenario_of,
                      write_csv)
-from .harness import LABELS, METHODS, brute_force_plans
+from .harness import ALL_METHODS, LABELS, brute_force_plans
 
 NAME = "fig1_trajectory"
 SIDESTEP_M = 170.0
@@ -25,21 +25,22 @@ def run(ctx: Context) -> dict:
 
     seed = ctx.size.seeds[0]
     res = evaluate_many(ctx, [{"tag": "trajectory", "seed": seed, "flights": 1, "world_block": 0}], NAME)[0]
+    methods = [m for m in ALL_METHODS if m in res]
     ws = res["ppo"]["world_seeds"][0]
-    paths = {m: [a - 1 for a in res[m]["summaries"][0]["nodes"] if a > 0] for m in METHODS if m != "brute_force"}
+    paths = {m: [a - 1 for a in res[m]["summaries"][0]["nodes"] if a > 0] for m in methods if m != "brute_force"}
     paths["brute_force"] = brute_force_plans(ctx.base, [ws])[0]
-    util = {m: float(res[m]["utilities"][0]) for m in METHODS}
+    util = {m: float(res[m]["utilities"][0]) for m in methods}
     d = ctx.fig_dir(NAME)
     sc = load(ctx.base, role="physical")
     write_map(d, make_world(sc, ws), sc)
     write_csv(d / "trajectories.csv", ["method", "world_seed", "utility", "clusters_visited"],
-              [(m, ws, util[m], " ".join(f"C{k + 1}" for k in paths[m])) for m in METHODS])
+              [(m, ws, util[m], " ".join(f"C{k + 1}" for k in paths[m])) for m in methods])
     nums = {"world_seed": ws, "utility": util, "paths": paths, "scenario": scenario_key(ctx.base)}
     lines = [f"## Fig. 1: trajectory snapshot (world seed {ws}, training seed {seed})", "",
              f"![trajectories]({NAME}/fig1_trajectory.png)", "", "| method | utility | clusters visited |",
              "|---|---|---|"]
     lines += [f"| {LABELS[m]} | {util[m]:.3f} | {' -> '.join(['O'] + [f'C{k + 1}' for k in paths[m]] + ['O'])} |"
-              for m in METHODS]
+              for m in methods]
     lines.append("")
     ctx.record(NAME, nums, "\n".join(lines))
     draw(d)
@@ -116,6 +117,7 @@ def draw(d: Path, size=None) -> Path:
 
     nums = json.loads((d / "numbers.json").read_text())
     ws, util, paths = nums["world_seed"], nums["utility"], nums["paths"]
+    methods = [m for m in ALL_METHODS if m in paths]
     sc = load(scenario_of(nums), role="physical")
     rows = read_csv(flown_map(d, nums))
     centers = np.array([(float(r["x_m"]), float(r["y_m"])) for r in rows])
@@ -132,11 +134,11 @@ def draw(d: Path, size=None) -> Path:
                     fontsize=7, zorder=5)
     ax.plot(*o, marker="*", ms=12, color=REFERENCE, zorder=4)
     ax.annotate("O", o, xytext=(6, 6), textcoords="offset points", fontsize=8)
-    for i, m in enumerate(METHODS):
-        pts = sideways(np.array([o] + [centers[k] for k in paths[m]] + [o]), (i - 2) * SIDESTEP_M)
+    for i, m in enumerate(methods):
+        pts = sideways(np.array([o] + [centers[k] for k in paths[m]] + [o]), (i - len(methods) // 2) * SIDESTEP_M)
         ax.plot(pts[:, 0], pts[:, 1], lw=1.6, ms=4.5, alpha=0.9, zorder=3, label=f"{STYLE[m].label} (G = {util[m]:.2f})",
                 **STYLE[m].kw())
-    margin = 4 * SIDESTEP_M  # the routes from the origin in the corner, moved sideways, stay in view
+    margin = (len(methods) // 2 + 2) * SIDESTEP_M  # the routes from the corner, moved sideways, stay in view
     ax.set_xlim(-margin, sc.area.size_m)
     ax.set_ylim(-margin, sc.area.size_m)
     ax.set_aspect("equal")
@@ -144,8 +146,8 @@ def draw(d: Path, size=None) -> Path:
     ax.set_ylabel("y (m)")
     ax.set_title(f"Trajectories on world seed {ws}\n(circles: 2 x cluster radius; shade: weight w; "
                  "n: users requesting)", fontsize=9)
-    same = [[m for m in METHODS if paths[m] == paths[a]] for a in METHODS]
-    same = [g for i, g in enumerate(same) if len(g) > 1 and g[0] == METHODS[i]]
+    same = [[m for m in methods if paths[m] == paths[a]] for a in methods]
+    same = [g for i, g in enumerate(same) if len(g) > 1 and g[0] == methods[i]]
     note = ("Each route is drawn from the origin O through the centres of the clusters it served and back, "
             f"moved sideways by a multiple of {SIDESTEP_M:g} m per method so that routes that coincide stay "
             "visible; one flight, no interval."

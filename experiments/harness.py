@@ -7,19 +7,31 @@ in the lockstep barrier: every sensor report, telemetry, demonstration and actua
 crosses zenoh and the scenario's faulty links.  Without a twin the DBS flies on its onboard
 controller, fed only by what the ``sensing`` link delivers.
 
-The methods (all on the same world seeds: flight i flies ``seed + live.world_seed_offset + i``):
+The methods (all on the same world seeds: flight i flies ``seed + live.world_seed_offset + i``),
+the paper's first (Section IV's list, as the paper defines them), then ours beside them
+(:data:`METHODS`, one :class:`Method` each):
 
-=================  ===============================================================================
-``brute_force``    exact planner on the true world with the true intent (no link, computed offline
-                   on the same seeds: perfect knowledge is what it stands for)
-``ppo``            onboard PPO policy, ``sensing`` link perfect (no delay, no noise)
-``ppo_erroneous``  onboard PPO policy, ``sensing`` link without delay but with value noise on the
-                   wind and request-time fields (sigmas from the scenario's ``[perception]``)
-``ppo_delayed``    onboard PPO policy, ``sensing`` link with the scenario's ``links.sensing.delay``
-``proposed``       the twin in the loop: it learns GAIL from the DBS's demonstrations received over
-                   ``air``, and the DBS follows its actuations (onboard PPO on the delayed
-                   ``sensing`` link only as the timeout fallback)
-=================  ===============================================================================
+=====================  ==========================================================================
+``brute_force``        exact planner on the true world with the true intent (no link, computed
+                       offline on the same seeds: perfect knowledge is what it stands for)
+``ppo``                the paper's PPO: trained with the intent on the truth (its state s_k: every
+                       request and the true wind), flown onboard on the truth (``live.onboard_view
+                       = "truth"``, perfect knowledge through no link)
+``ppo_erroneous``      that same trained policy, unchanged, deciding on the ``sensing`` link's
+                       current reports with value noise (sigmas from the scenario's ``[perception]``)
+``ppo_delayed``        that same trained policy, unchanged, deciding on the scenario's own
+                       ``sensing`` link (its delay, its contact windows)
+``proposed``           the twin in the loop: it learns GAIL from the DBS's demonstrations received
+                       over ``air``, and the DBS follows its actuations (the DBS's onboard PPO, the
+                       paper's, on its delayed ``sensing`` view only as the timeout fallback)
+``ppo_current``        beyond the paper: a PPO trained and flown on a perfect *current* sensing link
+                       (every report as it is made: the requests announced so far, the wind as
+                       last reported)
+``ppo_erroneous_own``  beyond: a PPO trained on the erroneous view and flown on it (train as you fly)
+``ppo_delayed_own``    beyond: a PPO trained on the scenario's sensing link's view and flown on it
+``proposed_planned``   beyond: the twin planning (``twin --policy planned``): the intent inferred
+                       from the demonstrations, the exact plan on the mirror's view at each decision
+=====================  ==========================================================================
 
 Link settings are written as a small scenario file that ``extends`` the base scenario (so a
 run directory holds exactly what was flown).  The HMAC key comes from ``DRONETWIN_KEY``; it is
@@ -44,9 +56,50 @@ from typing import Any, Callable
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = ("brute_force", "ppo", "ppo_erroneous", "ppo_delayed", "proposed")
-LABELS = {"brute_force": "brute force", "ppo": "PPO", "ppo_erroneous": "PPO erroneous perception",
-          "ppo_delayed": "PPO delayed perception", "proposed": "proposed (twin GAIL)"}
+
+
+@dataclass(frozen=True)
+class Method:
+    """One decision maker of the evaluation: what it flies and on what it decides."""
+
+    label: str
+    policy: str | None = None
+    """The onboard PPO it flies: the perception (:func:`perception_of`) that PPO was trained on
+    (the timeout fallback of the twin's methods); None: none (brute force)."""
+    sensing: str | None = None
+    """Its onboard view live: ``truth`` (perfect knowledge, no link), ``perfect`` (a sensing
+    link with no delay and no noise), ``scenario`` (the scenario's own sensing link), ``noisy``
+    (no delay, the scenario's value noise); None: not flown live (brute force)."""
+    twin: str | None = None
+    """The twin in the loop and its policy (``gail``: the paper's, ``planned``); None: no twin."""
+    paper: bool = False
+    """One of the paper's methods, as it defines them."""
+
+    @property
+    def view(self) -> str | None:
+        """Its live onboard view as an offline perception (:func:`perception_of`)."""
+        return {"truth": "truth", "perfect": "live", "scenario": "delayed", "noisy": "erroneous"}.get(self.sensing)
+
+
+METHODS: dict[str, Method] = {
+    "brute_force": Method("brute force", paper=True),
+    "ppo": Method("PPO", "truth", "truth", paper=True),
+    "ppo_erroneous": Method("PPO erroneous perception", "truth", "noisy", paper=True),
+    "ppo_delayed": Method("PPO delayed perception", "truth", "scenario", paper=True),
+    "proposed": Method("proposed (twin GAIL)", "truth", "scenario", "gail", paper=True),
+    "ppo_current": Method("PPO, perfect current link", "live", "perfect"),
+    "ppo_erroneous_own": Method("PPO erroneous, trained on its view", "erroneous", "noisy"),
+    "ppo_delayed_own": Method("PPO delayed, trained on its view", "delayed", "scenario"),
+    "proposed_planned": Method("twin planning on the inferred intent", "truth", "scenario", "planned"),
+}
+"""Every method, the paper's first (its Section IV list, as it defines them), then ours."""
+PAPER_METHODS = tuple(m for m, d in METHODS.items() if d.paper)
+ALL_METHODS = tuple(METHODS)
+LABELS = {m: d.label for m, d in METHODS.items()}
+TWIN_METHODS = tuple(m for m, d in METHODS.items() if d.twin)
+SWEEP_METHODS = tuple(m for m in METHODS if m != "proposed_planned")
+"""The methods of the sweeps of Figs. 6 and 8 (the planning twin has its rows in Figs. 1, 3, 5
+and the regime map)."""
 
 
 class UsageError(Exception):
@@ -139,31 +192,32 @@ def write_scenario(path: Path, base: str | Path, tables: dict[str, dict], events
     return path
 
 
-#: the perception (learning.vec_env.Perception kind of :func:`perception_of`) each onboard
-#: method's PPO decides on live, and so is trained on ("train as you fly")
-METHOD_PERCEPTION = {"ppo": "live", "ppo_delayed": "delayed", "ppo_erroneous": "erroneous", "proposed": "delayed"}
-
-
 def sensing_tables(sc, method: str, delay: float | None = None, noise: float | None = None) -> dict:
-    """The ``[links.sensing]`` override of a method: ``ppo`` a perfect link (no delay, always
-    connected, no noise), ``ppo_erroneous`` the same with the scenario's value noise (scaled by
-    ``noise``; 1 = its ``[perception]`` sigmas), ``ppo_delayed`` and ``proposed`` the scenario's
-    own sensing link (its delay, or ``delay``, and its contact windows)."""
+    """The live onboard view of a method (:attr:`Method.sensing`) as scenario tables: the
+    ``[links.sensing]`` override (``perfect``: no delay, always connected, no noise; ``noisy``:
+    the same with the scenario's value noise, scaled by ``noise``, 1 = its ``[perception]``
+    sigmas; ``scenario``: the scenario's own sensing link, its delay or ``delay``, and its
+    contact windows), and ``live.onboard_view = "truth"`` for ``truth``."""
     p = sc.perception
     perfect = {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
-    if method == "ppo":
+    view = METHODS[method].sensing if method in METHODS else None
+    live = {}
+    if view == "truth":
         spec = dict(perfect)
-    elif method == "ppo_erroneous":
+        live = {"onboard_view": "truth"}
+    elif view == "perfect":
+        spec = dict(perfect)
+    elif view == "noisy":
         k = 1.0 if noise is None else noise
         spec = {**perfect, "noise": {"wind_u": p.wind_noise_mps * k, "wind_v": p.wind_noise_mps * k,
                                      "request_times": p.request_time_noise_s * k}}
-    elif method in ("ppo_delayed", "proposed"):
+    elif view == "scenario":
         spec = {"delay": float(sc.sensing_delay_s if delay is None else delay)}
     else:
         raise UsageError(f"no live run for method {method!r}")
     if delay is not None:
         spec["delay"] = float(delay)
-    return {"links.sensing": spec}
+    return {"links.sensing": spec, **({"live": live} if live else {})}
 
 
 def perception_of(sc, kind: str):
@@ -218,6 +272,7 @@ class TwinOptions:
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
     restore_fleet: Path | None = None  # a fleet twin's state directory: its dbs<d>/ckpt copied, one per DBS flown
     coordination: str = "mirrored"  # a fleet: one of twin.fleet.COORDINATION (twin --coordinate), docs/learning.md
+    policy: str = "gail"  # how the twin decides: one of twin.fleet.POLICIES (twin --policy), docs/learning.md
 
 
 @dataclass
@@ -309,7 +364,7 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
                              seed=twin.seed, min_demos=twin.min_demos, epochs_per_train=twin.epochs_per_train,
                              train_every_s=twin.train_every_s, checkpoint_every=twin.checkpoint_every,
                              max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo,
-                             coordinate=twin.coordination)
+                             coordinate=twin.coordination, policy=twin.policy)
             if on_twin is not None:
                 on_twin(tw)
             if twin.warmup_epochs > 0 and twin.max_epochs:  # every learner's epochs (one per DBS)
@@ -458,15 +513,18 @@ def _run_method(method, base_scenario, out_dir: Path, flights, ppo_policy, twin,
         return {"method": method, "utilities": u, "world_seeds": seeds, "wall_s": time.monotonic() - t0,
                 "twin_decisions": 0, "onboard_decisions": 0}
     sc = load(base_scenario, role="physical")
-    tables = {**sensing_tables(sc, method, delay, noise), **(extra_tables or {})}
-    if "links.sensing" in (extra_tables or {}):
-        tables["links.sensing"] = {**sensing_tables(sc, method, delay, noise)["links.sensing"],
-                                   **extra_tables["links.sensing"]}
+    own = sensing_tables(sc, method, delay, noise)
+    tables = {**own, **(extra_tables or {})}
+    for name in own.keys() & (extra_tables or {}).keys():  # the run's keys laid over the method's
+        tables[name] = {**own[name], **extra_tables[name]}
     path = write_scenario(out_dir / "scenario.toml", base_scenario, tables, events)
-    if method == "proposed" and twin is None:
-        raise UsageError("the proposed method needs twin options")
-    r = run_live(path, out_dir, flights, onboard=ppo_policy, twin=twin if method == "proposed" else None,
-                 historical=historical if method == "proposed" else 0, desc=method)
+    kind = METHODS[method].twin
+    if kind is not None and twin is None:
+        raise UsageError(f"the {method} method needs twin options")
+    if kind is not None:
+        twin = dataclasses.replace(twin, policy=kind)
+    r = run_live(path, out_dir, flights, onboard=ppo_policy, twin=twin if kind else None,
+                 historical=historical if kind else 0, desc=method)
     return {"method": method, "utilities": r.utilities, "world_seeds": r.world_seeds, "wall_s": r.wall_s,
             "twin_decisions": sum(s["twin"] for s in r.summaries),
             "onboard_decisions": sum(s["onboard"] for s in r.summaries), "twin_epochs": r.twin_epochs,

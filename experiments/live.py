@@ -68,7 +68,7 @@ def bridge_command() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from bridge.cliargs import Parser, nonneg_int, port_number, positive_float, positive_int
-    from twin.fleet import COORDINATION
+    from twin.fleet import COORDINATION, POLICIES
 
     ap = Parser(prog="python -m experiments.live",
                 description="Launch the live system (the physical and twin processes over zenoh on a loopback "
@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--coordinate", choices=COORDINATION, default=None,
                     help="twin, a fleet: how it coordinates the DBSs (twin --coordinate; default: the twin's, "
                          "mirrored; docs/learning.md)")
+    ap.add_argument("--policy", choices=POLICIES, default=None,
+                    help="twin: how it decides (twin --policy): gail (the default, the paper's method) or planned "
+                         "(the intent inferred from the demonstrations, the exact plan on its view)")
     ap.add_argument("--port", type=nonneg_int, default=0, help="loopback port (default: a free one)")
     ap.add_argument("--view", type=port_number, default=None, metavar="PORT",
                     help="the twin serves a live view for Foxglove on ws://127.0.0.1:PORT (docs/live.md)")
@@ -142,6 +145,7 @@ def main(argv=None) -> int:
                   str(args.train_every), "--steps-per-epoch", str(args.steps_per_epoch)]
                  + (["--train-worlds", str(args.train_worlds)] if args.train_worlds else [])
                  + (["--coordinate", args.coordinate] if args.coordinate else [])
+                 + (["--policy", args.policy] if args.policy else [])
                  + (["--view", str(args.view)] if args.view is not None else []), env)
     th_t = _relay(twin, "[twin]    ", twin_lines, args.quiet)
     phys = start([py, "-m", "physical.cli", "--scenario", str(Path(args.scenario).absolute()), "--listen", ep, "--out", str(out / "physical"),

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from physical.core import Batch, utility_of
-from physical.demo import replan_delayed
+from physical.demo import replan_delayed, replan_through
 from physical.planner import solve
 from physical.policies import greedy, make_random, rollout
 from physical.scenario import load_or_exit
@@ -41,28 +41,6 @@ from bridge.cliargs import Parser, first_paragraph, positive_int
 def mean_ci(x) -> tuple[float, float]:
     x = np.asarray(x, dtype=float)
     return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x)))
-
-
-def replan_through(sc, world, w, link: str, forecast: bool) -> float:
-    """Replan exactly at every hop on what link ``link`` holds then (physical.perception:
-    the reports by its information time), with the scenario's own pattern forecasting the
-    requests not yet announced if ``forecast``; fly the first hop in the truth."""
-    import dataclasses
-
-    from physical.core import State, step
-    from physical.forecast import Pattern
-    from physical.perception import Schedule
-
-    pat = Pattern.of_scenario(sc) if forecast else None
-    sched = Schedule.of_link(sc, link)
-    truth = Batch.stack([View.truth(world)])
-    st = State.start([0], sc.clusters.count)
-    while not st.done[0]:
-        v = View.snapshot(world, float(sched.info(st.t[:1])[0]))
-        view = Batch.stack([dataclasses.replace(v, forecast=pat) if pat is not None else v])
-        plan = solve(view, w, b=0, start=st)
-        st, _, _ = step(truth, st, np.array([plan.sequence[0] + 1 if len(plan.sequence) else 0]))
-    return float(utility_of(truth, w, st)[0])
 
 
 def main(argv=None) -> int:
@@ -78,7 +56,9 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     w = np.asarray(sc.intent.weights)
-    seeds = [sc.scenario.seed + i for i in range(args.worlds)]
+    from learning.vec_env import eval_seeds
+
+    seeds = [int(s) for s in eval_seeds(sc, args.worlds)]  # the held-out worlds learning evaluate scores
     worlds = [make_world(sc, s) for s in seeds]
     truth = Batch.stack([View.truth(x) for x in worlds])
     t0 = time.time()
@@ -95,9 +75,12 @@ def main(argv=None) -> int:
         rows[f"replan, {name}"] = np.array([replan_delayed(x, w, d, wn, tn, seed=i) for i, x in enumerate(worlds)])
         print(f"{name}: {rows[f'replan, {name}'].mean():.3f} ({time.time() - t0:.0f} s)", flush=True)
     if sc.users.peak_pattern == "recurring":
+        from physical.forecast import Pattern
+
         for name, fc in (("sensing", False), ("sensing", True), ("backhaul", False), ("backhaul", True)):
             key = f"replan, {name} link view" + (" + forecast" if fc else "")
-            rows[key] = np.array([replan_through(sc, x, w, name, fc) for x in worlds])
+            pat = Pattern.of_scenario(sc) if fc else None
+            rows[key] = np.array([replan_through(sc, x, w, name, pat) for x in worlds])
             print(f"{key}: {rows[key].mean():.3f} ({time.time() - t0:.0f} s)", flush=True)
     with open(out / "evidence.csv", "w", newline="") as f:
         wr = csv.writer(f)

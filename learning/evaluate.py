@@ -91,6 +91,8 @@ def evaluate_held_out(policy: ActFn | str, scenario, n_seeds: int, perception: P
     if scenario.intent is None:
         raise ValueError("evaluation scores with the intent: load the scenario in the physical role")
     rng = np.random.default_rng(seed)
+    if policy == "planner" and perception is not None and perception.kind != "truth":
+        return replan_held_out(scenario, seeds, perception, progress)
     out = []
     for s in range(0, len(seeds), chunk):
         pool = WorldPool(scenario, seeds[s:s + chunk], perception, scenario.intent.weights)
@@ -101,3 +103,35 @@ def evaluate_held_out(policy: ActFn | str, scenario, n_seeds: int, perception: P
         if progress is not None:
             progress(len(pool))
     return np.concatenate(out)
+
+
+def replan_held_out(scenario, seeds, perception: Perception, progress: Callable[[int], object] | None = None) -> np.ndarray:
+    """The exact planner replanning at every hop on what ``perception`` holds at each decision
+    (:func:`physical.demo.replan`: a snapshot of the reports made by the decision's information
+    time, the perception's value noise, its forecast), each hop flown in the truth, on the worlds
+    ``seeds``; a planner on a view that is not the truth plans afresh at each decision with what
+    it knows then, rather than flying one plan of the flight open loop."""
+    from physical.demo import replan
+    from physical.forecast import Pattern
+    from physical.world import make_world
+
+    w = np.asarray(scenario.intent.weights, float)
+    if perception.kind == "snapshot":  # the view fixed at launch: reports delay_s before it
+        def info(t, d=float(perception.delay_s)):
+            return -d
+    else:
+        sched = perception.schedule()
+
+        def info(t):
+            return float(sched.info(np.array([t]))[0])
+    out = []
+    for i, s in enumerate(seeds):
+        world = make_world(scenario, int(s))
+        fc = perception.forecast
+        if isinstance(fc, str):  # "world": the pattern this world was drawn from
+            fc = Pattern.of_world(scenario, world)
+        out.append(replan(world, w, info, perception.wind_noise_mps, perception.time_noise_s, fc,
+                          seed=[int(s), int(perception.noise_seed)]))
+        if progress is not None:
+            progress(1)
+    return np.asarray(out, float)

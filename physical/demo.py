@@ -23,17 +23,43 @@ from .scenario import load_or_exit
 from .world import View, make_world
 
 
-def replan_delayed(world, weights, delay_s, wind_noise=0.0, time_noise=0.0, seed=0) -> float:
-    """Receding-horizon planner on a perception ``delay_s`` old (optionally noisy), flown in truth."""
+def replan(world, weights, info=None, wind_noise=0.0, time_noise=0.0, forecast=None, seed=0) -> float:
+    """The exact planner replanning at every hop (receding horizon) on what a perceiver holds at
+    each decision, flown in the truth: a snapshot of the reports made by the information time
+    ``info(t)`` of a decision at ``t`` (default ``t``: fresh reports), optionally with value
+    noise (drawn anew for each decision's reports) and a ``forecast`` (a
+    :class:`physical.forecast.Pattern`) of the requests not yet announced.  The plan at each
+    decision uses only what is known then (a snapshot, not a view that learns as the plan
+    unfolds)."""
+    from dataclasses import replace
+
     truth = Batch.stack([View.truth(world)])
     st = State.start([0], world.n_clusters)
     rng = np.random.default_rng(seed)
     while not st.done[0]:
-        view = Batch.stack([View.snapshot(world, st.t[0] - delay_s, wind_noise, time_noise, rng)])
-        plan = solve(view, weights, b=0, start=st)
+        at = float(st.t[0]) if info is None else float(info(float(st.t[0])))
+        view = View.snapshot(world, at, wind_noise, time_noise, rng)
+        if forecast is not None:
+            view = replace(view, forecast=forecast)
+        plan = solve(Batch.stack([view]), weights, b=0, start=st)
         a = plan.sequence[0] + 1 if plan.sequence else 0
         st, _, _ = step(truth, st, np.array([a]))
     return float(utility_of(truth, weights, st)[0])
+
+
+def replan_delayed(world, weights, delay_s, wind_noise=0.0, time_noise=0.0, seed=0) -> float:
+    """:func:`replan` on a perception ``delay_s`` old (optionally noisy)."""
+    return replan(world, weights, lambda t: t - delay_s, wind_noise, time_noise, seed=seed)
+
+
+def replan_through(sc, world, weights, link: str, forecast=None, wind_noise=0.0, time_noise=0.0, seed=0) -> float:
+    """:func:`replan` on what link ``link`` of the scenario holds at each decision (its delay and
+    contact windows, reports every ``live.report_interval_s``: :class:`physical.perception.Schedule`),
+    with a ``forecast`` pattern and value noise if given."""
+    from .perception import Schedule
+
+    sched = Schedule.of_link(sc, link)
+    return replan(world, weights, lambda t: float(sched.info(np.array([t]))[0]), wind_noise, time_noise, forecast, seed)
 
 
 def main(argv=None) -> int:

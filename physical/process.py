@@ -50,7 +50,7 @@ from .core import Batch
 from .dbs import Flight, OnboardController, expert_flight
 from .perception import Perception
 from .scenario import Scenario
-from .world import make_world
+from .world import View, make_world
 
 log = logging.getLogger("physical")
 
@@ -505,7 +505,6 @@ class PhysicalProcess:
     def _flights(self, fi: int, world) -> list[Flight]:
         """Flight ``fi`` of every DBS of the fleet, in one world over the same users."""
         from .fleet import Fleet, Sim
-        from .world import View
 
         truth = Batch.stack([View.truth(world)])
         ms = self.members
@@ -529,9 +528,11 @@ class PhysicalProcess:
         no_twin = self._twin_present is not None and not self._twin_present()
         if timed_out or no_twin or not f.home_still_feasible_after(lv.max_step_s):
             # its own perception, from where it flies; it does not know what the others served
-            view = m.seen(Batch.stack([self.perception.view(f.flight)]))
+            # (live.onboard_view = "truth": the world as it is, perfect knowledge through no link)
+            truth = lv.onboard_view == "truth"
+            view = m.seen(Batch.stack([View.truth(f.world) if truth else self.perception.view(f.flight)]))
             a = m.onboard.decide(view, f.state)
-            f.decide(a, "onboard", now_local - self.perception.newest(f.flight))
+            f.decide(a, "onboard", 0.0 if truth else now_local - self.perception.newest(f.flight))
 
     def auth_stats(self) -> dict:
         """The actuation receivers' counts (:meth:`bridge.auth.ActuationRules.stats`), summed over the fleet."""

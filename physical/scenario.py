@@ -161,6 +161,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "world_seed_offset": _f(3_000_000, "Live flight i flies world seed + offset + i, historical flight j "
                                 "seed + offset + 500000 + j: apart from learning's evaluation [0, 1e5), "
                                 "training [1e6, 2e6) and demonstration [2e6, 3e6) ranges", t=int, lo=0),
+        "onboard_view": _f("sensing", "What the DBS's onboard controller decides on: sensing (what its sensing link "
+                           "has delivered, the default) or truth (the world as it is, every request and the true "
+                           "wind: perfect knowledge, not through any link; the paper's full-knowledge PPO baseline)",
+                           t=str, choices=("sensing", "truth")),
         "auth_key_env": _f("DRONETWIN_KEY", "Environment variable holding the actuation HMAC key", t=str),
         "auth_key_file": _f("", "File holding the actuation HMAC key (wins over the variable)", t=str),
     },

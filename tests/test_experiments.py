@@ -39,9 +39,15 @@ def test_written_scenario_extends_the_base_and_sets_the_links(tmp_path):
     assert list(sc.intent.weights) == list(base.intent.weights)
     assert load(p, role="twin").intent is None
     assert sensing_tables(base, "ppo_delayed")["links.sensing"]["delay"] == base.sensing_delay_s
-    # PPO with full knowledge: a perfect link (no delay, always connected); PPO delayed keeps
-    # the scenario's own contact windows
-    assert sensing_tables(base, "ppo")["links.sensing"] == {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
+    # the paper's PPO decides on the truth (a perfect link, and the world itself onboard); a PPO on a
+    # perfect current link decides on what that link delivers; PPO delayed keeps the scenario's own
+    # contact windows
+    perfect = {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
+    assert sensing_tables(base, "ppo") == {"links.sensing": perfect, "live": {"onboard_view": "truth"}}
+    assert sensing_tables(base, "ppo_current") == {"links.sensing": perfect}
+    assert load(write_scenario(tmp_path / "t.toml", ROOT / "scenarios" / "paper.toml",
+                               sensing_tables(base, "ppo"))).live.onboard_view == "truth"
+    assert load(p).live.onboard_view == "sensing"
     dt = load(ROOT / "scenarios" / "paper_dt.toml")
     assert "contact_period" not in sensing_tables(dt, "ppo_delayed")["links.sensing"]
     q = write_scenario(tmp_path / "d.toml", ROOT / "scenarios" / "paper_dt.toml", sensing_tables(dt, "ppo_delayed"))
@@ -98,9 +104,55 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
     assert calls == [2, 1]
     b = common.Context(common.SIZES["quick"], tmp_path / "b", reuse=tmp_path / "a")
     r = b.ppo(0, spec=dataclasses.replace(spec, eval_every=1))  # same request in the other run: copied
-    assert calls == [2, 1] and r["policy"] == str(tmp_path / "b" / "models" / "ppo_paper_live_s0" / "policy.pt")
+    assert calls == [2, 1] and r["policy"] == str(tmp_path / "b" / "models" / "ppo_paper_truth_s0" / "policy.pt")
     b.ppo(0, spec=spec)  # not the request of the model there: trained
     assert calls == [2, 1, 2]
+
+
+def test_the_paper_s_perception_baselines_fly_the_full_knowledge_ppo_unchanged(tmp_path, monkeypatch):
+    """The paper's PPO with delayed / erroneous perception is the PPO trained on the truth, the
+    same policy file, deciding on the sensing link's delayed / noisy view; the proposed
+    method's fallback is that policy too; ours beside them fly PPOs trained on their own view;
+    each method's onboard view is the one it names."""
+    from experiments import common, harness
+    from physical.scenario import load
+
+    trained, flown = [], {}
+
+    def fake_train(algo, scenario, out, seed, spec, progress="", perception="truth", dbs=0):
+        trained.append(perception)
+        out.mkdir(parents=True, exist_ok=True)
+        return {"policy": str(out / "policy.pt"), "curve": [(0, 0.1)]}
+
+    def fake_live(scenario, out_dir, flights, onboard=None, twin=None, historical=0, **kw):
+        sc = load(scenario)
+        flown[Path(out_dir).name] = {"onboard": onboard, "view": sc.live.onboard_view,
+                                     "sensing": sc.raw_links.get("sensing", {}), "twin": twin}
+        summaries = [{"utility": 0.1, "world_seed": 7, "twin": 0, "onboard": 1}]
+        return harness.LiveResult(summaries, 0.0)
+
+    monkeypatch.setattr(common, "train", fake_train)
+    monkeypatch.setattr(harness, "run_live", fake_live)
+    monkeypatch.setattr(common.Context, "twin", lambda self, seed, **kw: {"ckpt_dir": str(tmp_path / "ck"), "epochs": 1})
+    ctx = common.Context(common.SIZES["quick"], tmp_path / "run")
+    live = [m for m in harness.ALL_METHODS if m != "brute_force"]
+    common.evaluate_methods(ctx, "t", 0, 1, methods=live)
+    assert sorted(trained) == ["delayed", "erroneous", "live", "truth"]  # one PPO per view, each trained once
+    model = {v: str(ctx.models / f"ppo_paper_{v}_s0" / "policy.pt") for v in trained}
+    sc = load(ROOT / "scenarios" / "paper.toml")
+    for m in ("ppo", "ppo_delayed", "ppo_erroneous", "proposed", "proposed_planned"):
+        assert flown[m]["onboard"] == model["truth"], m  # the full-knowledge PPO's file, unchanged
+    assert flown["ppo_current"]["onboard"] == model["live"]
+    assert flown["ppo_delayed_own"]["onboard"] == model["delayed"]
+    assert flown["ppo_erroneous_own"]["onboard"] == model["erroneous"]
+    assert {m for m, f in flown.items() if f["view"] == "truth"} == {"ppo"}
+    for m in ("ppo_delayed", "ppo_delayed_own", "proposed", "proposed_planned"):
+        assert flown[m]["sensing"]["delay"] == sc.sensing_delay_s and "noise" not in flown[m]["sensing"], m
+    for m in ("ppo_erroneous", "ppo_erroneous_own"):
+        assert flown[m]["sensing"]["delay"] == 0.0 and flown[m]["sensing"]["noise"]["wind_u"] == 3.0, m
+    assert flown["ppo_current"]["sensing"] == {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
+    assert flown["proposed"]["twin"].policy == "gail" and flown["proposed_planned"]["twin"].policy == "planned"
+    assert all(flown[m]["twin"] is None for m in live if not harness.METHODS[m].twin)
 
 
 def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
@@ -148,8 +200,9 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
 
 
 def test_shift_in_the_dt_regime_trains_each_learner_on_its_view(tmp_path):
-    """In the digital-twin set, Fig. 2's PPO trains and is scored on its onboard view (the
-    sensing link's contact windows) and the twin on the backhaul plus the forecast of the
+    """In the digital-twin set, Fig. 2's PPO (the paper's) trains and is scored on the truth,
+    the PPO beside it on its onboard view (the sensing link's contact windows), and the twin on
+    the backhaul plus the forecast of the
     pattern it learned from the demonstrations' flights; after the pattern moves, the twin has
     watched the new flights (its learned peaks moved with the scenario's) and its synthetic
     worlds follow; a curve branched at the change equals one trainer trained straight through."""
@@ -162,10 +215,13 @@ def test_shift_in_the_dt_regime_trains_each_learner_on_its_view(tmp_path):
     sz = dataclasses.replace(common.SIZES["quick"], seeds=(0,), shift_pre=2, shift_post=1, shift_demos=40, eval_seeds=16)
     ctx = common.Context(sz, tmp_path / "run", scenarios=common.SCENARIO_SETS["paper_dt"])
     before, after, _ = fig_shift.scenarios(ctx, "requests")
-    for algo in ("ppo", "proposed"):
+    assert fig_shift.algos_of("requests", ctx) == ("ppo", "ppo_delayed_own", "proposed", "proposed_detect")
+    for algo in ("ppo", "ppo_delayed_own", "proposed"):
         c = fig_shift.curve(algo, 0, ctx, "requests")
         tr, sight = fig_shift._trainer(algo, 0, ctx)
         if algo == "ppo":
+            assert tr.env.pool.perception.kind == "truth"  # the paper's PPO: full knowledge
+        elif algo == "ppo_delayed_own":
             assert tr.env.pool.perception.contact_period_s == 900.0  # its onboard view
         else:
             pat = sight.twin.pattern
@@ -196,7 +252,14 @@ def test_epochs_to_converge_and_intervals():
                         10 + (0.475 - 0.3) / 0.2 * 5)
     assert epochs_to_converge([(0, 0.5), (1, 0.5), (2, 0.5)]) == 0.0  # there from the start
     m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3]), np.array([0.5, 0.5])])
-    assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi
+    assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi  # three seeds: t across the seeds' means
+    m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3])])  # fewer: t over the pooled flights
+    assert math.isclose(m, 0.3) and lo < m < hi
+    from experiments.harness import seed_ratio
+
+    r = seed_ratio([np.array([2.0, 2.0]), np.array([3.0]), np.array([2.5])], [np.array([1.0, 1.0])] * 3)
+    assert math.isclose(r[0], 2.5) and r[1] < 2.5 < r[2]  # per seed, then t
+    assert seed_ratio([np.array([2.0, 4.0])], [np.array([1.0, 2.0])])[0] == 2.0  # one seed: paired bootstrap
 
 
 def test_shift_metrics_split_the_area_into_its_lasting_gap():
@@ -351,12 +414,15 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     by = {}
     for r in rows:
         by.setdefault(r["method"], []).append((r["training_seed"], r["world_seed"]))
-    assert len({tuple(v) for v in by.values()}) == 1 and len(by) == 5
+    from experiments.harness import ALL_METHODS
+
+    assert len({tuple(v) for v in by.values()}) == 1 and set(by) == set(ALL_METHODS)
     u = np.array([float(r["utility"]) for r in rows])
     assert np.all((u >= 0) & (u <= 1))
     n3 = json.loads((out / "fig3_cdf" / "numbers.json").read_text())["methods"]
     assert n3["proposed"]["twin_decisions"] > 0 and n3["proposed"]["onboard_decisions"] == 0
-    assert all(n3[m]["twin_decisions"] == 0 for m in ("ppo", "ppo_erroneous", "ppo_delayed"))
+    assert n3["proposed_planned"]["twin_decisions"] > 0
+    assert all(n3[m]["twin_decisions"] == 0 for m in ALL_METHODS if not m.startswith("proposed"))
     # the sweeps' per-flight CSVs hold the flights their means were made of
     flights = {}
     for r in _rows(out / "fig5_clusters" / "flights.csv"):
@@ -509,7 +575,7 @@ def test_every_figure_takes_each_method_s_look_from_the_one_style_table(tmp_path
     for size, src in COMMITTED.items():
         written, not_drawn = report.redraw(shutil.copytree(src, tmp_path / size))
         assert len(written) == sum((src / f / "numbers.json").is_file() for f in FIGS) and not not_drawn
-    assert set(seen) == set(common.STYLE)
+    assert set(seen) <= set(common.STYLE) and {"brute_force", "proposed", "ppo_current", "ppo_delayed_own"} <= set(seen)
     for m, looks in seen.items():
         assert {(c, mk) for _, c, mk in looks} == {(mc.to_hex(common.STYLE[m].color), common.STYLE[m].marker)}, m
     assert {c for _, c in lines} <= allowed, sorted({x for x in lines if x[1] not in allowed})

@@ -88,7 +88,7 @@ def test_partition_falls_back_then_twin_resumes(tmp_path):
     sc = write_scenario(tmp_path, fleet="part")
     port = free_port()
     e = env()
-    tw = twin(sc, tmp_path / "twin", port, e, "--train-every", "150")
+    tw = twin(sc, tmp_path / "twin", port, e)
     ph = physical(sc, tmp_path / "phys", port, e, 7)
     bridge = [sys.executable, "-m", "bridge.cli"]
     conn = ["--connect", f"tcp/127.0.0.1:{port}", "--fleet", "part"]
@@ -244,3 +244,34 @@ def test_onboard_on_zero_delay_sensing_is_deterministic(tmp_path):
     # no twin: the DBS does not wait for an actuation that nobody will send
     waits = [d["waited"] for f in flights(tmp_path / "a") for d in f["decisions"]]
     assert waits and max(waits) == 0.0, waits
+
+
+def test_an_onboard_view_of_the_truth_decides_on_the_world_as_it_is(tmp_path):
+    """``live.onboard_view = "truth"`` (the paper's full-knowledge PPO baseline): the onboard
+    controller decides on the world itself, not on what its (here 15 min late) sensing link
+    delivered, so a greedy DBS flies exactly greedy's flight on the truth of each world."""
+    import numpy as np
+
+    from physical.core import Batch, HOME, State, action_mask, evaluate_targets, step
+    from physical.policies import greedy
+    from physical.scenario import load
+    from physical.world import View, make_world
+
+    base = write_scenario(tmp_path, fleet="oracle", extra="\n[links.sensing]\ndelay = 900.0\n")
+    sc = tmp_path / "oracle.toml"
+    sc.write_text(f'[scenario]\nextends = "{base.name}"\n\n[live]\nonboard_view = "truth"\n')
+    port = free_port()
+    ph = physical(sc, tmp_path / "out", port, env(), 3, "--wait-twin", "0", "--historical", "0")
+    assert ph.wait() == 0, "\n".join(ph.lines[-20:])
+    s = load(sc)
+    for f in flights(tmp_path / "out"):
+        truth = Batch.stack([View.truth(make_world(s, f["world_seed"]))])
+        st, acts = State.start([0], s.clusters.count), []
+        while not st.done[0]:
+            tg = evaluate_targets(truth, st)
+            a = greedy(truth, st, tg, action_mask(tg))
+            acts.append(int(a[0]))
+            st, _, _ = step(truth, st, np.asarray(a), tg)
+        assert [d["action"] for d in f["decisions"]] == acts
+        assert all(d["perception_age"] == 0.0 and d["source"] == "onboard" for d in f["decisions"])
+        assert acts[-1] == HOME

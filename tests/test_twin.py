@@ -265,3 +265,61 @@ def test_the_learned_pattern_survives_a_restart(tmp_path):
         assert damaged.mirror.pattern is None and any("not restored" in s for s in said)
     finally:
         damaged.close()
+
+
+def test_the_planning_twin_sends_the_exact_plan_on_its_view_with_the_intent_it_inferred(tmp_path, monkeypatch):
+    """``twin --policy planned`` with one DBS: no plan before a demonstration (its learner's policy
+    decides); then the actuation is the next hop of the exact plan (:func:`physical.planner.solve`)
+    on the mirror's view of the flight, from the DBS's predicted state, with the weights inferred
+    from the demonstrations its learner imitates (``twin.fleet.fit_intent``), never the intent;
+    ``policy="gail"`` never plans; an unknown policy is refused."""
+    import dataclasses
+
+    from bridge.clock import ManualClock
+    from bridge.messages import RequestReport, Telemetry
+    from bridge.transport import MemoryBus, MemoryTransport
+    from learning.experts import expert_demos
+    from learning.gail import GAILConfig
+    from physical.core import HOME
+    from physical.planner import solve
+    from physical.scenario import load
+    from twin.fleet import fit_intent
+    from twin.process import TwinProcess
+
+    monkeypatch.setenv("DRONETWIN_KEY", "hex:" + "ab" * 32)
+    from tests.live_fixtures import ROOT
+
+    path = ROOT / "scenarios" / "paper.toml"
+    sc = load(path, role="twin")
+    cfg = GAILConfig()
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=200, train_worlds=16))
+    with pytest.raises(ValueError, match="policy: 'bogus'"):
+        TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / "x", config=cfg,
+                    echo=lambda s: None, policy="bogus")
+    C = sc.clusters.count
+    tel = Telemetry(dbs=0, flight=0, step=0, node=0, x=0.0, y=0.0, energy_used_j=0.0, energy_return_j=0.0,
+                    t_decide=0.0, visited=[0] * C, served=[0.0] * C)
+    demos = expert_demos(load(path), n=12)
+    for policy in ("planned", "gail"):
+        tw = TwinProcess(sc, MemoryTransport(MemoryBus()), ManualClock(), tmp_path / policy, lockstep=False,
+                         config=cfg, echo=lambda s: None, policy=policy, min_epochs=0)
+        try:
+            for k in range(C):  # requests at every cluster, at times a DBS can reach
+                tw.mirror.on_requests(RequestReport(cluster=k, users=[10 * k + j for j in range(4)],
+                                                    request_times=[600.0 + 400.0 * k + 30.0 * j for j in range(4)],
+                                                    sizes_bits=[1e6] * 4, flight=0, t_local=0.0))
+            assert tw._planned(0, tw.learners[0], tel) == -1 or policy == "gail"  # no demonstration yet
+            tw.learners[0].trainer.add_demonstrations(demos)
+            tw._on_telemetry(tw.learners[0])("k", tel)
+            sent = []
+            tw.learners[0].down.send = lambda key, msg: sent.append(msg)
+            assert tw.actuate() == 1
+            if policy == "gail":
+                assert tw.counters["planned_decisions"] == 0 and tw.counters["policy_decisions"] == 1
+                continue
+            w = fit_intent(tw.learners[0].trainer.training_demos(), C)
+            plan = solve(tw.mirror.view(0), w, start=tw.mirror.predicted_state(tel))
+            assert sent[0].next_node == (plan.sequence[0] + 1 if plan.sequence else HOME) != HOME
+            assert tw.counters["planned_decisions"] == 1 and tw.counters["policy_decisions"] == 0
+        finally:
+            tw.close()

@@ -13,7 +13,7 @@ import sys
 import threading
 
 from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int, zenoh_options
-from twin.fleet import COORDINATION
+from twin.fleet import COORDINATION, POLICIES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,6 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "the clusters significantly differently) and train on the flights since the last one only")
     ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                     help="epochs between checkpoints (default 5)")
+    ap.add_argument("--policy", choices=POLICIES, default="gail",
+                    help="how the twin decides: 'gail' (the default, the paper's method: the policy that imitates "
+                         "the DBS's demonstrations) or 'planned' (the intent inferred from the demonstrations by "
+                         "inverse RL, then the exact plan on the mirror's view at every decision; in a fleet the "
+                         "same as --coordinate planned)")
     how = ap.add_mutually_exclusive_group()
     how.add_argument("--coordinate", choices=COORDINATION, default="mirrored",
                     help="a fleet: 'mirrored' (the default) decides for each DBS with its imitated policy on the joint "
@@ -113,7 +118,7 @@ def main(argv=None) -> int:
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
                            max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
                            echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical,
-                           coordinate="none" if args.no_coordinate else args.coordinate)
+                           coordinate="none" if args.no_coordinate else args.coordinate, policy=args.policy)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)

@@ -27,6 +27,10 @@ import numpy as np
 
 #: how the twin coordinates a fleet (``twin --coordinate``; :class:`twin.process.TwinProcess`)
 COORDINATION = ("mirrored", "planned", "none")
+#: how the twin decides (``twin --policy``): ``gail``, the paper's (its imitated policy), or
+#: ``planned`` (the intent inferred from the demonstrations, the plan on the mirror's view; a
+#: fleet's ``planned`` coordination is this policy)
+POLICIES = ("gail", "planned")
 
 
 def inferred_weights(sequences: Sequence[Sequence[int]], n_clusters: int) -> np.ndarray:
@@ -126,6 +130,16 @@ class Planner:
             kept = (seen, demos[0] if len(demos) else None, fit_intent(demos, self.n_clusters))
             self._weights[d] = kept
         return kept[2]
+
+    def solo_hop(self, view, weights: np.ndarray, state) -> int:
+        """One DBS's next action (0: home, k + 1: cluster k): the exact plan
+        (:func:`physical.planner.solve`) on ``view`` (one world, as the DBS flies it) with the
+        inferred ``weights``, from its predicted ``state`` at the decision (replanned at every
+        decision: inverse RL, then the plan)."""
+        from physical.planner import solve
+
+        plan = solve(view, np.asarray(weights, float), b=0, start=state)
+        return int(plan.sequence[0]) + 1 if plan.sequence else 0
 
     def next_hop(self, view, flight: int, d: int, weights: Sequence[np.ndarray], flown: Sequence[Sequence[int]],
                  done: Sequence[bool], deadline: float | None = None) -> int:

@@ -164,20 +164,35 @@ def taken_mask(ids: np.ndarray, taken: set) -> np.ndarray:
     return out
 
 
+PATTERN_VARIATION_S = 600.0
+"""The least a cluster's peak varies from one synthetic world to the next, in all (s): enough
+that a policy cannot do well by memorising one pattern, so it reads the forecast."""
+
+
+def pattern_spread(jitter: float) -> float:
+    """``users.pattern_spread_s`` of the twin's synthetic worlds: each world's typical peaks are
+    drawn around the learned ones so that a cluster's peak varies from world to world by
+    :data:`PATTERN_VARIATION_S` in all (the spread and the learned flight-to-flight jitter
+    together, ``sqrt(spread^2 + jitter^2)``), or by the jitter alone where the flights varied more
+    than that: the synthetic worlds never vary more than the flights did beyond that floor (a
+    per-flight peak, with a jitter of about 14 minutes, gets no spread)."""
+    return float(np.sqrt(max(PATTERN_VARIATION_S ** 2 - jitter ** 2, 0.0)))
+
+
 def world_model(sc, pat):
     """The twin's model of the world for its synthetic training flights: scenario ``sc`` (its
     map, users, radio, DBS, wind; twin role) with the learned request pattern ``pat`` in place of
     the scenario file's, each synthetic world's pattern drawn around it
-    (``users.pattern_spread_s``: twice the learned jitter, at least 10 minutes), so that a policy
-    trained there follows the forecast rather than one pattern (its views forecast with each
-    world's own pattern; live, with the learned one).  None if ``pat`` is None."""
+    (``users.pattern_spread_s``, :func:`pattern_spread`), so that a policy trained there follows
+    the forecast rather than one pattern (its views forecast with each world's own pattern; live,
+    with the learned one).  None if ``pat`` is None."""
     if pat is None:
         return None
     T = sc.dbs.horizon_s
     jitter = float(np.mean(pat.jitter))
     users = {"peak_pattern": "recurring", "peak_times_s": [float(np.clip(m, 0.0, T)) for m in pat.mu],
              "peak_jitter_s": jitter, "peak_spread_s": float(np.mean(pat.spread)),
-             "announce_lead_s": float(pat.lead), "pattern_spread_s": max(2.0 * jitter, 600.0)}
+             "announce_lead_s": float(pat.lead), "pattern_spread_s": pattern_spread(jitter)}
     return sc.with_overrides(users=users)
 
 

@@ -53,7 +53,7 @@ from learning.experts import Demo
 from learning.gail import GAILConfig, GailTrainer
 from physical.process import keyring, limits_of, link_spec, own_dbs
 
-from .fleet import COORDINATION, Planner
+from .fleet import COORDINATION, POLICIES, Planner
 from .mirror import Mirror
 from .store import DemoStore
 
@@ -102,7 +102,8 @@ class TwinProcess:
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
                  keys_: KeyRing | None = None,
                  on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
-                 pattern_window: int = 32, world_every: int = 8, coordinate: bool | str = True):
+                 pattern_window: int = 32, world_every: int = 8, coordinate: bool | str = True,
+                 policy: str = "gail"):
         """``keys_``: the twin's KeyRing (default: the scenario's, :func:`physical.process.keyring`).
         ``on_physical(alive, instance)``: the physical process came or went (authenticated).
         ``seq_start``: the first actuation sequence number (default: above the persisted one and
@@ -114,10 +115,18 @@ class TwinProcess:
         goes first (:meth:`claimed`); ``"planned"`` sends each DBS where the fleet's plan on the
         mirror sends it (:class:`twin.fleet.Planner`: weights inferred from each DBS's
         demonstrations, best response), its learner's policy deciding when the plan's next cluster
-        is not in the mask; ``"none"`` (or False): each learner decides alone."""
+        is not in the mask; ``"none"`` (or False): each learner decides alone.  ``policy``:
+        ``"gail"`` (the paper's: the imitated policy decides) or ``"planned"`` (the intent
+        inferred from each DBS's demonstrations, the plan on the mirror's view at each decision:
+        with one DBS its exact plan, :meth:`twin.fleet.Planner.solo_hop`; a fleet's is the
+        ``"planned"`` coordination)."""
         mode = ("mirrored" if coordinate else "none") if isinstance(coordinate, bool) else coordinate
         if mode not in COORDINATION:
             raise ValueError(f"coordinate: {coordinate!r} is not one of {', '.join(COORDINATION)}")
+        if policy not in POLICIES:
+            raise ValueError(f"policy: {policy!r} is not one of {', '.join(POLICIES)}")
+        if policy == "planned":
+            mode = "planned"
         self.world_every, self.coordination = world_every, mode
         if sc.intent is not None:
             raise ValueError("the twin loads the scenario in the twin role: it never sees the intent")
@@ -499,6 +508,9 @@ class TwinProcess:
         weights = self._fit_weights()
         if weights is None:
             return -1
+        if len(self.learners) == 1:  # one DBS: its exact plan from the state it will decide in
+            return self.planner.solo_hop(self.mirror.view(flight, dbs=L.index), weights[0],
+                                         self.mirror.predicted_state(tel))
         view = Batch.stack([self.mirror.perception.view(flight, forecast=self.mirror.pattern)])
         now, grace = float(tel.t_decide), float(self.sc.live.actuation_timeout_s)
         with self._lock:
