@@ -56,6 +56,9 @@ def _common() -> argparse.ArgumentParser:
                         "is there)")
     g.add_argument("--wait", type=positive_float, default=0.5, metavar="S",
                    help="seconds to collect endpoint replies (default 0.5)")
+    g.add_argument("--timeout", type=positive_float, default=3.0, metavar="S",
+                   help="seconds to wait for the zenoh endpoint to answer at start (default 3; a run still starting, "
+                        "or one on another host, may need more)")
     g.add_argument("--expect", type=positive_int, metavar="N", help="stop waiting once N endpoints replied")
     return p
 
@@ -311,15 +314,16 @@ def _open(args: argparse.Namespace, default_mode: str = "client") -> Any:
     conf = zenoh_config(listen=args.listen, connect=args.connect, mode=args.mode, default_mode=default_mode,
                         overrides=parse_cfg(args.cfg), file=args.zenoh_config,
                         defaults={"connect/endpoints": [] if args.listen and not args.connect else [default_endpoint()],
-                                  "connect/timeout_ms": 3000, "connect/exit_on_failure": True})
+                                  "connect/timeout_ms": int(1000 * getattr(args, "timeout", 3.0)),
+                                  "connect/exit_on_failure": True})
     try:
         return ZenohTransport(conf, name="cli")
     except TransportError:
         from .transport import effective
 
         where = ", ".join(effective(conf, "connect/endpoints") or []) or "the configured endpoints"
-        raise TransportError(f"nothing answered at {where} within 3 s (is the run started? the demo prints its "
-                             f"port; pass --connect ENDPOINT)") from None
+        raise TransportError(f"nothing answered at {where} within {getattr(args, 'timeout', 3.0):g} s (is the run "
+                             f"started? the demo prints its port; pass --connect ENDPOINT, or a longer --timeout)") from None
 
 
 def _nobody(args: argparse.Namespace, tr: Any, what: str) -> None:

@@ -1,7 +1,8 @@
 """What the figure scripts share: run sizes, the run directory, trained models (cached per
 run), and writing CSV / PNG / report sections.
 
-Sizes: ``quick`` (the smoke test: tiny models, few flights, minutes), ``medium`` (what fits an
+Sizes: ``quick`` (the smoke test of the pipeline: one training seed, tiny models, a few flights
+per point, about a minute on two cores; its numbers mean nothing), ``medium`` (what fits an
 hour on two cores) and ``full`` (the paper's sizes where the text gives them).  Every number
 in a report is measured in that run; the report says which size produced it.
 """
@@ -129,13 +130,14 @@ class Size:
 
 
 SIZES = {
-    "quick": Size("quick", seeds=(0, 1, 2), ppo=TrainSpec(epochs=4, steps_per_epoch=800, train_worlds=128,
-                                                              eval_every=2, eval_seeds=30),
-                  twin_epochs=4, twin_steps=800, twin_worlds=128, historical=24, eval_every=2, eval_seeds=30,
-                  cdf_flights=24, flights=3, shift_pre=3, shift_post=3, shift_demos=24, clusters=(2, 6, 10), cluster_flights=3,
-                  live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=3, sweep_demos=24, portions=(0.0, 0.6, 1.0),
-                  delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0), regime_leads=(120.0, 900.0),
-                  regime_periods=(1800.0,), regime_noises=(2.0,), regime_flights=3, regime_seeds=(0,)),
+    "quick": Size("quick", seeds=(0,), ppo=TrainSpec(epochs=3, steps_per_epoch=600, train_worlds=64, eval_every=1,
+                                                       eval_seeds=20),
+                  twin_epochs=3, twin_steps=600, twin_worlds=64, historical=16, eval_every=1, eval_seeds=20,
+                  cdf_flights=6, flights=2, shift_pre=2, shift_post=2, shift_demos=16, clusters=(2, 6),
+                  cluster_flights=2, live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=2, sweep_demos=16,
+                  portions=(0.0, 1.0), delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0),
+                  regime_leads=(120.0, 900.0), regime_periods=(1800.0,), regime_delays=(1800.0,), regime_noises=(2.0,),
+                  regime_flights=2, regime_seeds=(0,)),
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
@@ -427,6 +429,8 @@ STYLE: dict[str, Style] = {
 apart), a marker, a line style and a legend label per method, the same in every figure."""
 REFERENCE = "#7f7f7f"
 """Reference lines that are no method (a threshold, the moment of a change)."""
+BACKGROUND = "#ffffff"
+"""The figures' background: a hatched bar's face, the edge between solid bars."""
 
 
 def plt():

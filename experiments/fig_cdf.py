@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, read_csv, save, write_csv
+from .common import BACKGROUND, REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, read_csv, save, write_csv
 from .harness import ALL_METHODS, LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
 
 NAME = "fig3_cdf"
@@ -103,6 +103,48 @@ def live_vs_held_out(ctx: Context, res: dict) -> dict:
     return out
 
 
+def draw_relative(d: Path) -> Path:
+    """``relative.png``: each method's mean live utility over brute force's on the same worlds
+    (``numbers.json``'s ``mean_ratio_to_brute_force``, a t-interval across the training seeds),
+    the paper's methods as it defines them first, ours beside them (hatched): the report's and the
+    README's headline."""
+    import json
+
+    from .harness import METHODS
+
+    nums = json.loads((d / "numbers.json").read_text())
+    m = nums["methods"]
+    shown = [k for k in METHODS if k in m and k != "brute_force"]
+    p = plt()
+    fig, ax = p.subplots(figsize=(7.4, 0.42 * len(shown) + 1.9), layout="constrained")
+    for i, k in enumerate(shown):
+        mean, lo, hi = m[k]["mean_ratio_to_brute_force"]
+        err = None if lo != lo else [[mean - lo], [hi - mean]]
+        ax.barh(i, mean, color=STYLE[k].color, hatch=None if METHODS[k].paper else "//",
+                edgecolor=BACKGROUND if METHODS[k].paper else STYLE[k].color, alpha=1.0 if METHODS[k].paper else 0.55)
+        if err is not None:
+            ax.errorbar(mean, i, xerr=err, fmt="none", color=REFERENCE, ecolor=REFERENCE, capsize=3)
+        ax.annotate(f"{mean:.2f}", (mean if lo != lo else hi, i), xytext=(5, 0), textcoords="offset points",
+                    va="center", fontsize=8)
+    ax.set_yticks(range(len(shown)), [STYLE[k].label + ("" if METHODS[k].paper else " (ours)") for k in shown],
+                  fontsize=8.5)
+    ax.invert_yaxis()
+    ax.axvline(1.0, color=REFERENCE, ls=":", lw=1)
+    from matplotlib.patches import Patch
+
+    ax.set_xlim(0, 1.18)
+    n = len(nums.get("seeds", []))
+    ax.set_xlabel("mean live utility / brute force's on the same worlds", fontsize=8.5)
+    ax.set_title(f"Utility relative to brute force ({nums['flights_per_method']} live flights per method)",
+                 fontsize=10)
+    handles = [Patch(facecolor=REFERENCE, label="the paper's methods, as it defines them"),
+               Patch(facecolor=BACKGROUND, edgecolor=REFERENCE, hatch="//", label="ours, beside them")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False, title_fontsize=7.5,
+               title=(f"Bars: 95% t-intervals across the {n} training seeds (each seed's ratio on its own worlds)"
+                      if n >= 2 else "One training seed: no interval"))
+    return save(fig, d / "relative.png")
+
+
 def draw(d: Path, size=None) -> Path:
     """The CDF of G and the CDF of G / G_bf (each flight's utility over the brute-force
     planner's on the same world; a world where that is 0 counts as 1, as in numbers.json), from
@@ -139,4 +181,6 @@ def draw(d: Path, size=None) -> Path:
         "brute-force planner's utility on that world (a world where it is 0 counts as G / G_bf = 1); brute force "
         "itself is 1 everywhere on the right, so it is not drawn there. P(G > 0.8) and P(G / G_bf > 0.8), with "
         "bootstrap intervals, are in the Fig. 3 table of the report."))
-    return save(fig, d / "fig3_cdf.png")
+    path = save(fig, d / "fig3_cdf.png")
+    draw_relative(d)
+    return path

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -39,13 +40,88 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _relay(proc: subprocess.Popen, prefix: str, sink: list, quiet: bool) -> threading.Thread:
+class Display:
+    """What the launcher shows of its processes' output.  By default: one progress bar per
+    process on a terminal (the twin's training epochs, the physical side's flights), one line per
+    flight, and every line that says something went wrong or changed; a twin's line per training
+    epoch and the routine start-up lines are kept out (one line says what the warm-up trained).
+    ``verbose``: every line as the processes print it; ``quiet``: nothing (the summary only)."""
+
+    EPOCH = re.compile(r"^twin: (?:DBS \d+: )?epoch (\d+) demos (\d+) expert agreement ([\d.na]+)")
+    FLIGHT = re.compile(r"^physical: flight +\d+ ")
+    ROUTINE = ("stored demonstrations reloaded", "connecting to", "(it may be training)", '{"flights": ')
+
+    def __init__(self, flights: int, epochs: int, learners: int, verbose: bool = False, quiet: bool = False):
+        from tqdm import tqdm
+
+        self.verbose, self.quiet = verbose, quiet
+        self._lock = threading.Lock()
+        self.epochs = 0  # epoch lines seen (every learner's)
+        self.demos, self.agreement = 0, float("nan")
+        self.flown = 0
+        self.stopped: str | None = None  # the twin's last line
+        bars = not (verbose or quiet)
+        kw = dict(file=sys.stderr, dynamic_ncols=True, leave=False, disable=None if bars else True, mininterval=0.3)
+        self.train = tqdm(total=max(epochs * learners, 1), desc="twin: training", unit="epoch", **kw)
+        self.fly = tqdm(total=flights, desc="physical: flights", unit="flight", **kw)
+
+    def _say(self, text: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stdout)
+        sys.stdout.flush()
+
+    def line(self, prefix: str, line: str) -> None:
+        with self._lock:
+            m = self.EPOCH.match(line)
+            if m:
+                self.epochs += 1
+                self.demos, self.agreement = int(m.group(2)), float(m.group(3))
+                if self.epochs > self.train.total:  # training after the warm-up
+                    self.train.total = self.epochs
+                self.train.update()
+            if line.startswith("twin: stopped"):
+                self.stopped = line
+            flight = bool(self.FLIGHT.match(line))
+            if flight and self.flown == 0 and self.epochs and not self.verbose and not self.quiet:
+                self._say(f"{'[twin]':<10} twin: trained {self.epochs} epochs on {self.demos} demonstrations before "
+                          f"the first flight (expert agreement {self.agreement:.3f})")
+            if flight:
+                self.flown += 1
+                self.fly.update()
+            if self.quiet or (not self.verbose and (m or any(r in line for r in self.ROUTINE))):
+                return
+            if not self.verbose and line.startswith("twin: stopped") and "; refused {" in line:
+                head, _, counts = line.partition("; refused ")
+                try:
+                    n = sum(v for gate in json.loads(counts).values() for v in gate.values())
+                    line = f"{head}; refused {n} payloads (by cause: --verbose)"
+                except (ValueError, AttributeError, TypeError):
+                    pass
+            self._say(f"{prefix} {line}")
+
+    def close(self) -> None:
+        self.train.close()
+        self.fly.close()
+
+    def verdict(self, twin_decisions: int, onboard: int) -> str | None:
+        """What the run's faults did, plainly, when the twin never trained or never actuated."""
+        if self.epochs == 0:
+            got = re.search(r"demonstrations ([\d/]+)", self.stopped or "")
+            return (f"twin never trained: {got.group(1) if got else 'no'} demonstrations, 0 epochs; every decision "
+                    f"onboard" + (" (a partitioned air link starves it of demonstrations)" if onboard else ""))
+        if twin_decisions == 0 and onboard:
+            return (f"the twin trained ({self.epochs} epochs) but no actuation reached the DBS: every decision "
+                    "onboard (was the air link partitioned?)")
+        return None
+
+
+def _relay(proc: subprocess.Popen, prefix: str, sink: list, show: Display) -> threading.Thread:
     def run():
         for line in proc.stdout:
             line = line.rstrip("\n")
             sink.append(line)
-            if not quiet:
-                print(f"{prefix} {line}", flush=True)
+            show.line(prefix, line)
 
     th = threading.Thread(target=run, daemon=True)
     th.start()
@@ -96,7 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", type=nonneg_int, default=0, help="loopback port (default: a free one)")
     ap.add_argument("--view", type=port_number, default=None, metavar="PORT",
                     help="the twin serves a live view for Foxglove on ws://127.0.0.1:PORT (docs/live.md)")
-    ap.add_argument("--quiet", action="store_true", help="print only the summary")
+    shown = ap.add_mutually_exclusive_group()
+    shown.add_argument("--quiet", action="store_true", help="print only the summary")
+    shown.add_argument("--verbose", action="store_true",
+                       help="every line the processes print (each training epoch too), instead of a progress bar "
+                            "per process and one line per flight")
     return ap
 
 
@@ -147,11 +227,12 @@ def main(argv=None) -> int:
                  + (["--coordinate", args.coordinate] if args.coordinate else [])
                  + (["--policy", args.policy] if args.policy else [])
                  + (["--view", str(args.view)] if args.view is not None else []), env)
-    th_t = _relay(twin, "[twin]    ", twin_lines, args.quiet)
+    show = Display(args.flights, args.warmup_epochs, sc.fleet.size, verbose=args.verbose, quiet=args.quiet)
+    th_t = _relay(twin, "[twin]    ", twin_lines, show)
     phys = start([py, "-m", "physical.cli", "--scenario", str(Path(args.scenario).absolute()), "--listen", ep, "--out", str(out / "physical"),
                   "--keys", str(out / "keys"), "--flights", str(args.flights), "--historical", str(args.historical),
                   "--wait-twin", "60"], env)
-    th_p = _relay(phys, "[physical]", phys_lines, args.quiet)
+    th_p = _relay(phys, "[physical]", phys_lines, show)
     def on_term(*_):  # stopping the launcher stops both processes, as Ctrl-C does
         raise KeyboardInterrupt
 
@@ -169,18 +250,19 @@ def main(argv=None) -> int:
         twin.kill()
     th_p.join(2)
     th_t.join(2)
+    show.close()
     if rc != 0:
         print(f"live: the physical process exited with {rc}", file=sys.stderr)
         if args.quiet:
             print("\n".join(phys_lines[-20:]), file=sys.stderr)
         return 1
-    summary(sc, out, time.time() - t0)
+    summary(sc, out, time.time() - t0, show)
     return 0
 
 
-def summary(sc, out: Path, wall: float) -> None:
+def summary(sc, out: Path, wall: float, show: Display | None = None) -> None:
     if sc.fleet.size > 1:
-        return fleet_summary(sc, out, wall)
+        return fleet_summary(sc, out, wall, show)
     import numpy as np
 
     from physical.core import Batch
@@ -212,10 +294,13 @@ def summary(sc, out: Path, wall: float) -> None:
           f"(exact planner with perfect knowledge {np.mean(ps):.3f}, ratio {np.mean(us) / max(np.mean(ps), 1e-9):.2f}); "
           f"decisions from the twin {tw}, onboard {ob}; "
           f"auth {flights[-1]['auth'] if flights else {}}; logs in {out}/")
+    said = show.verdict(tw, ob) if show is not None else None
+    if said:
+        print(f"summary: {said}")
 
 
 
-def fleet_summary(sc, out: Path, wall: float) -> None:
+def fleet_summary(sc, out: Path, wall: float, show: Display | None = None) -> None:
     """A fleet's table: per flight, the fleet's utility (the sum of each DBS's under its own
     intent), each DBS's, the joint plan's on the same world (coordinate-wise best response with
     perfect knowledge and every intent, :func:`physical.fleet.solve_best_response`), decisions
@@ -245,6 +330,9 @@ def fleet_summary(sc, out: Path, wall: float) -> None:
           f"{np.mean(us) / max(np.mean(ps), 1e-9):.2f}); decisions from the twin {tw}, onboard {ob}; visits to a "
           f"cluster already served {sum(f['twice'] for f in flights)}; auth {flights[-1]['auth'] if flights else {}}; "
           f"logs in {out}/")
+    said = show.verdict(tw, ob) if show is not None else None
+    if said:
+        print(f"summary: {said}")
 
 
 if __name__ == "__main__":

@@ -386,7 +386,7 @@ def _relative(n: dict) -> list[str]:
     m = f3["methods"]
     from .harness import METHODS
 
-    lines = ["## Utility relative to brute force", "",
+    lines = ["## Utility relative to brute force", "", "![relative](fig3_cdf/relative.png)", "",
              f"Each method's mean live utility over brute force's on the same worlds (Fig. 3: "
              f"{f3['flights_per_method']} live flights per method; 95% t-interval across training seeds), then G.",
              "", "| method | G / G_bf | G | P(G / G_bf > 0.8) |", "|---|---|---|---|"]

@@ -123,7 +123,7 @@ def test_a_run_through_the_acl_router(tmp_path):
         common = ["--scenario", str(sc), "--connect", ep]
         tw = Proc(["twin.cli", *common, "--zenoh-config", str(HERE / "twin-client.json5"), "--state", str(tmp / "twin"),
                    "--steps-per-epoch", "300", "--train-worlds", "64", "--warmup-epochs", "4", "--min-demos", "4",
-                   "--train-every", "400"], e)
+                   "--train-every", "1800"], e)
         ph = Proc(["physical.cli", *common, "--zenoh-config", str(HERE / "physical-client.json5"), "--out",
                    str(tmp / "phys"), "--flights", "3", "--wait-twin", "60"], e)
         ph.wait_for("twin appeared", timeout=120)

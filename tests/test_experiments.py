@@ -430,7 +430,10 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     means = {(r["clusters"], r["seed"], r["method"]): float(r["mean_utility"])
              for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}
     assert flights.keys() == means.keys()
-    assert all(len(v) == 3 and np.mean(v) == pytest.approx(means[k], rel=1e-5) for k, v in flights.items())
+    from experiments.common import SIZES
+
+    assert all(len(v) == SIZES["quick"].cluster_flights and np.mean(v) == pytest.approx(means[k], rel=1e-5)
+               for k, v in flights.items())
     assert {r["sweep"] for r in _rows(out / "fig8_links" / "flights.csv")} == {"delay", "noise", "air_loss"}
     # with the air link fully lossy the proposed DBS gets no actuation: it flies its onboard
     # PPO on delayed perception, after waiting for the twin (it is there, only unreachable) up

@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="demonstrations needed before training (default 8)")
     ap.add_argument("--epochs-per-train", type=positive_int, default=1, metavar="N",
                     help="lockstep: epochs per training slot (default 1)")
-    ap.add_argument("--train-every", type=positive_float, default=120.0, metavar="S",
-                    help="lockstep: scenario seconds between training slots (default 120)")
+    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
+                    help="lockstep: scenario seconds between training slots after the warm-up (default 600: about "
+                         "nine slots a flight with its history)")
     ap.add_argument("--warmup-epochs", type=nonneg_int, default=0, metavar="N",
                     help="lockstep: epochs trained at once when enough demonstrations are in (default 0)")
     ap.add_argument("--max-epochs", type=positive_int, default=None, metavar="N",
@@ -133,9 +134,18 @@ def main(argv=None) -> int:
         epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
         demos = "/".join(str(len(L.store)) for L in proc.learners)
         planned = (f" ({proc.counters['planned_decisions']} as planned; {proc.planner.cut} plans cut at "
-                   f"the realtime deadline)" if proc.coordination == "planned" else "")
+                   f"the realtime deadline)" if proc.coordination == "planned" and len(proc.learners) > 1
+                   else f" ({proc.counters['planned_decisions']} as planned)" if proc.coordination == "planned" else "")
         print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
               f"actuations {proc.counters['actuations']}{planned}; refused {json.dumps(proc.refusals())}", flush=True)
+        untrained = [L for L in proc.learners if L.trainer.epoch == 0]
+        if untrained:  # said plainly: a partition (or too short a run) kept it from learning
+            who = "" if len(proc.learners) == 1 else " for DBS " + ", ".join(str(L.index) for L in untrained)
+            print(f"twin: never trained{who}: {'/'.join(str(len(L.store)) for L in untrained)} demonstrations "
+                  f"arrived ({args.min_demos} needed, then {args.warmup_epochs} warm-up epochs), 0 epochs; it sent "
+                  f"{proc.counters['actuations']} actuations", flush=True)
+        elif proc.counters["actuations"] == 0:
+            print(f"twin: trained ({epochs} epochs) but sent no actuation: no telemetry asked for one", flush=True)
     finally:
         if proc is not None:
             proc.close()

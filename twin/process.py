@@ -98,7 +98,7 @@ class Learner:
 class TwinProcess:
     def __init__(self, sc, transport: Any, clock: Any, state_dir: str | Path, lockstep: bool = True,
                  config: GAILConfig | None = None, seed: int = 0, min_demos: int = 8, min_epochs: int = 1,
-                 epochs_per_train: int = 1, train_every_s: float = 120.0, checkpoint_every: int = 5,
+                 epochs_per_train: int = 1, train_every_s: float = 600.0, checkpoint_every: int = 5,
                  max_epochs: int | None = None, warmup_epochs: int = 0, echo: Callable[[str], None] = print,
                  keys_: KeyRing | None = None,
                  on_physical: Callable[[bool, str], None] | None = None, seq_start: int | None = None,
