@@ -54,12 +54,13 @@ class Display:
     def __init__(self, flights: int, epochs: int, learners: int, verbose: bool = False, quiet: bool = False):
         from tqdm import tqdm
 
-        self.verbose, self.quiet = verbose, quiet
+        self.verbose, self.quiet, self.learners = verbose, quiet, learners
         self._lock = threading.Lock()
         self.epochs = 0  # epoch lines seen (every learner's)
         self.demos, self.agreement = 0, float("nan")
         self.flown = 0
-        self.stopped: str | None = None  # the twin's last line
+        self.stopped: str | None = None  # the twin's stop line
+        self.never: str | None = None  # its line saying it never trained
         bars = not (verbose or quiet)
         kw = dict(file=sys.stderr, dynamic_ncols=True, leave=False, disable=None if bars else True, mininterval=0.3)
         self.train = tqdm(total=max(epochs * learners, 1), desc="twin: training", unit="epoch", **kw)
@@ -82,14 +83,18 @@ class Display:
                 self.train.update()
             if line.startswith("twin: stopped"):
                 self.stopped = line
+            if line.startswith("twin: never trained"):
+                self.never = line
             flight = bool(self.FLIGHT.match(line))
             if flight and self.flown == 0 and self.epochs and not self.verbose and not self.quiet:
-                self._say(f"{'[twin]':<10} twin: trained {self.epochs} epochs on {self.demos} demonstrations before "
-                          f"the first flight (expert agreement {self.agreement:.3f})")
+                self._say(f"{'[twin]':<10} twin: trained {self.epochs} epochs{' (its learners together)' if self.learners > 1 else ''} "
+                          f"before the first flight, its last on {self.demos} demonstrations (expert agreement "
+                          f"{self.agreement:.3f})")
             if flight:
                 self.flown += 1
                 self.fly.update()
-            if self.quiet or (not self.verbose and (m or any(r in line for r in self.ROUTINE))):
+            routine = any(r in line for r in self.ROUTINE) and not (self.flown and "(it may be training)" in line)
+            if self.quiet or (not self.verbose and (m or routine)):  # a stall once flying is worth a line
                 return
             if not self.verbose and line.startswith("twin: stopped") and "; refused {" in line:
                 head, _, counts = line.partition("; refused ")
@@ -105,11 +110,17 @@ class Display:
         self.fly.close()
 
     def verdict(self, twin_decisions: int, onboard: int) -> str | None:
-        """What the run's faults did, plainly, when the twin never trained or never actuated."""
+        """What the run's faults did, plainly, when the twin never trained or never actuated (what
+        it got, from its own lines: its stop line, or the 'never trained' line it prints then)."""
         if self.epochs == 0:
-            got = re.search(r"demonstrations ([\d/]+)", self.stopped or "")
-            return (f"twin never trained: {got.group(1) if got else 'no'} demonstrations, 0 epochs; every decision "
-                    f"onboard" + (" (a partitioned air link starves it of demonstrations)" if onboard else ""))
+            never = re.search(r"never trained.*?: ([\d/]+) demonstrations arrived \((\d+) needed", self.never or "")
+            got = never.group(1) if never else None
+            if got is None:
+                m = re.search(r"demonstrations ([\d/]+)", self.stopped or "")
+                got = m.group(1) if m else "an unknown number of"
+            short = never is not None and all(int(n) < int(never.group(2)) for n in got.split("/"))
+            return (f"twin never trained: {got} demonstrations, 0 epochs; every decision onboard"
+                    + (" (too few demonstrations reached it: was the air link partitioned?)" if short and onboard else ""))
         if twin_decisions == 0 and onboard:
             return (f"the twin trained ({self.epochs} epochs) but no actuation reached the DBS: every decision "
                     "onboard (was the air link partitioned?)")

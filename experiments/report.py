@@ -332,7 +332,7 @@ def _regime_claims(n: dict, dt: bool) -> list[Claim]:
                   ("the planning twin: " + best("best_planned")) if any("best_planned" in p
                                                                         for p in reg["panels"].values()) else "",
                   "The largest live ratio over the map's cells, paired on the same worlds (Regime map section), "
-                  "against the paper's baselines. "
+                  f"against {' and '.join(sorted({LABELS[p['baseline']] for p in reg['panels'].values()}))}. "
                   + ("Cells whose interval lies above 2x: " + "; ".join(f"{p}: " + ", ".join(f"({c})" for c in v)
                                                                         for p, v in held.items() if v) + "."
                      if any(held.values()) else "No cell's interval lies above 2x."))]

@@ -83,20 +83,22 @@ def measure(path: Path, worlds: int) -> dict:
     pat = Pattern.of_scenario(sc) if sc.users.peak_pattern == "recurring" else None
     pn = sc.perception
     rows: dict[str, list] = {"perfect": [], **{v: [] for v in VIEWS}}
-    for i, s in enumerate(progress_bar(eval_seeds(sc, worlds), desc=path.stem, unit="world")):
+    for s in progress_bar(eval_seeds(sc, worlds), desc=path.stem, unit="world"):
         world = make_world(sc, int(s))
         rows["perfect"].append(solve(Batch.stack([View.truth(world)]), w).utility)
         rows["delayed"].append(replan_through(sc, world, w, "sensing"))
-        rows["erroneous"].append(_erroneous(world, w, pn, i))
+        rows["erroneous"].append(_erroneous(world, w, pn, int(s)))
         rows["twin"].append(replan_through(sc, world, w, "backhaul", pat))
     return {k: np.asarray(v, float) for k, v in rows.items()}
 
 
-def _erroneous(world, w, pn, seed: int) -> float:
-    """Replanning on current reports with the scenario's value noise (the erroneous view)."""
+def _erroneous(world, w, pn, world_seed: int) -> float:
+    """Replanning on current reports with the scenario's value noise (the erroneous view), each
+    decision's reports noisy afresh (as the link draws a report's noise as it crosses), seeded by
+    the world (as :func:`learning.evaluate.replan_held_out`)."""
     from physical.demo import replan
 
-    return replan(world, w, None, pn.wind_noise_mps, pn.request_time_noise_s, seed=seed)
+    return replan(world, w, None, pn.wind_noise_mps, pn.request_time_noise_s, seed=[world_seed, 0])
 
 
 def main(argv=None) -> int:

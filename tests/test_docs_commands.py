@@ -146,27 +146,25 @@ def test_the_demo_runs_to_its_summary(tmp_path):
 
 
 def test_a_partition_that_keeps_the_twin_from_training_is_said_plainly(tmp_path):
-    """The air link partitioned before the historical demonstrations are published: the twin
-    says it never trained, and the demo's summary says so with what it got (no demonstrations,
-    0 epochs) and that every decision was onboard; off a terminal no progress bar is drawn and
-    no training line is printed, the flight lines are."""
-    port = free_port()
+    """The air link partitioned from the start (a scenario's ``[links.air] loss = 1``), so no
+    demonstration reaches the twin: the twin says it never trained and what it got, and the demo's
+    summary says so (no demonstrations, 0 epochs, every decision onboard, and that too few reached
+    it); off a terminal no progress bar is drawn and no training line is printed, the flight lines
+    are."""
+    sc = tmp_path / "cut.toml"
+    sc.write_text(f'[scenario]\nextends = "{ROOT / "scenarios" / "paper.toml"}"\n\n[links.air]\nloss = 1.0\n')
     out = tmp_path / "live"
-    demo = Proc(["experiments.live", "--out", str(out), "--port", str(port), "--flights", "2", "--historical", "8",
+    demo = Proc(["experiments.live", "--scenario", str(sc), "--out", str(out), "--flights", "2", "--historical", "8",
                  "--warmup-epochs", "2", "--steps-per-epoch", "200", "--train-worlds", "32"],
                 dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"))
     try:
-        demo.wait_for("physical: listening", timeout=120)
-        r = subprocess.run([str(BIN / "bridge"), "fault", "set", "air", "--loss", "1", "--connect",
-                            f"tcp/127.0.0.1:{port}", "--keys", str(out / "keys"), "--wait", "2"], capture_output=True,
-                           text=True, timeout=60)
-        assert "physical/air/up" in r.stdout, r.stdout + r.stderr
         assert demo.wait(400) == 0, "\n".join(demo.lines[-30:])
     finally:
         demo.stop()
     text = "\n".join(demo.lines)
-    assert "twin: never trained: 0 demonstrations arrived" in text, text[-3000:]
-    assert "summary: twin never trained: 0 demonstrations, 0 epochs; every decision onboard" in text, text[-3000:]
+    assert "twin: never trained: 0 demonstrations arrived (8 needed" in text, text[-3000:]
+    assert ("summary: twin never trained: 0 demonstrations, 0 epochs; every decision onboard (too few "
+            "demonstrations reached it: was the air link partitioned?)") in text, text[-3000:]
     assert demo.count("physical: flight ") == 2 and demo.count("twin: epoch") == 0
     assert "refused {" not in text  # the twin's stop line, shortened
 

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "inverse RL, then the exact plan on the mirror's view at every decision; in a fleet the "
                          "same as --coordinate planned)")
     how = ap.add_mutually_exclusive_group()
-    how.add_argument("--coordinate", choices=COORDINATION, default="mirrored",
+    how.add_argument("--coordinate", choices=COORDINATION, default=None,
                     help="a fleet: 'mirrored' (the default) decides for each DBS with its imitated policy on the joint "
                          "mirrored state (what the others served taken out, the cluster another reaches first left to "
                          "it); 'planned' sends each DBS where the fleet's plan on the mirror sends it (weights inferred "
@@ -88,6 +88,11 @@ def main(argv=None) -> int:
     from .process import TwinProcess
 
     if not check_record_path("twin", args.record):
+        return 2
+    coordinate = "none" if args.no_coordinate else (args.coordinate or "mirrored")
+    if args.policy == "planned" and (args.no_coordinate or args.coordinate not in (None, "planned")):
+        print(f"twin: error: --policy planned plans the whole fleet (it is --coordinate planned): not with "
+              f"{'--no-coordinate' if args.no_coordinate else '--coordinate ' + args.coordinate}", file=sys.stderr)
         return 2
     try:
         sc, transport, connect, clock, ring = open_endpoint(
@@ -119,7 +124,7 @@ def main(argv=None) -> int:
                            train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
                            max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
                            echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical,
-                           coordinate="none" if args.no_coordinate else args.coordinate, policy=args.policy)
+                           coordinate=coordinate, policy=args.policy)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)

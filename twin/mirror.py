@@ -175,7 +175,7 @@ def pattern_spread(jitter: float) -> float:
     :data:`PATTERN_VARIATION_S` in all (the spread and the learned flight-to-flight jitter
     together, ``sqrt(spread^2 + jitter^2)``), or by the jitter alone where the flights varied more
     than that: the synthetic worlds never vary more than the flights did beyond that floor (a
-    per-flight peak, with a jitter of about 14 minutes, gets no spread)."""
+    per-flight peak, learned with a jitter of about 12.5 minutes, gets no spread)."""
     return float(np.sqrt(max(PATTERN_VARIATION_S ** 2 - jitter ** 2, 0.0)))
 
 
