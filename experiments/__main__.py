@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "remote one; needs pip install -e '.[cluster]'). Results do not depend on it")
     ap.add_argument("--jobs", type=int, default=None, metavar="N",
                     help="--executor local: worker processes (default: one per core)")
+    ap.add_argument("--methods", default=None, metavar="M,M,...",
+                    help="fly only these methods (brute force always; 'paper' for the paper's five: brute_force, "
+                         "ppo, ppo_erroneous, ppo_delayed, proposed); default every one (docs/experiments.md, Methods)")
     ap.add_argument("--reuse", default=None, metavar="DIR", help="another run directory: copy its trained models (DIR/models/*) of the same name instead of "
                          "training (use one of the same size)")
     return ap
@@ -113,6 +116,17 @@ def main(argv=None) -> int:
             if not part or not set(part) <= set(size_obj.clusters):
                 raise UsageError(f"--clusters {args.clusters}: not among the {size} size's {list(size_obj.clusters)}")
             size_obj = dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
+        methods = None
+        if args.methods is not None:
+            from .harness import METHODS, PAPER_METHODS
+
+            names = [m.strip() for m in args.methods.split(",") if m.strip()]
+            names = [x for m in names for x in (PAPER_METHODS if m == "paper" else (m,))]
+            bad = [m for m in names if m not in METHODS]
+            if bad or not names:
+                raise UsageError(f"--methods {args.methods!r}: unknown method {bad[0] if bad else '(none)'!r} (one of "
+                                 f"paper, {', '.join(METHODS)})")
+            methods = tuple(names)
         from .executor import parse
 
         executor = parse(args.executor, args.jobs)
@@ -130,7 +144,7 @@ def main(argv=None) -> int:
     previous = _stop_on_signals()
     log_start(executor)
     try:
-        return _run(args, size, size_obj, what, out, reuse, executor)
+        return _run(args, size, size_obj, what, out, reuse, executor, methods)
     except Stopped as e:
         log(f"stopped by {e}; the same command goes on from the kept models and flights")
         return 143 if str(e) == "SIGTERM" else 130
@@ -145,7 +159,7 @@ def main(argv=None) -> int:
         _restore_signals(previous)
 
 
-def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor) -> int:
+def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor, methods=None) -> int:
     import importlib
 
     from .common import Context
@@ -153,7 +167,7 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor) -> i
 
     from .common import SCENARIO_SETS
 
-    ctx = Context(size_obj, out, reuse, SCENARIO_SETS[args.scenario], executor)
+    ctx = Context(size_obj, out, reuse, SCENARIO_SETS[args.scenario], executor, methods)
     _run_set(out, args.scenario)
     wall_file = out / "wall_times.json"
     part = args.clusters is not None  # a part of Fig. 5's sweep only: the figures are drawn by a fig5 without it

@@ -133,11 +133,11 @@ SIZES = {
     "quick": Size("quick", seeds=(0,), ppo=TrainSpec(epochs=3, steps_per_epoch=600, train_worlds=64, eval_every=1,
                                                        eval_seeds=20),
                   twin_epochs=3, twin_steps=600, twin_worlds=64, historical=16, eval_every=1, eval_seeds=20,
-                  cdf_flights=6, flights=2, shift_pre=2, shift_post=2, shift_demos=16, clusters=(2, 6),
-                  cluster_flights=2, live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=2, sweep_demos=16,
-                  portions=(0.0, 1.0), delays=(0.0, 900.0), noises=(0.0, 2.0), air_losses=(0.0, 1.0),
-                  regime_leads=(120.0, 900.0), regime_periods=(1800.0,), regime_delays=(1800.0,), regime_noises=(2.0,),
-                  regime_flights=2, regime_seeds=(0,)),
+                  cdf_flights=3, flights=1, shift_pre=2, shift_post=2, shift_demos=16, clusters=(2, 3),
+                  cluster_flights=1, live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=2, sweep_demos=16,
+                  portions=(0.0, 1.0), delays=(900.0,), noises=(2.0,), air_losses=(1.0,),
+                  regime_leads=(120.0,), regime_periods=(1800.0,), regime_delays=(1800.0,), regime_noises=(2.0,),
+                  regime_flights=1, regime_seeds=(0,)),
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,
@@ -168,8 +168,11 @@ class Context:
     """One run: ``results/<run>/``, the size, and a cache of trained models."""
 
     def __init__(self, size: Size, out: Path, reuse: Path | None = None, scenarios: ScenarioSet | None = None,
-                 executor=None):
+                 executor=None, methods: tuple | None = None):
+        """``methods``: fly only these (``--methods``; brute force always); None: every one."""
         from .executor import Executor
+
+        self.methods = None if methods is None else tuple(dict.fromkeys(("brute_force", *methods)))
 
         self.executor = executor or Executor()
         self.size, self.out = size, Path(out)
@@ -181,6 +184,10 @@ class Context:
         self.reuse = reuse
         self.t0 = time.monotonic()
         self.numbers: dict[str, dict] = {}
+
+    def chosen(self, methods) -> tuple:
+        """Those of ``methods`` this run flies (``--methods``), in their order."""
+        return tuple(m for m in methods if self.methods is None or m in self.methods)
 
     # -------------------------------------------------------------- units
     def map(self, fn, items, desc: str) -> list:
@@ -588,8 +595,9 @@ def evaluate_many(ctx: Context, calls: list[dict], desc: str) -> list[dict]:
     method.  Returns one ``{method: result}`` per call, in order."""
     from .harness import ALL_METHODS
 
+    calls = [{**c, "methods": ctx.chosen(c.get("methods") or ALL_METHODS)} for c in calls]
     ctx.trained([s for c in calls for s in model_specs(ctx, **c).values()], f"{desc}: models")
-    units = [(i, m) for i, c in enumerate(calls) for m in (c.get("methods") or ALL_METHODS)]
+    units = [(i, m) for i, c in enumerate(calls) for m in c["methods"]]
     got = ctx.map(method_unit, [{**calls[i], "methods": (m,)} for i, m in units], desc)
     out: list[dict] = [{} for _ in calls]
     for (i, m), r in zip(units, got):

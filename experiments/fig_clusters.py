@@ -44,7 +44,8 @@ def sweep(ctx: Context) -> dict:
     spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
     points = [(n, s) for n in sz.clusters for s in sz.sweep_seeds]
     paths = {n: variant(ctx, n) for n in sz.clusters}
-    views = sorted({m.policy for m in METHODS.values()} - {None})  # each PPO flown: its training view
+    # each PPO flown (its training view), and the paper's (Fig. 7's curve) whatever is flown
+    views = sorted({METHODS[m].policy for m in ctx.chosen(METHODS)} - {None} | {"truth"})
     specs = []
     for n, s in points:
         specs += [{"kind": "ppo", "seed": s, "scenario": paths[n], "tag": f"c{n}", "spec": spec, "perception": v}

@@ -40,7 +40,8 @@ def _calls(ctx, kind, values) -> list[tuple[tuple, dict]]:
 def _sweeps(ctx, sweeps: dict) -> dict:
     """Every point of every sweep, flown in one fan-out: ``{kind: {(value, seed): {method:
     result or None (not flown in that sweep)}}}``."""
-    calls = [(kind, key, call) for kind, vals in sweeps.items() for key, call in _calls(ctx, kind, vals)]
+    calls = [(kind, key, call) for kind, vals in sweeps.items() for key, call in _calls(ctx, kind, vals)
+             if ctx.chosen(call.get("methods") or METHODS) != ("brute_force",)]
     got = evaluate_many(ctx, [c for _, _, c in calls], NAME)
     res: dict = {kind: {} for kind in sweeps}
     for (kind, key, _), r in zip(calls, got):
@@ -72,6 +73,8 @@ def run(ctx: Context) -> dict:
     every = _sweeps(ctx, sweeps)
     for kind, vals in sweeps.items():
         res = every[kind]
+        if not res:  # nothing but brute force chosen for this sweep (--methods)
+            continue
         flights.update({(kind, v, s): {m: x for m, x in r.items() if x is not None} for (v, s), r in res.items()})
         nums[kind] = {}
         shown = [m for m in METHODS if res[(vals[0], sz.live_seeds[0])].get(m) is not None]
@@ -104,7 +107,10 @@ def draw(d: Path, size) -> Path:
     pl = plt()
     fig, axes = pl.subplots(1, 3, figsize=(13.5, 4.9), layout="constrained")
     for ax, kind in zip(axes, ("delay", "noise", "air_loss")):
-        shown = [m for m in METHODS if m in nums[kind]]
+        shown = [m for m in METHODS if m in nums.get(kind, {})]
+        if not shown:
+            ax.set_axis_off()
+            continue
         vals = sorted(float(v) for v in nums[kind][shown[0]])
         dx = dict(zip(METHODS, dodge(vals, len(METHODS))))  # a method sits at the same side in every panel
         for m in shown:

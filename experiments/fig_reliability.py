@@ -36,7 +36,7 @@ def run(ctx: Context) -> dict:
                       "events": ev, "methods": SWEEP_METHODS})
     res = dict(zip(points, evaluate_many(ctx, calls, NAME)))
     d = ctx.fig_dir(NAME)
-    METHODS = SWEEP_METHODS
+    METHODS = [m for m in SWEEP_METHODS if all(m in r for r in res.values())]
     write_csv(d / "utility_vs_portion.csv", ["portion", "seed", "method", "mean_utility"],
               [(p, s, m, float(np.mean(res[(p, s)][m]["utilities"]))) for p in sz.portions for s in sz.live_seeds
                for m in METHODS])
@@ -48,7 +48,7 @@ def run(ctx: Context) -> dict:
     nums = {"mean": {m: {str(p): v for p, v in mean[m].items()} for m in METHODS}, "degradation": deg,
             **{f"{b.removeprefix('ppo_')}_below_proposed": float(np.mean(
                 [1 - mean[b][p][0] / max(mean["proposed"][p][0], 1e-9) for p in sz.portions]))
-               for b in ("ppo_delayed", "ppo_delayed_own") if b in mean}}
+               for b in ("ppo_delayed", "ppo_delayed_own") if b in mean and "proposed" in mean}}
     lines = [f"## Fig. 6: reliability vs portion of changed clusters (seeds {list(sz.live_seeds)}, {sz.flights} live "
              f"flights per point and method; peaks moved {PEAK_SHIFT_S:g} s "
              + (f"from t = {t_change:g} s)" if t_change > 0 else "from launch on: the pattern moved)"), "",

@@ -26,7 +26,7 @@ def run(ctx: Context) -> dict:
     seed = ctx.size.seeds[0]
     res = evaluate_many(ctx, [{"tag": "trajectory", "seed": seed, "flights": 1, "world_block": 0}], NAME)[0]
     methods = [m for m in ALL_METHODS if m in res]
-    ws = res["ppo"]["world_seeds"][0]
+    ws = res["brute_force"]["world_seeds"][0]
     paths = {m: [a - 1 for a in res[m]["summaries"][0]["nodes"] if a > 0] for m in methods if m != "brute_force"}
     paths["brute_force"] = brute_force_plans(ctx.base, [ws])[0]
     util = {m: float(res[m]["utilities"][0]) for m in methods}

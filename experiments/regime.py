@@ -81,7 +81,7 @@ def sweep(ctx: Context) -> dict:
     sz = ctx.size
     spec = dataclasses.replace(sz.ppo, epochs=sz.sweep_epochs, eval_every=sz.sweep_eval_every)
     cells = [(p, lead, x, s) for p, xs in (("delayed", ages(ctx)), ("erroneous", sz.regime_noises))
-             for lead in sz.regime_leads for x in xs for s in sz.regime_seeds]
+             for lead in sz.regime_leads for x in xs for s in sz.regime_seeds if ctx.chosen([PANELS[p]])]
     leads = [(lead, s) for lead in sz.regime_leads for s in sz.regime_seeds]
     specs = []
     for lead, s in leads:  # per lead: its world's twin and the paper's PPO (trained on its truth)
@@ -96,7 +96,7 @@ def sweep(ctx: Context) -> dict:
         tw, ppo = per_lead[(lead, s)]
         path = variant(ctx, lead, p, x)
         calls.append({"tag": f"regime/{path.stem}", "seed": s, "flights": sz.regime_flights, "scenario": path,
-                      "world_block": s, "methods": ("brute_force", PANELS[p], *TWINS),
+                      "world_block": s, "methods": ("brute_force", PANELS[p], *ctx.chosen(TWINS)),
                       "ppo_info": {"truth": ppo}, "twin_info": tw})
     return dict(zip(cells, evaluate_many(ctx, calls, NAME)))
 
@@ -109,6 +109,8 @@ def run(ctx: Context) -> dict:
     rows, nums = [], {"scenario": scenario_key(ctx.base), "panels": {}, "paper_claim": PAPER_CLAIM, "aim": AIM,
                       "seeds": list(sz.regime_seeds), "flights": sz.regime_flights}
     for p, base_method in PANELS.items():
+        if not ctx.chosen([base_method]):
+            continue
         xs = ages(ctx) if p == "delayed" else sz.regime_noises
         xkey = ("contact_period_s" if ctx.scenarios.regime_age == "contact_period" else "delay_s") \
             if p == "delayed" else "noise_x"
@@ -121,15 +123,16 @@ def run(ctx: Context) -> dict:
                 base, bf = pooled(base_method), pooled("brute_force")
                 c = {"baseline_over_bf": paired_ratio(base, bf), "baseline": float(base.mean()),
                      "brute_force": float(bf.mean()), "flights": int(len(base))}
-                for t, key in TWINS.items():
-                    u = pooled(t)
-                    c[key] = paired_ratio(u, base)
-                    c[f"{t}_over_bf"] = paired_ratio(u, bf)
-                    c[t] = float(u.mean())
+                nan = (float("nan"),) * 3
+                for t, key in TWINS.items():  # a twin not flown (--methods): no ratio
+                    u = pooled(t) if t in data[(p, lead, x, sz.regime_seeds[0])] else None
+                    c[key] = paired_ratio(u, base) if u is not None else nan
+                    c[f"{t}_over_bf"] = paired_ratio(u, bf) if u is not None else nan
+                    c[t] = float(u.mean()) if u is not None else float("nan")
                 cells[f"{lead:g},{x:g}"] = c
                 rows.append((p, lead, x, *c["ratio"], *c["proposed_over_bf"], *c["baseline_over_bf"], c["flights"],
                              *c["planned_ratio"], *c["proposed_planned_over_bf"]))
-        best = {key: max(cells.items(), key=lambda kv: kv[1][key][0]) for key in TWINS.values()}
+        best = {key: max(cells.items(), key=lambda kv: np.nan_to_num(kv[1][key][0], nan=-1.0)) for key in TWINS.values()}
         nums["panels"][p] = {"baseline": base_method, "x": xkey, "leads": list(sz.regime_leads), "xs": list(xs),
                              "cells": cells, "best": {"cell": best["ratio"][0], "ratio": best["ratio"][1]["ratio"]},
                              "best_planned": {"cell": best["planned_ratio"][0],
@@ -156,7 +159,8 @@ def section(nums: dict) -> str:
              "flown unchanged on the cell's delayed or noisy onboard view.", ""]
     for p, panel in nums["panels"].items():
         lab = LABELS[panel["baseline"]]
-        for t, key in ((t, k) for t, k in TWINS.items() if all(k in c for c in panel["cells"].values())):
+        for t, key in ((t, k) for t, k in TWINS.items()
+                       if all(k in c and c[k][0] == c[k][0] for c in panel["cells"].values())):
             lines += [f"**{LABELS[t]} / {lab}** (rows: announcement lead, s; columns: {XLABEL[panel['x']]}; paired "
                       "ratio of means [95% bootstrap over flights]; then G / G_bf of the twin and of the baseline)", "",
                       "| lead \\ " + panel["x"] + " | " + " | ".join(f"{x:g}" for x in panel["xs"]) + " |",
@@ -186,7 +190,7 @@ def draw(d: Path, size=None) -> Path:
 
     nums = json.loads((d / "numbers.json").read_text())
     rows = read_csv(d / "regime.csv")
-    twins = [(t, k) for t, k in TWINS.items() if k in rows[0]]
+    twins = [(t, k) for t, k in TWINS.items() if k in rows[0] and any(float(r[k]) == float(r[k]) for r in rows)]
     pl = plt()
     fig, axes = pl.subplots(len(twins), 2, figsize=(12.5, 5.0 * len(twins) + 0.4), layout="constrained",
                             squeeze=False)

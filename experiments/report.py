@@ -98,7 +98,7 @@ def _x(v) -> str:
 
 def _shift_claims(n: dict, dt: bool) -> list[Claim]:
     f2 = n.get("fig2_shift")
-    if not f2 or "ppo" not in f2:
+    if not f2 or not {"ppo", "proposed"} <= set(f2):
         return [Claim("less loss across a change", "85%", NA, "", ""),
                 Claim("drop PPO vs proposed", "40% vs 6%", NA, "", ""),
                 Claim("recovery PPO vs proposed", "30 vs 15", NA, "", "")]
@@ -133,7 +133,7 @@ def _shift_claims(n: dict, dt: bool) -> list[Claim]:
 
 def _intent_claims(n: dict, dt: bool) -> list[Claim]:
     f2b = n.get("fig2b_intent_shift")
-    if not f2b or "ppo" not in f2b:
+    if not f2b or not {"ppo", "proposed"} <= set(f2b):
         return []
     q, g = f2b["ppo"], f2b["proposed"]
     window = (f", proposed training on its most recent demonstrations only {_ci(f2b['proposed_window']['area_loss'])}"
@@ -219,7 +219,7 @@ def _cluster_claims(n: dict, dt: bool) -> list[Claim]:
 
 def _cdf_claims(n: dict, dt: bool) -> list[Claim]:
     f3 = n.get("fig3_cdf")
-    if not f3 or not {"ppo", "ppo_delayed", "ppo_erroneous"} <= set(f3["methods"]):
+    if not f3 or not {"ppo", "ppo_delayed", "ppo_erroneous", "proposed"} <= set(f3["methods"]):
         return [Claim("P(G > 0.8), proposed", "84%", NA, "", "")]
     m = f3["methods"]
     pd, pe, pp = (m[k]["p_ratio_gt_0.8"][0] for k in ("ppo_delayed", "ppo_erroneous", "proposed"))
@@ -251,8 +251,8 @@ def _cdf_claims(n: dict, dt: bool) -> list[Claim]:
 
 def _convergence_claims(n: dict, dt: bool) -> list[Claim]:
     f3, f4 = n.get("fig3_cdf"), n.get("fig4_convergence")
-    if not f4 or "ppo" not in f4:
-        return [Claim("mean utility proposed", "0.69", NA, "", "")]
+    if not f4 or not {"ppo", "proposed"} <= set(f4):
+        return [Claim("mean utility of the proposed method at convergence", "0.69", NA, "", "")]
     return [
         Claim("mean utility of the proposed method at convergence", "0.69", _ci(f4["proposed"]["final_utility"], d=3),
               "", "Held-out worlds; the same scale difference as for P(G > 0.8)" + (
@@ -273,8 +273,8 @@ def _reliability_claims(n: dict, dt: bool) -> list[Claim]:
     f3, f6 = n.get("fig3_cdf"), n.get("fig6_reliability")
     if f3 and "ppo_delayed" not in f3["methods"]:
         f3 = None
-    if not f6 or not {"ppo", "ppo_delayed"} <= set(f6["mean"]):
-        return [Claim("0.64 -> 0.25", "0.64 -> 0.25", NA, "", "")]
+    if not f6 or not {"ppo", "ppo_delayed", "proposed"} <= set(f6["mean"]):
+        return [Claim("proposed utility, 0% -> 100% clusters changed", "0.64 -> 0.25 (-61%)", NA, "", "")]
     mm, dg = f6["mean"], f6["degradation"]
     ks = list(mm["proposed"])
     bf0, bf1 = mm["brute_force"][ks[0]][0], mm["brute_force"][ks[-1]][0]
@@ -301,8 +301,8 @@ def _reliability_claims(n: dict, dt: bool) -> list[Claim]:
 
 def _scalability_claims(n: dict, dt: bool) -> list[Claim]:
     f7 = n.get("fig7_scalability")
-    if not f7 or "ppo" not in f7["growth"]:
-        return [Claim("2.36x", "2.36x", NA, "", "")]
+    if not f7 or not {"ppo", "proposed"} <= set(f7["growth"]):
+        return [Claim("convergence slowdown with more clusters, proposed (PPO)", "2.36x (46% more than PPO)", NA, "", "")]
     g = f7["growth"]
     return [Claim(f"convergence slowdown from {f7['from']} to {f7['to']} clusters, proposed (PPO)",
                   "2.36x (46% more than PPO)", f"{g['proposed']:.2f}x ({g['ppo']:.2f}x)" + (
@@ -400,6 +400,11 @@ def write(out: Path, header: str) -> Path:
     sset = _set_of(out)
     lines = ["# dronetwin: the paper's evaluation, reproduced through the live system", "", header, ""]
     lines += _relative(n)
+    if set(n) <= {"fleet"}:  # a fleet's run has none of the paper's figures: no claims table of "not run" rows
+        lines += [(out / "fleet" / "section.md").read_text(), ""] if "fleet" in n else []
+        path = out / "report.md"
+        path.write_text("\n".join(lines))
+        return path
     lines += [f"## The paper's numbers beside ours (scenario set {sset})", "",
              "Intervals are 95%: t over training seeds for means, bootstrap over flights for probabilities.",
              "",

@@ -139,7 +139,7 @@ def test_the_demo_runs_to_its_summary(tmp_path):
     the summary line, exit 0."""
     r = subprocess.run([sys.executable, "-m", "experiments.live", "--out", str(tmp_path / "live"), "--flights", "2",
                         "--historical", "8", "--warmup-epochs", "2", "--steps-per-epoch", "200", "--train-worlds",
-                        "32", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=400,
+                        "32", "--train-every", "100000", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=400,
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "summary: 2 flights" in r.stdout and "decisions from the twin" in r.stdout, r.stdout[-2000:]
@@ -218,7 +218,7 @@ def test_readme_hand_run_verbatim(user_dir):
     bg = _run_block(block, user_dir, environ, {})
     twin_out = _stop(bg)[0]
     flights = (user_dir / "runs" / "physical" / "flights.jsonl").read_text().splitlines()
-    assert len(flights) == 3
+    assert len(flights) == 2
     assert any('"twin": 0' not in f for f in flights), twin_out[-2000:]
     made = sorted(p.name for p in (user_dir / "runs" / "keys").iterdir())
     assert made == ["operator.key", "physical.key", "sensing.key", "twin.key"], made
@@ -309,8 +309,8 @@ def test_docs_live_fleet_commands_verbatim():
         assert demo.wait(300) == 0, "\n".join(lines[-30:])
         th.join(10)
         fs = flights()
-        assert len(fs) == 12 and sources(fs[-1], 1) == {"twin"}, [sorted(sources(f, 1)) for f in fs]
-        assert any(l.startswith("summary: 12 flights of 2 DBSs") for l in lines), lines[-5:]
+        assert len(fs) == 8 and sources(fs[-1], 1) == {"twin"}, [sorted(sources(f, 1)) for f in fs]
+        assert any(l.startswith("summary: 8 flights of 2 DBSs") for l in lines), lines[-5:]
     finally:
         if demo.poll() is None:
             demo.send_signal(signal.SIGTERM)

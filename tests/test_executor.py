@@ -69,21 +69,28 @@ def ray_cluster():
             p.wait()
 
 
+ONE_MODEL = ("--methods", "ppo,ppo_delayed")
+"""The fewest units that still prove identity: one PPO model trained, then each portion's live
+flights of the methods flying it (and brute force)."""
+
+
 def test_serial_local_and_a_ray_cluster_give_the_same_bytes(tmp_path):
-    """One small sweep (Fig. 6 at the quick size: four models, then fifteen live runs) three
-    times: every CSV and numbers.json is the same byte for byte."""
-    serial = _experiments(tmp_path / "serial", "--executor", "serial")
+    """One small sweep (Fig. 6 at the quick size for two methods: one model, then six live runs)
+    three times: every CSV and numbers.json is the same byte for byte."""
+    serial = _experiments(tmp_path / "serial", "--executor", "serial", *ONE_MODEL)
     assert serial.returncode == 0, serial.stderr[-3000:]
-    local = _experiments(tmp_path / "local", "--executor", "local", "--jobs", "2")
+    local = _experiments(tmp_path / "local", "--executor", "local", "--jobs", "2", *ONE_MODEL)
     assert local.returncode == 0, local.stderr[-3000:]
     assert "executor local: 2 worker processes" in local.stderr
     with ray_cluster() as (address, env):
-        on_ray = _experiments(tmp_path / "ray", "--executor", f"ray:{address}", env=env)
+        on_ray = _experiments(tmp_path / "ray", "--executor", f"ray:{address}", *ONE_MODEL, env=env)
     assert on_ray.returncode == 0, on_ray.stderr[-3000:]
     assert "(run_unit pid=" in on_ray.stderr  # the units' log lines came from Ray's workers
     want = _outputs(tmp_path / "serial")
     assert _outputs(tmp_path / "local") == want
     assert _outputs(tmp_path / "ray") == want
+    assert {r.split(",")[2] for r in want["flights.csv"].decode().splitlines()[1:]} == {"brute_force", "ppo",
+                                                                                       "ppo_delayed"}
 
 
 # units for the executor's own tests: module-level, so that worker processes import them

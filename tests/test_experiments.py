@@ -109,6 +109,17 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
     assert calls == [2, 1, 2]
 
 
+def test_methods_narrow_what_a_run_flies_and_brute_force_stays(tmp_path):
+    from experiments import common
+    from experiments.harness import ALL_METHODS, PAPER_METHODS
+
+    assert common.Context(common.SIZES["quick"], tmp_path / "a").chosen(ALL_METHODS) == ALL_METHODS
+    ctx = common.Context(common.SIZES["quick"], tmp_path / "b", methods=("proposed", "ppo"))
+    assert ctx.chosen(ALL_METHODS) == ("brute_force", "ppo", "proposed")
+    assert common.Context(common.SIZES["quick"], tmp_path / "c", methods=PAPER_METHODS).chosen(ALL_METHODS) == \
+        PAPER_METHODS
+
+
 def test_the_paper_s_perception_baselines_fly_the_full_knowledge_ppo_unchanged(tmp_path, monkeypatch):
     """The paper's PPO with delayed / erroneous perception is the PPO trained on the truth, the
     same policy file, deciding on the sensing link's delayed / noisy view; the proposed
@@ -293,9 +304,10 @@ def test_report_percentages():
 
 
 @pytest.mark.parametrize("args", [["fig9"], ["all", "--size", "huge"], ["all", "--quick", "--size", "full"],
-                                  ["fig3", "--clusters", "2"], ["fig5", "--quick", "--clusters", "3"],
+                                  ["fig3", "--clusters", "2"], ["fig5", "--quick", "--clusters", "4"],
                                   ["fig5", "--clusters", "2,x"], ["report", "--out", "/nonexistent/run"],
-                                  ["fig1", "--quick", "--reuse", str(ROOT / "docs")]])
+                                  ["fig1", "--quick", "--reuse", str(ROOT / "docs")],
+                                  ["fig6", "--quick", "--methods", "ppo,bogus"]])
 def test_bad_input_is_one_line_and_exit_2(args):
     p = subprocess.run([sys.executable, "-m", "experiments", *args], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2
@@ -360,13 +372,22 @@ def test_a_signal_keeps_the_interrupted_time_and_the_same_command_goes_on(tmp_pa
                 Path(f"/proc/{w}/status").read_text().lower()], "worker processes outlived the run"
 
 
-def test_fig5_parts_in_parallel_then_drawn(tmp_path):
-    """Two ``fig5 --clusters`` invocations on one run directory at the same time sweep their
-    cluster counts (no figure of their own) and both keep their wall time; a ``fig5`` without
-    it then trains and flies nothing, draws Figs. 5 and 7 and adds no time."""
-    out = tmp_path / "run"
+def _rows(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.longest
+def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
+    """Fig. 5's sweep first, as two ``fig5 --clusters`` invocations on the run directory at the
+    same time (each sweeps its cluster counts, draws no figure, keeps its wall time); then ``all``
+    draws Figs. 5 and 7 from the kept sweeps (training and flying nothing for them, adding no
+    time) and runs every other figure: every figure's files and the claims table."""
+    out = tmp_path / "quick"
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
     base = [sys.executable, "-m", "experiments", "fig5", "--quick", "--out", str(out)]
-    ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True) for c in ("2,6", "10")]
+    ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+          for c in ("2", "3")]
     try:
         errs = [p.communicate(timeout=400)[1] for p in ps]
     finally:
@@ -376,29 +397,16 @@ def test_fig5_parts_in_parallel_then_drawn(tmp_path):
                 p.wait()
     assert [p.returncode for p in ps] == [0, 0], errs
     assert not (out / "fig5_clusters").exists() and not (out / "report.md").exists()
-    walls = json.loads((out / "wall_times.json").read_text())
-    assert walls["fig5 (clusters 2,6)"] > 0 and walls["fig5 (clusters 10)"] > 0
-    p = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
-    assert "fig5 drawn in" in p.stderr and "from the kept sweeps of" in p.stderr
-    rows = _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")
-    assert sorted({int(r["clusters"]) for r in rows}) == [2, 6, 10]
-    assert json.loads((out / "wall_times.json").read_text()) == {**walls, "interrupted": {}}
-    assert "fig5 (clusters 10)" in (out / "report.md").read_text()
-
-
-def _rows(path: Path) -> list[dict]:
-    with open(path) as fh:
-        return list(csv.DictReader(fh))
-
-
-@pytest.mark.longest
-def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
-    out = tmp_path / "quick"
+    parts = json.loads((out / "wall_times.json").read_text())
+    assert parts["fig5 (clusters 2)"] > 0 and parts["fig5 (clusters 3)"] > 0
     p = subprocess.run([sys.executable, "-m", "experiments", "all", "--quick", "--out", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=840, env={**__import__("os").environ,
-                                                                          "OMP_NUM_THREADS": "1"})
+                       capture_output=True, text=True, timeout=840, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
+    assert "fig5 drawn in" in p.stderr and "from the kept sweeps of" in p.stderr
+    walls = json.loads((out / "wall_times.json").read_text())
+    assert "fig5" not in walls and {k: walls[k] for k in parts} == parts
+    assert sorted({int(r["clusters"]) for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}) == [2, 3]
+    assert "fig5 (clusters 3)" in (out / "report.md").read_text()
     report = (out / "report.md").read_text()
     assert report.index("## The paper's numbers beside ours") < report.index("## Fig. 1")
     for claim in ("85%", "2.5x", "137% / 62%", "84%", "0.69", "40% vs 6%", "30 vs 15", "0.64 -> 0.25", "2.36x",
@@ -476,7 +484,7 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
     reg = json.loads((out / "regime" / "numbers.json").read_text())
     assert reg["scenario"] == "scenarios/paper_dt.toml" and set(reg["panels"]) == {"delayed", "erroneous"}
     cells = _rows(out / "regime" / "regime.csv")
-    assert len(cells) == 2 * 1 + 2 * 1  # 2 leads x 1 contact period, 2 leads x 1 noise level (quick)
+    assert len(cells) == 1 + 1  # 1 lead x 1 contact period, 1 lead x 1 noise level (quick)
     assert all(float(r["ratio_lo"]) <= float(r["ratio"]) <= float(r["ratio_hi"]) for r in cells)
     assert (out / "regime" / "regime.png").is_file() and "Regime map" in (out / "report.md").read_text()
     flown = (out / "scenarios" / "regime_L120_P1800.toml").read_text()
@@ -488,7 +496,8 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
 
 
 COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium",
-             "medium_dt": ROOT / "docs" / "results" / "medium_dt", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet"}
+             "medium_dt": ROOT / "docs" / "results" / "medium_dt",
+             "medium_late": ROOT / "docs" / "results" / "medium_late", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet"}
 
 
 def _png_of(d: Path) -> Path:
@@ -540,7 +549,7 @@ def test_fig3_ratio_cdf_data_is_keyed_by_world():
 
 
 def test_every_figure_takes_each_method_s_look_from_the_one_style_table(tmp_path, monkeypatch):
-    """Drawn from the committed data, every legend entry of every figure that names a method has
+    """Drawn from the committed data of the newest runs, every legend entry of every figure that names a method has
     that method's colour, marker and line style from ``common.STYLE``; every line and band has a
     table colour (or the reference grey); and no figure module names a colour of its own."""
     import re
@@ -575,10 +584,11 @@ def test_every_figure_takes_each_method_s_look_from_the_one_style_table(tmp_path
         return real(fig, path, *a, **kw)
 
     monkeypatch.setattr(Figure, "savefig", inspect)
-    for size, src in COMMITTED.items():
+    # the newest runs draw every figure and every method (the redraw test draws them all)
+    for size, src in ((k, COMMITTED[k]) for k in ("medium_dt", "medium_late", "medium_fleet")):
         written, not_drawn = report.redraw(shutil.copytree(src, tmp_path / size))
         assert len(written) == sum((src / f / "numbers.json").is_file() for f in FIGS) and not not_drawn
-    assert set(seen) <= set(common.STYLE) and {"brute_force", "proposed", "ppo_current", "ppo_delayed_own"} <= set(seen)
+    assert set(seen) == set(common.STYLE)
     for m, looks in seen.items():
         assert {(c, mk) for _, c, mk in looks} == {(mc.to_hex(common.STYLE[m].color), common.STYLE[m].marker)}, m
     assert {c for _, c in lines} <= allowed, sorted({x for x in lines if x[1] not in allowed})
