@@ -25,7 +25,7 @@ given; a forged tick or ack is refused and counted, never waited for).
 While it waits, the master resends the tick every half second (a follower ignores a tick it
 has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
 A follower that joins mid-run (or restarts) takes what was sent before its first tick as never
-coming; the master re-bases its counts when an ack carries a new follower ``instance``, and a
+coming (its first step waits ``join_wait_s``, 2 s, for the payloads announced, then re-bases); the master re-bases its counts when an ack carries a new follower ``instance``, and a
 follower re-joins when a tick carries a new master ``instance`` (a restarted physical
 process: its steps start again at 1).  A tick older than the last one of the same master, or
 an ack for a step not yet announced, is refused as invalid.
@@ -65,15 +65,18 @@ def transmitted(links: Mapping[str, Any]) -> dict:
     return {k: l.count("transmitted_intact") for k, l in links.items()}
 
 
-def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, deadline: float) -> bool:
+def _wait_received(links: Mapping[str, Any], sent: Mapping[str, int], src: str, deadline: float,
+                   quiet: bool = False) -> bool:
     """Wait until each link has accepted ``sent[link]`` payloads from ``src`` (payloads of
-    other sources, e.g. a forger's, do not count)."""
+    other sources, e.g. a forger's, do not count).  ``quiet``: a shortfall is expected (a
+    join's first step): not logged."""
     while True:
         short = [k for k, n in sent.items() if k in links and links[k].received_from(src) < n]
         if not short:
             return True
         if time.monotonic() > deadline:
-            log.warning("lockstep: still missing payloads on %s after the wait limit", short)
+            if not quiet:
+                log.warning("lockstep: still missing payloads on %s after the wait limit", short)
             return False
         time.sleep(0.0002)
 
@@ -184,8 +187,15 @@ class LockstepFollower:
     def __init__(self, transport: Any, fleet: str, clock: Any, out_links: Mapping[str, Any],
                  in_links: Mapping[str, Any], on_step: Callable[[float], None], wait_s: float = 30.0,
                  endpoint: str = "follower", keyring: KeyRing | None = None, role: str = "twin",
-                 peer: str = "physical", on_rejoin: Callable[[str], None] | None = None) -> None:
+                 peer: str = "physical", on_rejoin: Callable[[str], None] | None = None,
+                 join_wait_s: float = 2.0) -> None:
+        """``join_wait_s``: after joining a run under way, the first step's wait for the
+        payloads its tick announces ends this soon (wall seconds; then ``wait_s``): the counts
+        taken at the join may include payloads sent before it that never come, and a re-base
+        need not wait the full limit to find that out."""
         self.transport, self.fleet, self.clock = transport, fleet, clock
+        self.join_wait_s = join_wait_s
+        self._settling = False
         self.out_links, self.in_links = dict(out_links), dict(in_links)
         self.on_step = on_step
         self.wait_s = wait_s
@@ -244,9 +254,12 @@ class LockstepFollower:
             return True
         if self._base is None:  # joined mid-run: what was sent before we listened never comes
             self._rebase(tick)
-            self._joined_mid_run = tick.n > 1
+            self._joined_mid_run = self._settling = tick.n > 1
         want = {k: int(v) - self._base.get(k, 0) for k, v in tick.sent.items()}
-        if not _wait_received(self.in_links, want, tick.src, time.monotonic() + self.wait_s) and self._joined_mid_run:
+        limit = min(self.join_wait_s, self.wait_s) if self._settling else self.wait_s
+        got = _wait_received(self.in_links, want, tick.src, time.monotonic() + limit, quiet=self._settling)
+        self._settling = False
+        if not got and self._joined_mid_run:
             # the base was taken while the master was not yet waiting for us, so payloads of
             # later steps were counted as if sent before the tick: wanting them again would
             # stall every step.  Take the base again, now that the master waits.

@@ -762,5 +762,11 @@ class Stamper:
         self._next = start
 
     def __call__(self, msg: Message, t: float | None = None) -> Message:
+        """A copy of ``msg`` with the header filled; its body, checked when ``msg`` was made,
+        is taken as it is (what ``dataclasses.replace`` would check again, ten times slower)."""
         seq, self._next = self._next, self._next + 1
-        return dataclasses.replace(msg, seq=seq, t=self.clock.now() if t is None else float(t), src=self.src)
+        out = object.__new__(type(msg))
+        fields = out.__dict__
+        fields.update(msg.__dict__)
+        fields["seq"], fields["t"], fields["src"] = seq, float(self.clock.now() if t is None else t), self.src
+        return out

@@ -86,8 +86,12 @@ def twin_plan(fleet, demos, b: int):
     return JointPlan(tuple(seqs), tuple(float(x) for x in u), float(u.sum()), 0)
 
 
-def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict]:
-    """Rows of independent onboard PPO: one policy per DBS trained alone, flown together."""
+def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int, steps: int | None = None,
+                    worlds: int | None = None) -> list[dict]:
+    """Rows of independent onboard PPO: one policy per DBS trained alone (``steps`` generator
+    steps per epoch and ``worlds`` training worlds; None: PPOConfig's), flown together."""
+    import dataclasses
+
     from experiments.harness import log
     from learning.ppo import PPOConfig, PPOTrainer
     from physical import fleet as F
@@ -96,7 +100,9 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int) -> list[dict
     t0 = time.monotonic()
     acts = []
     for d in range(fleet.size):
-        tr = PPOTrainer(small, PPOConfig(epochs=epochs), seed=0, dbs=d)
+        cfg = PPOConfig(epochs=epochs)
+        over = {k: v for k, v in (("steps_per_epoch", steps), ("train_worlds", worlds)) if v is not None}
+        tr = PPOTrainer(small, dataclasses.replace(cfg, **over), seed=0, dbs=d)
         for _ in range(epochs):
             tr.train_epoch()
         acts.append(F.acting(tr.policy_act))
@@ -132,6 +138,10 @@ def main(argv=None) -> int:
     ap.add_argument("--ppo-epochs", type=int, default=0, metavar="N",
                     help="also train an independent onboard PPO per DBS for N epochs and fly them together "
                          "(default 0: not)")
+    ap.add_argument("--ppo-steps", type=positive_int, default=None, metavar="N",
+                    help="--ppo-epochs: generator steps per PPO epoch (default: the paper's 4000)")
+    ap.add_argument("--ppo-worlds", type=positive_int, default=None, metavar="N",
+                    help="--ppo-epochs: synthetic training worlds (default 4096)")
     ap.add_argument("--out", default="results/fleet_planners", metavar="DIR",
                     help="output directory (default results/fleet_planners)")
     args = ap.parse_args(argv)
@@ -158,7 +168,7 @@ def main(argv=None) -> int:
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
         if args.ppo_epochs:
-            rows += independent_ppo(sc, n, fleet, seeds, args.ppo_epochs)
+            rows += independent_ppo(sc, n, fleet, seeds, args.ppo_epochs, args.ppo_steps, args.ppo_worlds)
         shown_demos = demonstrations(sc, n, args.demos)
         for b in progress_bar(range(len(seeds)), desc=f"{n} clusters", unit="world"):
             for name, solve in (("exact", F.solve_joint), ("independent", F.solve_independent),

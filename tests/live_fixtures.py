@@ -104,7 +104,7 @@ class Proc:
 def twin(scenario: Path, state: Path, port: int, environ: dict, *extra: str) -> Proc:
     return Proc(["twin.cli", "--scenario", str(scenario), "--state", str(state), "--connect",
                  f"tcp/127.0.0.1:{port}", "--steps-per-epoch", "300", "--train-worlds", "64", "--warmup-epochs", "4",
-                 "--min-demos", "4", "--train-every", "1800", *extra], environ)
+                 "--min-demos", "4", "--train-every", "3600", *extra], environ)
 
 
 def physical(scenario: Path, out: Path, port: int, environ: dict, flights: int, *extra: str) -> Proc:

@@ -237,7 +237,7 @@ def test_the_planner_comparison_runs_and_refuses_bad_input(tmp_path):
     import sys
 
     p = subprocess.run([sys.executable, "-m", "experiments.fleet_planners", "--worlds", "2", "--clusters", "3",
-                        "--ppo-epochs", "1", "--demos", "10", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                        "--ppo-epochs", "1", "--ppo-steps", "300", "--ppo-worlds", "64", "--demos", "10", "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
     rows = list(csv.DictReader(open(tmp_path / "planners.csv")))

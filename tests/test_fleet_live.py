@@ -358,15 +358,18 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
 
         share = PLAN_SHARE * sc.live.actuation_timeout_s
         monkeypatch.setattr(tw, "clock", RealtimeClock(time_scale=60.0, start=5100.0))
+        # the deadline is read from the clock during the call: bounded by the times around it
         t0 = time.monotonic()
         tw._planned(0, tw.learners[0], at(100.0))  # no report of the flight yet: the share from now
-        assert share / 60.0 - 0.05 <= deadlines[-1] - t0 <= share / 60.0 + 0.01
+        t1 = time.monotonic()
+        assert t0 + share / 60.0 - 0.05 <= deadlines[-1] <= t1 + share / 60.0 + 0.01
         tw._on_report("k", RequestReport(cluster=0, users=[], request_times=[], sizes_bits=[], flight=0, t_local=50.0,
                                          t=5050.0))  # flight 0 launched at 5000 s
         for began, left in ((100.0, share), (100.0 - share / 2, share / 2), (100.0 - 2 * share, 0.0)):
             t0 = time.monotonic()
             tw._planned(0, tw.learners[0], at(began))
-            assert left / 60.0 - 0.05 <= deadlines[-1] - t0 <= left / 60.0 + 0.01, (began, deadlines[-1] - t0)
+            t1 = time.monotonic()
+            assert t0 + left / 60.0 - 0.05 <= deadlines[-1] <= t1 + left / 60.0 + 0.01, (began, deadlines[-1] - t0)
         # sent home, then on (the home answer never arrived): done, then not
         tw._heading.pop((0, 1))
         monkeypatch.setattr(tw, "_planned", lambda f, L, t: 0 if t.step == 3 else 3)

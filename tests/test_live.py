@@ -127,7 +127,7 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
     port = free_port()
     e = env()
     state = tmp_path / "twin"
-    tw = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
+    tw = twin(sc, state, port, e, "--checkpoint-every", "2")
     # far more flights than the test will see: without the twin, lockstep flights go by in a tenth of a
     # second each, and a loaded machine may take a minute to restart the twin
     ph = physical(sc, tmp_path / "phys", port, e, 100_000)
@@ -141,7 +141,7 @@ def test_kill_twin_then_restart_reloads_everything_and_kill_physical(tmp_path):
         assert n_stored >= 12
         n_seen = len(ph.lines)
         ph.wait_for("flight ", start=n_seen, timeout=400)  # flying on without the twin
-        tw2 = twin(sc, state, port, e, "--train-every", "150", "--checkpoint-every", "2")
+        tw2 = twin(sc, state, port, e, "--checkpoint-every", "2")
         line = tw2.wait_for("stored demonstrations reloaded", timeout=120)
         assert int(line.split("twin: ")[1].split()[0]) == n_stored  # every stored one, no more, no less
         tw2.wait_for("restored checkpoint at epoch", timeout=5)
