@@ -130,9 +130,9 @@ class Size:
 
 
 SIZES = {
-    "quick": Size("quick", seeds=(0,), ppo=TrainSpec(epochs=3, steps_per_epoch=600, train_worlds=64, eval_every=1,
+    "quick": Size("quick", seeds=(0,), ppo=TrainSpec(epochs=3, steps_per_epoch=300, train_worlds=64, eval_every=1,
                                                        eval_seeds=20),
-                  twin_epochs=3, twin_steps=600, twin_worlds=64, historical=16, eval_every=1, eval_seeds=20,
+                  twin_epochs=3, twin_steps=300, twin_worlds=64, historical=16, eval_every=1, eval_seeds=20,
                   cdf_flights=3, flights=1, shift_pre=2, shift_post=2, shift_demos=16, clusters=(2, 3),
                   cluster_flights=1, live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=2, sweep_demos=16,
                   portions=(0.0, 1.0), delays=(900.0,), noises=(2.0,), air_losses=(1.0,),

@@ -168,8 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="historical expert flights first (default 64)")
     ap.add_argument("--warmup-epochs", type=nonneg_int, default=60, metavar="N",
                     help="twin: GAIL epochs before the first actuation (default 60)")
-    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
-                    help="twin: scenario seconds between later epochs (default 600)")
+    ap.add_argument("--train-every", type=positive_float, default=3600.0, metavar="S",
+                    help="twin: scenario seconds between later epochs (default 3600: about one a flight, so the "
+                         "demo ends in about two minutes; the twin's own default is 600)")
     ap.add_argument("--steps-per-epoch", type=positive_int, default=1000, metavar="N",
                     help="twin: generator steps per epoch (default 1000)")
     ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",

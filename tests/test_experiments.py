@@ -477,7 +477,7 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
         return subprocess.run([sys.executable, "-m", "experiments", *args, "--quick", "--out", str(out)], cwd=ROOT,
                               capture_output=True, text=True, timeout=timeout, env=env)
 
-    p = run("fig1", "regime", "--scenario", "paper_dt")
+    p = run("fig1", "regime", "--scenario", "paper_dt", "--methods", "paper")  # the paper's five: one PPO
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads((out / "run.json").read_text()) == {"scenario": "paper_dt"}
     assert json.loads((out / "fig1_trajectory" / "numbers.json").read_text())["scenario"] == "scenarios/paper_dt.toml"
