@@ -11,8 +11,9 @@ clusters; fig8 utility vs link faults (`sensing` delay, noise, `air` loss); regi
 where the twin pays off (proposed over PPO delayed / erroneous vs the onboard view's staleness,
 the noise and the announcement lead); fleet a fleet of 1..4 DBSs over shared users, live (the
 joint plan, independent onboard PPO, the twin with and without its coordination and planning on the intents it inferred; not in all).  Sizes: quick (a
-few minutes, numbers not meaningful), medium (about 1.5 h), full (the default: about 5 h of
-figure time on two cores).  Each figure's units of work (a model of one training seed, one
+few minutes, numbers not meaningful), medium (about 3.5 h on two cores with every method: the
+late set's Figs. 1-4, 6 and 8 took 2 h), full (the default: 5 h of figure time when it flew five
+methods; about twice that with all nine).  Each figure's units of work (a model of one training seed, one
 method's live flights at one point) run on ``--executor``: by default one worker process per
 core; the same seeds give the same results on any executor.
 
