@@ -25,7 +25,8 @@ given; a forged tick or ack is refused and counted, never waited for).
 While it waits, the master resends the tick every half second (a follower ignores a tick it
 has handled, repeating its ack), so a follower that joins or restarts mid-wait picks it up.
 A follower that joins mid-run (or restarts) takes what was sent before its first tick as never
-coming (its first step waits ``join_wait_s``, 2 s, for the payloads announced, then re-bases); the master re-bases its counts when an ack carries a new follower ``instance``, and a
+coming (its first step waits ``join_wait_s``, 2 s, for the payloads announced, then re-bases);
+the master re-bases its counts when an ack carries a new follower ``instance``, and a
 follower re-joins when a tick carries a new master ``instance`` (a restarted physical
 process: its steps start again at 1).  A tick older than the last one of the same master, or
 an ack for a step not yet announced, is refused as invalid.
