@@ -2,7 +2,7 @@
 run), and writing CSV / PNG / report sections.
 
 Sizes: ``quick`` (the smoke test of the pipeline: one training seed, tiny models, a few flights
-per point, about a minute on two cores; its numbers mean nothing), ``medium`` (what fits an
+per point, about two minutes on two cores; its numbers mean nothing), ``medium`` (what fits an
 hour on two cores) and ``full`` (the paper's sizes where the text gives them).  Every number
 in a report is measured in that run; the report says which size produced it.
 """

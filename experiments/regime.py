@@ -123,12 +123,15 @@ def run(ctx: Context) -> dict:
                 base, bf = pooled(base_method), pooled("brute_force")
                 c = {"baseline_over_bf": paired_ratio(base, bf), "baseline": float(base.mean()),
                      "brute_force": float(bf.mean()), "flights": int(len(base))}
-                nan = (float("nan"),) * 3
-                for t, key in TWINS.items():  # a twin not flown (--methods): no ratio
-                    u = pooled(t) if t in data[(p, lead, x, sz.regime_seeds[0])] else None
-                    c[key] = paired_ratio(u, base) if u is not None else nan
-                    c[f"{t}_over_bf"] = paired_ratio(u, bf) if u is not None else nan
-                    c[t] = float(u.mean()) if u is not None else float("nan")
+                for t, key in TWINS.items():
+                    if t not in data[(p, lead, x, sz.regime_seeds[0])]:  # a twin not flown (--methods): no ratio
+                        c[key] = c[f"{t}_over_bf"] = (float("nan"),) * 3
+                        c[t] = float("nan")
+                        continue
+                    u = pooled(t)
+                    c[key] = paired_ratio(u, base)
+                    c[f"{t}_over_bf"] = paired_ratio(u, bf)
+                    c[t] = float(u.mean())
                 cells[f"{lead:g},{x:g}"] = c
                 rows.append((p, lead, x, *c["ratio"], *c["proposed_over_bf"], *c["baseline_over_bf"], c["flights"],
                              *c["planned_ratio"], *c["proposed_planned_over_bf"]))

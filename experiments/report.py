@@ -400,12 +400,20 @@ def write(out: Path, header: str) -> Path:
     sset = _set_of(out)
     lines = ["# dronetwin: the paper's evaluation, reproduced through the live system", "", header, ""]
     lines += _relative(n)
-    if set(n) <= {"fleet"}:  # a fleet's run has none of the paper's figures: no claims table of "not run" rows
-        lines += [(out / "fleet" / "section.md").read_text(), ""] if "fleet" in n else []
-        path = out / "report.md"
-        path.write_text("\n".join(lines))
-        return path
-    lines += [f"## The paper's numbers beside ours (scenario set {sset})", "",
+    if not set(n) <= {"fleet"}:  # a fleet's run has none of the paper's figures: no claims table of "not run" rows
+        lines += _claims_section(n, sset)
+    for name in ORDER:
+        p = out / name / "section.md"
+        if p.is_file():
+            lines += [p.read_text(), ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _claims_section(n: dict, sset: str) -> list[str]:
+    """The claims table with its heading and terms."""
+    lines = [f"## The paper's numbers beside ours (scenario set {sset})", "",
              "Intervals are 95%: t over training seeds for means, bootstrap over flights for probabilities.",
              "",
              "Terms: G (or U) is a flight's utility, eq. (7) normalised to [0, 1]: sum_k w_k served_k / sum_k w_k "
@@ -419,15 +427,7 @@ def write(out: Path, header: str) -> Path:
              "retrained on those views (train as you fly), a PPO on a perfect current link, and the twin planning on "
              "the intent it inferred. The proposed method is the DBS (drone base station) following the twin's "
              "actuations over the `air` link. An epoch is one update round of a trainer.", ""]
-    lines += claims_table(claims(n, sset))
-    lines.append("")
-    for name in ORDER:
-        p = out / name / "section.md"
-        if p.is_file():
-            lines += [p.read_text(), ""]
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
+    return lines + claims_table(claims(n, sset)) + [""]
 
 
 def drawers() -> dict:
