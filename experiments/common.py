@@ -273,7 +273,7 @@ class Context:
             """The twin's policy on the held-out worlds, seen as the twin sees (the backhaul,
             and its forecast with the pattern it has learned so far)."""
             from learning.vec_env import Perception
-            from physical.process import link_spec
+            from physical.endpoint import link_spec
 
             seen = Perception.through(sc_phys, link_spec(sc_phys, "backhaul", "up"), forecast=tw.mirror.pattern)
             return float(evaluate_act(tw.trainer.policy_act, eval_pool(sc_phys, sz.eval_seeds, seen)).mean())

@@ -15,7 +15,7 @@ Methods, on the same worlds per fleet size and seed:
 ``ppo_delayed``    the same on the scenario's delayed ``sensing`` link (each PPO trained on that view)
 ``twin``           the twin in the loop: one GAIL learner per DBS from that DBS's demonstrations
                    only, actuating each DBS on its own air link, on the joint mirrored state:
-                   what the others served out of its state (:meth:`twin.process.TwinProcess.taken`),
+                   what the others served out of its state (:meth:`twin.coordinator.Coordinator.taken`),
                    the cluster another reaches first out of its mask (``claimed``)
 ``twin_alone``     the same learners, without that coordination (``twin --no-coordinate``)
 ``twin_planned``   the same twin coordinating by planning (``twin --coordinate planned``,
@@ -129,7 +129,7 @@ def live_unit(ctx: Context, call: dict) -> dict:
     if method.startswith("twin"):
         twin = TwinOptions(steps_per_epoch=200, train_worlds=16, warmup_epochs=0, max_epochs=int(call["twin"]["epochs"]),
                            min_demos=1, seed=seed, restore_fleet=Path(call["twin"]["state"]),
-                           coordination=COORDINATION[method])
+                           coordinate=COORDINATION[method])
     r = run_method(AS[method], scenario(ctx, n), ctx.out / "live" / NAME / f"n{n}" / f"s{seed}" / method,
                    ctx.size.flights, ppo_policy=policies if n > 1 else policies[0], twin=twin,
                    extra_tables={"live": {"world_seed_offset": 4_000_000 + 100_000 * seed}})

@@ -55,6 +55,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from twin import options as twin_options
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -256,23 +258,16 @@ def twin_view(scenario: str | Path, ckpt_dir: str | Path):
 
 # ---------------------------------------------------------------------------- the live run
 @dataclass
-class TwinOptions:
-    """How the twin is run in a live experiment."""
+class TwinOptions(twin_options.TwinOptions):
+    """How the twin is run in a live experiment: the twin's own options
+    (:class:`twin.options.TwinOptions`, their defaults) with the experiments' choices laid over
+    them, and the checkpoints it starts from."""
 
-    steps_per_epoch: int = 4000
-    train_worlds: int = 4096
     warmup_epochs: int = 60
     train_every_s: float = 1e9  # after warmup: no further training (a fixed policy per run)
-    epochs_per_train: int = 1
-    min_demos: int = 8
-    max_epochs: int | None = None
-    seed: int = 0
-    reward: str = "positive"  # GAIL reward, as the twin CLI's default (docs/learning.md)
     checkpoint_every: int = 10**9
     restore_from: Path | None = None  # a trainer checkpoint directory copied to STATE/ckpt
     restore_fleet: Path | None = None  # a fleet twin's state directory: its dbs<d>/ckpt copied, one per DBS flown
-    coordination: str = "mirrored"  # a fleet: one of twin.fleet.COORDINATION (twin --coordinate), docs/learning.md
-    policy: str = "gail"  # how the twin decides: one of twin.fleet.POLICIES (twin --policy), docs/learning.md
 
 
 @dataclass
@@ -343,7 +338,6 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
     res = LiveResult([], 0.0, out=out)
     try:
         if twin is not None:
-            from learning.gail import GAILConfig
             from twin.process import TwinProcess
 
             watch_liveliness(tp, liveliness(sc_phys.scenario.fleet, "twin"),
@@ -356,15 +350,9 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
                 for d in range(n):
                     shutil.copytree(Path(twin.restore_fleet) / f"dbs{d}" / "ckpt",
                                     state / (f"dbs{d}" if n > 1 else "") / "ckpt")
-            cfg = GAILConfig(reward=twin.reward)
-            cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, steps_per_epoch=twin.steps_per_epoch,
-                                                                   train_worlds=twin.train_worlds))
             tt = ZenohTransport(zenoh_config(connect=[ep], mode="peer"), name="twin")
-            tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), state, lockstep=True, config=cfg,
-                             seed=twin.seed, min_demos=twin.min_demos, epochs_per_train=twin.epochs_per_train,
-                             train_every_s=twin.train_every_s, checkpoint_every=twin.checkpoint_every,
-                             max_epochs=twin.max_epochs, warmup_epochs=twin.warmup_epochs, echo=echo,
-                             coordinate=twin.coordination, policy=twin.policy)
+            tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), state, lockstep=True, options=twin,
+                             echo=echo)
             if on_twin is not None:
                 on_twin(tw)
             if twin.warmup_epochs > 0 and twin.max_epochs:  # every learner's epochs (one per DBS)

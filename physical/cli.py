@@ -54,7 +54,7 @@ def open_session_tap(args: argparse.Namespace, sc, transport, ring, source: str)
         return None
     from bridge.record import SessionTap
 
-    from .process import limits_of
+    from .endpoint import limits_of
     from .world import cluster_sites
 
     tap = SessionTap(transport, sc.scenario.fleet, record=args.record, view=args.view, sites=cluster_sites(sc),
@@ -97,7 +97,7 @@ def _check(sc, seed, keys_dir) -> int:
     print(sc.summary())
     from bridge.errors import ConfigError
 
-    from .process import key_source, keyring
+    from .endpoint import key_source, keyring
     from .world import make_world
 
     seed = sc.scenario.seed if seed is None else seed
@@ -139,12 +139,13 @@ def main(argv=None) -> int:
                 print(f"physical: error: --onboard {e}", file=sys.stderr)
                 return 2
         args.onboard = args.onboard[0] if len(args.onboard) == 1 else args.onboard
-    from .process import PeerError, PhysicalProcess, StartError, open_endpoint
+    from .endpoint import PeerError, StartError, open_session
+    from .process import PhysicalProcess
 
     if not check_record_path("physical", args.record):
         return 2
     try:
-        sc, transport, endpoints, clock, ring = open_endpoint(
+        sc, transport, endpoints, clock, ring = open_session(
             "physical", args.scenario, "physical", args.listen, args.connect, mode=args.mode, default_mode="router",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, echo=lambda s: print(s, flush=True))

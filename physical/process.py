@@ -39,15 +39,15 @@ from typing import Any, Callable
 import numpy as np
 
 from bridge import keys
-from bridge.auth import ActuationRules, KeyRing, load_key
-from bridge.control import ControlAgent
+from bridge.auth import ActuationRules, KeyRing
 from bridge.link import FaultyLink
-from bridge.lockstep import LockstepMaster, TimeAnnouncer, link_id
-from bridge.messages import Demonstration, Limits, RequestReport, Stamper, Telemetry, WindReport
-from bridge.presence import Presence
+from bridge.lockstep import link_id
+from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport
 
 from .core import Batch
 from .dbs import Flight, OnboardController, expert_flight
+from .endpoint import Endpoint, link_spec, own_dbs
+from .fleet import member, seen_by
 from .perception import Perception
 from .scenario import Scenario
 from .world import View, make_world
@@ -55,150 +55,17 @@ from .world import View, make_world
 log = logging.getLogger("physical")
 
 
-def link_spec(sc: Scenario, name: str, direction: str):
-    """The scenario's spec of a link direction; a fleet member's air link (``air.<id>``) has
-    its own (``[links."air.<id>"]``, laid over ``[links.air]``) where the scenario gives one,
-    else the ``[links.air]`` one."""
-    return (sc.links.get(name) or sc.links.get(keys.family(name), {})).get(direction)
-
-
-class StartError(Exception):
-    """A process cannot start: bad scenario, key or zenoh config (one line, exit code 2)."""
-
-
-def open_endpoint(prog: str, scenario_path: str, role: str, listen: list, connect: list,
-                  mode: str | None = None, default_mode: str = "router", config_file: str | None = None,
-                  cfg: list | None = None, clock: str = "lockstep", time_scale: float | None = None,
-                  keys_dir: str | None = None, connect_wait_s: float = 60.0,
-                  default: str | None = None, echo: Callable[[str], None] | None = None):
-    """Load the scenario in ``role``, check the authentication key, open the zenoh session,
-    make the clock (``lockstep``: a ManualClock; ``realtime``: a RealtimeClock at
-    ``time_scale`` or the scenario's ``live.time_scale``).
-
-    zenoh: explicit ``mode`` / ``listen`` / ``connect`` / ``cfg`` win over the user's
-    ``config_file``, which wins over the project's defaults (``default_mode``; a router
-    listens on ``default`` (:func:`bridge.transport.default_endpoint`), a peer or client
-    connects to it, and waits up to
-    ``connect_wait_s`` wall seconds for it).
-
-    Returns (scenario, transport, endpoints, clock, keyring); raises :class:`StartError` with a
-    one-line message naming the file and key (bad input), or :class:`PeerError` when the
-    endpoint to connect to never answers."""
-    from bridge.errors import BridgeError, ConfigError
-    from bridge.transport import ZenohTransport, default_endpoint, effective, parse_cfg, zenoh_config
-
-    from .scenario import ScenarioError, load
-
-    default = default or default_endpoint()
-
-    try:
-        sc = load(scenario_path, role=role)
-    except ScenarioError as e:
-        raise StartError(f"{prog}: error: {e}") from None
-    try:
-        key = keyring(sc, keys_dir, role)
-    except ConfigError as e:
-        raise StartError(f"{prog}: error: {key_source(sc, keys_dir)}: {e}") from None
-    try:
-        overrides = parse_cfg(cfg or [])
-        probe = zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file, default_mode=default_mode,
-                             overrides=overrides)
-        eff_mode = effective(probe, "mode")
-        defaults: dict = {}
-        if eff_mode == "router":
-            defaults["listen/endpoints"] = [] if (connect or effective(probe, "connect/endpoints")) else [default]
-        else:
-            defaults["connect/endpoints"] = [] if listen else [default]
-            defaults["connect/timeout_ms"] = int(connect_wait_s * 1000)
-            defaults["connect/exit_on_failure"] = True
-        conf = zenoh_config(listen=listen, connect=connect, mode=mode, file=config_file, default_mode=default_mode,
-                            overrides=overrides, defaults=defaults)
-    except ConfigError as e:
-        raise StartError(f"{prog}: error: {e}") from None
-    shown = effective(conf, "listen/endpoints" if eff_mode == "router" else "connect/endpoints") or []
-    shown = shown if isinstance(shown, list) else []
-    if eff_mode != "router" and shown and echo is not None:
-        echo(f"{prog}: connecting to {', '.join(shown)} (waiting up to {connect_wait_s:g} s)")
-    try:
-        transport = ZenohTransport(conf, name=prog)
-    except BridgeError as e:
-        if eff_mode != "router" and shown:
-            raise PeerError(f"{prog}: nothing answered at {', '.join(shown)} within {connect_wait_s:g} s: start the "
-                            f"physical process first (physical --scenario ... --listen {shown[0]}), or pass "
-                            f"--connect ENDPOINT") from None
-        raise StartError(f"{prog}: error: {e}") from None
-    from bridge.clock import ManualClock, RealtimeClock
-
-    clk = ManualClock() if clock == "lockstep" else RealtimeClock(time_scale or sc.live.time_scale)
-    return sc, transport, shown, clk, key
-
-
-class PeerError(Exception):
-    """A process cannot reach its peer (one line, exit code 1)."""
-
-
-def key_source(sc: Scenario, keys_dir: str | None = None) -> str:
-    """Where the authentication keys come from, for messages."""
-    if keys_dir:
-        return f"--keys {keys_dir}"
-    if sc.live.auth_key_file:
-        return f"{sc.path}: live.auth_key_file"
-    return f"{sc.path}: live.auth_key_env ({sc.live.auth_key_env})"
-
-
-#: the key ids each process needs: its own to sign, and those of the roles it hears from
-ROLE_KEYS = {"physical": ("physical", "sensing", "twin", "operator"), "twin": ("twin", "physical", "operator")}
-
-
-def keyring(sc: Scenario, keys_dir: str | None = None, role: str = "physical") -> KeyRing:
-    """The process's keys: ``--keys DIR`` (one file per role, made by ``bridge keys new``), else
-    every role's key derived from the scenario's single secret (``live.auth_key_file``,
-    relative to the scenario, else the variable ``live.auth_key_env``).  Raises ConfigError
-    naming what is missing."""
-    lv = sc.live
-    if keys_dir:
-        ring = KeyRing.from_dir(keys_dir)
-    elif lv.auth_key_file:
-        ring = KeyRing.from_secret(load_key(path=str(Path(sc.path).parent / lv.auth_key_file)))
-    else:
-        ring = KeyRing.from_secret(load_key(env=lv.auth_key_env))
-    return ring.require(ROLE_KEYS[role])
-
-
-def limits_of(sc: Scenario) -> Limits:
-    """The ranges received messages are held to, from the scenario."""
-    from .observation import obs_dim
-
-    C = sc.clusters.count
-    return Limits(n_clusters=C, n_users=sc.users.count, obs_dim=obs_dim(C), n_stations=sc.wind.grid ** 2,
-                  area_m=sc.area.size_m, n_dbs=sc.fleet.size)
-
-
-def own_dbs(d: int) -> Callable[[Any], bool]:
-    """The rule of DBS d's keys (``dronetwin/<fleet>/dbs/<d>/...``): a message there names DBS d."""
-    return lambda msg: getattr(msg, "dbs", d) == d
-
-
 class Member:
     """One DBS of the fleet as a process sees it: its id, its air link (``air``, or ``air.<id>``
     in a fleet: :func:`bridge.keys.air_link`) and where it flies from (origin, battery;
     :func:`physical.fleet.member`)."""
 
-    def __init__(self, sc: Scenario, d: int, make_link: Callable[[str, str, int], FaultyLink], first: int):
-        """``make_link(name, direction, seed index)``; DBS d's links take indices ``first``,
-        ``first + 1`` (plus 1000 d, so no two DBSs draw the same faults)."""
-        from .fleet import member
-
-        self.id = d
+    def __init__(self, sc: Scenario, d: int, up: FaultyLink, down: FaultyLink):
+        self.id, self.up, self.down = d, up, down
         self.origin, self.battery_j, self.weights = member(sc, d)
-        name = keys.air_link(d, sc.fleet.size)
-        self.up = make_link(name, "up", first + 1000 * d)
-        self.down = make_link(name, "down", first + 1 + 1000 * d)
 
     def seen(self, batch):
         """``batch`` as this DBS flies it (its origin as node 0, its battery)."""
-        from .fleet import seen_by
-
         return seen_by(batch, self.origin, self.battery_j)
 
 
@@ -209,7 +76,8 @@ class PhysicalProcess:
                  lockstep: bool = True, twin_present: Callable[[], bool] | None = None,
                  flights: int | None = None, historical: int | None = None, echo: Callable[[str], None] = print,
                  keys_: KeyRing | None = None, on_twin: Callable[[bool, str], None] | None = None):
-        """``keys_``: the process's KeyRing (default: :func:`keyring` of the scenario).  The twin
+        """``keys_``: the process's KeyRing (default: :func:`physical.endpoint.keyring` of the
+        scenario; its links, control, presence and clock sync: :class:`physical.endpoint.Endpoint`).  The twin
         counts as present through :attr:`presence` (authenticated hellos), unless a
         ``twin_present`` function is given.  ``on_twin(alive, instance)``: the twin came or went."""
         if sc.intent is None:
@@ -221,21 +89,10 @@ class PhysicalProcess:
         self.echo = echo
         self.n_flights = sc.live.flights if flights is None else flights
         self.n_hist = sc.live.historical_flights if historical is None else historical
-        ring = keys_ if keys_ is not None else keyring(sc)
-        limits = limits_of(sc)
-        s = sc.scenario.seed
-        mk = lambda name, d, i, sign: FaultyLink(name, d, link_spec(sc, name, d), clock,  # noqa: E731
-                                                 rng_seed=s * 16 + i, transport=transport, endpoint="physical",
-                                                 keys=ring, sign=sign, limits=limits)
-        self.sense = mk("sensing", "up", 1, "sensing")  # the sensors to the DBSs' own perception
-        self.back = mk("backhaul", "up", 2, "physical")
-        # each DBS's air link: telemetry and demonstrations up, the twin's actuations down (received)
-        self.members = [Member(sc, d, lambda n, di, i: mk(n, di, i, "physical" if di == "up" else None), 3)
-                        for d in range(sc.fleet.size)]
+        self.endpoint = ep = Endpoint(sc, transport, clock, "physical", keys_)
+        self.sense, self.back, self.links, self.control = ep.sense, ep.back, ep.links, ep.control
+        self.members = [Member(sc, d, up, down) for d, (up, down) in enumerate(ep.air)]
         self.air_up, self.air_down = self.members[0].up, self.members[0].down
-        self.links = [self.sense, self.back] + [l for m in self.members for l in (m.up, m.down)]
-        self.control = ControlAgent(transport, self.fleet, self.links, endpoint="physical", clock=clock, alive=False,
-                                    keyring=ring)
         self.stamp = Stamper("physical", clock, start=time.time_ns() // 1000)  # above a previous run's numbers
         self.perception = Perception(sc)
         # each DBS's onboard controller: ``onboard`` for all, or a list with one per DBS
@@ -253,22 +110,10 @@ class PhysicalProcess:
             m.verifier = ActuationRules(clock, max_age=sc.live.actuation_max_age_s, gate=m.down.gate)
             m.down.subscribe(keys.actuation(self.fleet, m.id), self._on_actuation(m), accept=("twin",),
                              rule=own_dbs(m.id))
-        self.presence = Presence(transport, self.fleet, "physical", "twin", clock,
-                                 "lockstep" if lockstep else "realtime", ring, on_change=on_twin,
-                                 on_mismatch=lambda text: echo(f"physical: {text}"))
-        self.control.add_gate("hello", self.presence.gate)
+        self.presence = ep.greet(lockstep, on_change=on_twin, on_mismatch=lambda text: echo(f"physical: {text}"))
         self._twin_present = twin_present or self.presence.present
-        self.lockstep = self.announcer = None
-        if lockstep:
-            self.lockstep = LockstepMaster(transport, self.fleet, clock,
-                                           out_links={link_id(l): l for l in [self.back] + [m.up for m in self.members]},
-                                           in_links={link_id(m.down): m.down for m in self.members},
-                                           present=self._twin_present, endpoint="physical",
-                                           on_slow=lambda text: echo(f"physical: {text}"), keyring=ring,
-                                           role="physical", peer="twin")
-            self.control.add_gate("clock", self.lockstep.gate)
-        else:
-            self.announcer = TimeAnnouncer(transport, self.fleet, clock, "physical", ring)
+        ep.lead(lockstep, self._twin_present, on_slow=lambda text: echo(f"physical: {text}"))
+        self.lockstep, self.announcer = ep.lockstep, ep.announcer
         self.summaries: list[dict] = []
 
     # ------------------------------------------------------------------ receiving
@@ -576,9 +421,4 @@ class PhysicalProcess:
         return s
 
     def close(self) -> None:
-        self.presence.close()
-        if self.lockstep is not None:
-            self.lockstep.close()
-        self.control.close()
-        for l in self.links:
-            l.close()
+        self.endpoint.close()

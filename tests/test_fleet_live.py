@@ -186,30 +186,30 @@ def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkey
                               arrive - 50.0, arrive + 5000.0], sizes_bits=[1e6] * 3, flight=0, t_local=0.0))
         t1 = tel(1, 1, 3, arrive + 60.0)  # it reports its arrival at cluster 2 (node 3)
         tw._on_telemetry(tw.learners[1])("k", t1)  # the launch telemetry comes late: nothing reckoned yet
-        assert tw.taken(0, 0) == set()
+        assert tw.coordinator.taken(0, 0) == set()
         tw._on_telemetry(tw.learners[1])("k", t0)
-        assert tw.taken(0, 0) == {(2, 10), (2, 11)} and tw.taken(0, 1) == set()  # not DBS 1's own
+        assert tw.coordinator.taken(0, 0) == {(2, 10), (2, 11)} and tw.coordinator.taken(0, 1) == set()  # not DBS 1's own
         # DBS 0 decides with them gone: less to serve at cluster 2, the same elsewhere
         d0 = tel(0, 0, 0, 0.0)
         _, _, _, without = tw.mirror.decision(d0)
-        _, _, _, with_taken = tw.mirror.decision(d0, tw.taken(0, 0))
+        _, _, _, with_taken = tw.mirror.decision(d0, tw.coordinator.taken(0, 0))
         assert with_taken.served[0, 2] == without.served[0, 2] - 2
         assert np.array_equal(np.delete(with_taken.served[0], 2), np.delete(without.served[0], 2))
         # the heading rule: the twin sent DBS 1 (step 1) on to cluster 3, there at 5000 s
         far = np.full(C, 1e9)
-        tw._heading[(0, 1)] = (3, 5000.0, 1)
-        assert tw.claimed(0, 0, far).tolist() == [False, False, False, True, False]
+        tw.coordinator.heading[(0, 1)] = (3, 5000.0, 1)
+        assert tw.coordinator.claimed(0, 0, far).tolist() == [False, False, False, True, False]
         near = far.copy()
         near[3] = 4000.0  # DBS 0 would be there first: not left to DBS 1
-        assert not tw.claimed(0, 0, near).any()
-        assert not tw.claimed(0, 0, far, now=6000.0).any()  # due already, no telemetry said so: not believed
-        assert not tw.claimed(0, 1, far).any() and not tw.claimed(1, 0, far).any()  # its own; another flight
+        assert not tw.coordinator.claimed(0, 0, near).any()
+        assert not tw.coordinator.claimed(0, 0, far, now=6000.0).any()  # due already, no telemetry said so: not believed
+        assert not tw.coordinator.claimed(0, 1, far).any() and not tw.coordinator.claimed(1, 0, far).any()  # its own; another flight
         tw._on_telemetry(tw.learners[1])("k", tel(1, 1, 3, arrive + 60.0))  # an older one: the heading stays
-        assert tw.claimed(0, 0, far)[3]
+        assert tw.coordinator.claimed(0, 0, far)[3]
         tw._on_telemetry(tw.learners[1])("k", tel(1, 2, 4, 5100.0))  # the next one ends it
-        assert not tw.claimed(0, 0, far).any()
-        tw._forget_fleet_before(1)
-        assert tw.taken(0, 0) == set()
+        assert not tw.coordinator.claimed(0, 0, far).any()
+        tw.coordinator.forget_before(1)
+        assert tw.coordinator.taken(0, 0) == set()
         # signed by the physical process, on DBS 1's key, but naming DBS 0: refused at the gate
         from bridge.auth import KeyRing, load_key
         from bridge.messages import Stamper, encode
@@ -307,19 +307,19 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         on1 = tw._on_telemetry(tw.learners[1])
         on1("k", tel(1, 0, 0, 0.0, ()))
         on1("k", tel(1, 2, 4, 3000.0, (1, 3)))  # step 1 (arrival at cluster 1) lost
-        assert tw.flown(0, 1) == (1, 3)
-        tw._heading[(0, 1)] = (0, 4000.0, 2)
-        assert tw.flown(0, 1) == (1, 3, 0) and tw.flown(0, 0) == () and tw.flown(0, 1, upto=0) == ()
+        assert tw.coordinator.flown(0, 1) == (1, 3)
+        tw.coordinator.heading[(0, 1)] = (0, 4000.0, 2)
+        assert tw.coordinator.flown(0, 1) == (1, 3, 0) and tw.coordinator.flown(0, 0) == () and tw.coordinator.flown(0, 1, upto=0) == ()
         on0 = tw._on_telemetry(tw.learners[0])  # DBS 0: visits 2, (lost), 4, at steps 1, 2, 3
         on0("k", tel(0, 1, 3, 100.0, (2,)))
         on0("k", tel(0, 3, 5, 900.0, (2, 0, 4)))
-        assert tw.flown(0, 0) == (2, 0, 4)  # the lost visit in its place, not first
-        tw._heading[(0, 0)] = (1, 800.0, 2)  # a heading from before its latest telemetry: not believed
-        assert tw.flown(0, 0) == (2, 0, 4)
-        del tw._heading[(0, 0)]
-        tw._seen.pop((0, 0))
+        assert tw.coordinator.flown(0, 0) == (2, 0, 4)  # the lost visit in its place, not first
+        tw.coordinator.heading[(0, 0)] = (1, 800.0, 2)  # a heading from before its latest telemetry: not believed
+        assert tw.coordinator.flown(0, 0) == (2, 0, 4)
+        del tw.coordinator.heading[(0, 0)]
+        tw.coordinator.seen.pop((0, 0))
         tw.learners[0].pending.clear()
-        assert tw._planned(0, tw.learners[0], tel(0, 0, 0, 0.0, ())) == -1  # no demonstrations yet
+        assert tw.coordinator.planned(0, tw.learners[0], tel(0, 0, 0, 0.0, ())) == -1  # no demonstrations yet
         demos = {0: [[3, 1, 0], [3, 0]], 1: [[5, 2, 0]]}
         from learning.experts import Demo
 
@@ -331,12 +331,12 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
                                         np.ones((len(a), C + 1), bool)) for a in demos[L.index])
         tw.learners[1].pending.clear()  # DBS 1's decisions are not asked here
         tw._on_telemetry(tw.learners[0])("k", tel(0, 0, 0, 0.0, ()))
-        assert tw.actuate() == 1 and tw.counters["planned_decisions"] == 1
+        assert tw.actuator.actuate() == 1 and tw.counters["planned_decisions"] == 1
         view = Batch.stack([tw.mirror.perception.view(0, forecast=tw.mirror.pattern)])
         w = [fit_intent(tw.learners[d].trainer.demos, C) for d in (0, 1)]
         fleet = Fleet.of(view, np.stack(w), [m[0] for m in tw.mirror.members], [m[1] for m in tw.mirror.members])
         plan = solve_best_response(fleet, flown=[(), (1, 3, 0)], done=[False, False]).sequences
-        head = tw._heading.get((0, 0))
+        head = tw.coordinator.heading.get((0, 0))
         assert (head[0] if head else -1) == (plan[0][0] if plan[0] else -1)
         # who is done, as DBS 0 decides at 5000 s: DBS 1 on its way to cluster 0, due at 4000 s
         seen = []
@@ -344,8 +344,8 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done, deadline=None:
                             seen.append(done) or deadlines.append(deadline) or 0)
         at = lambda t: tel(0, 0, 0, t, ())  # noqa: E731
-        tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s - 1.0))
-        tw._planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
+        tw.coordinator.planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s - 1.0))
+        tw.coordinator.planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
         assert seen == [[False, False], [False, True]]  # its arrival and the wait past, unheard: done
         # a clock that waits for it (here a manual one) sets no deadline; a realtime one sets it a
         # quarter of the actuation timeout after the DBS began to wait (flight-local: the flight's
@@ -354,30 +354,30 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         from bridge.clock import RealtimeClock
         from bridge.messages import RequestReport
 
-        from twin.process import PLAN_SHARE
+        from twin.coordinator import PLAN_SHARE
 
         share = PLAN_SHARE * sc.live.actuation_timeout_s
-        monkeypatch.setattr(tw, "clock", RealtimeClock(time_scale=60.0, start=5100.0))
+        monkeypatch.setattr(tw.coordinator, "clock", RealtimeClock(time_scale=60.0, start=5100.0))
         # the deadline is read from the clock during the call: bounded by the times around it
         t0 = time.monotonic()
-        tw._planned(0, tw.learners[0], at(100.0))  # no report of the flight yet: the share from now
+        tw.coordinator.planned(0, tw.learners[0], at(100.0))  # no report of the flight yet: the share from now
         t1 = time.monotonic()
         assert t0 + share / 60.0 - 0.05 <= deadlines[-1] <= t1 + share / 60.0 + 0.01
         tw._on_report("k", RequestReport(cluster=0, users=[], request_times=[], sizes_bits=[], flight=0, t_local=50.0,
                                          t=5050.0))  # flight 0 launched at 5000 s
         for began, left in ((100.0, share), (100.0 - share / 2, share / 2), (100.0 - 2 * share, 0.0)):
             t0 = time.monotonic()
-            tw._planned(0, tw.learners[0], at(began))
+            tw.coordinator.planned(0, tw.learners[0], at(began))
             t1 = time.monotonic()
             assert t0 + left / 60.0 - 0.05 <= deadlines[-1] <= t1 + left / 60.0 + 0.01, (began, deadlines[-1] - t0)
         # sent home, then on (the home answer never arrived): done, then not
-        tw._heading.pop((0, 1))
-        monkeypatch.setattr(tw, "_planned", lambda f, L, t: 0 if t.step == 3 else 3)
+        tw.coordinator.heading.pop((0, 1))
+        monkeypatch.setattr(tw.coordinator, "planned", lambda f, L, t: 0 if t.step == 3 else 3)
         for step, node in ((3, 1), (4, 1)):
             on1("k", tel(1, step, node, 1000.0 + step, (1, 3, 0)))
             planned = tw.counters["planned_decisions"]
-            tw.actuate()
-            assert tw.counters["planned_decisions"] == planned + 1 and ((0, 1) in tw._home) == (step == 3)
+            tw.actuator.actuate()
+            assert tw.counters["planned_decisions"] == planned + 1 and ((0, 1) in tw.coordinator.home) == (step == 3)
     finally:
         tw.close()
 

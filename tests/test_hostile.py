@@ -126,7 +126,7 @@ def test_the_twin_counts_every_hostile_payload_and_believes_none(twin_under_fire
             attacker.publish(k, payload)
     assert wait_for(lambda: _received(gates) == before + len(batch) * len(watched), timeout=20), \
         (_received(gates) - before, len(batch) * len(watched))
-    assert len(tw.store) == stored and not tw._pending and tw.clock.now() == clock  # nothing believed
+    assert len(tw.store) == stored and not tw.learners[0].pending and tw.clock.now() == clock  # nothing believed
     assert [l.spec for l in tw.links] == specs and not tw.presence.present()
     assert victim.callback_errors == 0 and all(l.count("callback_errors") == 0 for l in tw.links)
 
@@ -144,7 +144,7 @@ def test_the_twin_still_hears_the_genuine_after_the_attack(twin_under_fire):
     tel = Stamper("physical", ManualClock(), start=10**13)(
         Telemetry(0, 3, 0, 0, 0.0, 0.0, 0.0, 0.0, visited=[0] * C, served=[0.0] * C))
     attacker.publish(keys.telemetry(FLEET, 0), encode(tel, RING.signer("physical")))
-    assert wait_for(lambda: (3, 0) in tw._pending, timeout=10)
+    assert wait_for(lambda: (3, 0) in tw.learners[0].pending, timeout=10)
     refused = tw.refusals()
     assert sum(refused["air/up"].values()) > 0 and sum(refused["clock"].values()) > 0
     assert refused["hello"]["bad_tag"] + refused["hello"]["unsigned"] > 0

@@ -253,7 +253,7 @@ def test_the_auth_counters_are_as_documented():
 def test_the_store_is_read_as_the_doc_says(tmp_path):
     """A store the twin writes, read back with the doc's layout only; its record map's entries
     are the doc's table, and the twin's record is what the table lists."""
-    from twin.process import demo_record
+    from twin.learner import demo_record
     from twin.store import MAGIC, DemoStore
 
     sec = sections(TEXT)["The demonstrations store"]

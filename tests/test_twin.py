@@ -88,13 +88,13 @@ def _twin_run(tmp_path, name, intent_line, demos_from):
         clock.set(1.0)
         before = [p.detach().clone() for p in tw.trainer.model.parameters()]
         _feed(demos_from, phys_tr, clock, n_demos=0)
-        tw.actuate()
+        tw.actuator.actuate()
         clock.advance(10.0)
         silent = list(out)  # no demonstration yet: no policy, nothing published
         _feed(demos_from, phys_tr, clock, n_demos=3)
-        assert tw.encode_demos(clock.now(), force=True) == 3  # encoded in the twin's own view
-        tw.train(2)
-        tw.actuate()
+        assert tw.intake.encode(clock.now(), force=True) == 3  # encoded in the twin's own view
+        tw.schedule.train(2)
+        tw.actuator.actuate()
         clock.advance(10.0)  # the air link's delay: deliver what is due
         params = [p.detach().clone() for p in tw.trainer.model.parameters()]
         return before, silent, list(out), params, (tmp_path / name / "metrics.csv").read_text()
@@ -245,7 +245,7 @@ def test_the_learned_pattern_survives_a_restart(tmp_path):
         for s in range(6):
             tw.mirror.learner.add_flight(flight_log(make_world(sc_phys, 900 + s), sc_twin.live.report_interval_s,
                                                     sc_twin.wind.history_s))
-        tw._update_world()
+        tw.intake.update_world()
         learned = tw.mirror.pattern
         assert learned is not None and tw.trainer.env.pool.perception.forecast == "world"
         tw.checkpoint()
@@ -308,12 +308,12 @@ def test_the_planning_twin_sends_the_exact_plan_on_its_view_with_the_intent_it_i
                 tw.mirror.on_requests(RequestReport(cluster=k, users=[10 * k + j for j in range(4)],
                                                     request_times=[600.0 + 400.0 * k + 30.0 * j for j in range(4)],
                                                     sizes_bits=[1e6] * 4, flight=0, t_local=0.0))
-            assert tw._planned(0, tw.learners[0], tel) == -1 or policy == "gail"  # no demonstration yet
+            assert tw.coordinator.planned(0, tw.learners[0], tel) == -1 or policy == "gail"  # no demonstration yet
             tw.learners[0].trainer.add_demonstrations(demos)
             tw._on_telemetry(tw.learners[0])("k", tel)
             sent = []
             tw.learners[0].down.send = lambda key, msg: sent.append(msg)
-            assert tw.actuate() == 1
+            assert tw.actuator.actuate() == 1
             if policy == "gail":
                 assert tw.counters["planned_decisions"] == 0 and tw.counters["policy_decisions"] == 1
                 continue

@@ -14,10 +14,13 @@ import threading
 
 from bridge.cliargs import Parser, nonneg_int, positive_float, positive_int, zenoh_options
 from twin.fleet import COORDINATION, POLICIES
+from twin.options import TwinOptions
 
 
 def build_parser() -> argparse.ArgumentParser:
     from physical.cli import clock_options, session_options
+
+    D = TwinOptions()  # the defaults
 
     ap = Parser(prog="twin", description="The digital twin: loads the scenario without the intent, mirrors the "
                 "world from backhaul reports, learns the DBS's intent by imitation (GAIL) from its demonstrations, "
@@ -33,33 +36,34 @@ def build_parser() -> argparse.ArgumentParser:
     session_options(ap)
     ap.add_argument("--wait-physical", type=positive_float, default=60.0, metavar="S",
                     help="wall seconds to wait for the endpoint to answer at start (default 60)")
-    ap.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
-    ap.add_argument("--min-demos", type=positive_int, default=8, metavar="N",
-                    help="demonstrations needed before training (default 8)")
-    ap.add_argument("--epochs-per-train", type=positive_int, default=1, metavar="N",
-                    help="lockstep: epochs per training slot (default 1)")
-    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
-                    help="lockstep: scenario seconds between training slots after the warm-up (default 600: about "
-                         "nine slots a flight with its history)")
-    ap.add_argument("--warmup-epochs", type=nonneg_int, default=0, metavar="N",
-                    help="lockstep: epochs trained at once when enough demonstrations are in (default 0)")
-    ap.add_argument("--max-epochs", type=positive_int, default=None, metavar="N",
+    ap.add_argument("--seed", type=nonneg_int, default=D.seed, help=f"training seed (default {D.seed})")
+    ap.add_argument("--min-demos", type=positive_int, default=D.min_demos, metavar="N",
+                    help=f"demonstrations needed before training (default {D.min_demos})")
+    ap.add_argument("--epochs-per-train", type=positive_int, default=D.epochs_per_train, metavar="N",
+                    help=f"lockstep: epochs per training slot (default {D.epochs_per_train})")
+    ap.add_argument("--train-every", type=positive_float, default=D.train_every_s, metavar="S",
+                    help=f"lockstep: scenario seconds between training slots after the warm-up (default "
+                         f"{D.train_every_s:g}: about nine slots a flight with its history)")
+    ap.add_argument("--warmup-epochs", type=nonneg_int, default=D.warmup_epochs, metavar="N",
+                    help=f"lockstep: epochs trained at once when enough demonstrations are in (default "
+                         f"{D.warmup_epochs})")
+    ap.add_argument("--max-epochs", type=positive_int, default=D.max_epochs, metavar="N",
                     help="stop training after this many epochs (default: never stop)")
-    ap.add_argument("--steps-per-epoch", type=positive_int, default=None, metavar="N",
+    ap.add_argument("--steps-per-epoch", type=positive_int, default=D.steps_per_epoch, metavar="N",
                     help="generator steps per epoch (default: the paper's 4000)")
-    ap.add_argument("--reward", choices=("positive", "logit"), default="positive",
+    ap.add_argument("--reward", choices=("positive", "logit"), default=D.reward,
                     help="GAIL reward: positive = -log(1 - D) (default: with few demonstrations the logit "
                          "reward, negative once the discriminator wins, teaches the policy to end at launch)")
-    ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",
+    ap.add_argument("--train-worlds", type=positive_int, default=D.train_worlds, metavar="N",
                     help="synthetic training worlds (default 4096)")
-    ap.add_argument("--demo-window", type=nonneg_int, default=0, metavar="N",
+    ap.add_argument("--demo-window", type=nonneg_int, default=D.demo_window, metavar="N",
                     help="train on the N most recent demonstrations only (default 0: all; all stay stored)")
     ap.add_argument("--detect-change", action="store_true",
                     help="find the DBS's intent changes in its demonstrations (a batch of new flights that visits "
                          "the clusters significantly differently) and train on the flights since the last one only")
-    ap.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
-                    help="epochs between checkpoints (default 5)")
-    ap.add_argument("--policy", choices=POLICIES, default="gail",
+    ap.add_argument("--checkpoint-every", type=positive_int, default=D.checkpoint_every, metavar="N",
+                    help=f"epochs between checkpoints (default {D.checkpoint_every})")
+    ap.add_argument("--policy", choices=POLICIES, default=D.policy,
                     help="how the twin decides: 'gail' (the default, the paper's method: the policy that imitates "
                          "the DBS's demonstrations) or 'planned' (the intent inferred from the demonstrations by "
                          "inverse RL, then the exact plan on the mirror's view at every decision; in a fleet the "
@@ -78,10 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    import dataclasses
-
-    from learning.gail import GAILConfig
-    from physical.process import PeerError, StartError, open_endpoint
+    from physical.endpoint import PeerError, StartError, open_session
 
     from physical.cli import check_record_path, open_session_tap
 
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
               f"{'--no-coordinate' if args.no_coordinate else '--coordinate ' + args.coordinate}", file=sys.stderr)
         return 2
     try:
-        sc, transport, connect, clock, ring = open_endpoint(
+        sc, transport, connect, clock, ring = open_session(
             "twin", args.scenario, "twin", args.listen, args.connect, mode=args.mode, default_mode="client",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, connect_wait_s=args.wait_physical, echo=lambda s: print(s, flush=True))
@@ -105,11 +106,11 @@ def main(argv=None) -> int:
     except PeerError as e:
         print(e, file=sys.stderr)
         return 1
-    cfg = GAILConfig(reward=args.reward, demo_window=args.demo_window, detect_change=args.detect_change)
-    ppo_over = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("train_worlds", args.train_worlds))
-                if v is not None}
-    if ppo_over:
-        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **ppo_over))
+    opts = TwinOptions(seed=args.seed, min_demos=args.min_demos, epochs_per_train=args.epochs_per_train,
+                       train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
+                       max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs, coordinate=coordinate,
+                       policy=args.policy, steps_per_epoch=args.steps_per_epoch, train_worlds=args.train_worlds,
+                       reward=args.reward, demo_window=args.demo_window, detect_change=args.detect_change)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())
@@ -119,12 +120,8 @@ def main(argv=None) -> int:
     proc = tap = None
     try:
         tap = open_session_tap(args, sc, transport, ring, "twin")
-        proc = TwinProcess(sc, transport, clock, args.state, lockstep=args.clock == "lockstep", config=cfg,
-                           seed=args.seed, min_demos=args.min_demos, epochs_per_train=args.epochs_per_train,
-                           train_every_s=args.train_every, checkpoint_every=args.checkpoint_every,
-                           max_epochs=args.max_epochs, warmup_epochs=args.warmup_epochs,
-                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical,
-                           coordinate=coordinate, policy=args.policy)
+        proc = TwinProcess(sc, transport, clock, args.state, lockstep=args.clock == "lockstep", options=opts,
+                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical)
         print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
               f"serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)

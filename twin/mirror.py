@@ -201,7 +201,7 @@ def training_world(sc, pat):
     :func:`world_model` seen through the backhaul, each forecast with its own pattern; None if
     ``pat`` is None."""
     from learning.vec_env import Perception as Seen
-    from physical.process import link_spec
+    from physical.endpoint import link_spec
 
     model = world_model(sc, pat)
     if model is None:

@@ -76,7 +76,7 @@ class OfflineTwin:
         """What the twin sees of worlds of ``sc`` (default: the flights' scenario): the
         backhaul's reports plus, once learned, the forecast of its pattern."""
         from learning.vec_env import Perception
-        from physical.process import link_spec
+        from physical.endpoint import link_spec
 
         sc = sc or self.sc
         return Perception.through(sc, link_spec(sc, "backhaul", "up"), forecast=self.pattern)
@@ -94,7 +94,7 @@ class OfflineTwin:
         perception)``: the learned pattern, each world forecast with its own; the twin-role
         scenario seen through the backhaul before a pattern is learned (or without a forecast)."""
         from learning.vec_env import Perception
-        from physical.process import link_spec
+        from physical.endpoint import link_spec
 
         return training_world(self.twin_sc, self.pattern) or \
             (self.twin_sc, Perception.through(self.twin_sc, link_spec(self.twin_sc, "backhaul", "up")))

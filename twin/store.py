@@ -2,7 +2,7 @@
 
 An append-only file (``demos.bin``): the 8-byte magic ``DTDEMO2\\n``, then records of
 ``length (4 bytes, big-endian) | CRC32 of the body (4 bytes, big-endian) | body`` (a msgpack
-map; the twin's is :func:`twin.process.demo_record`: ``dbs flight world_seed obs actions masks
+map; the twin's is :func:`twin.learner.demo_record`: ``dbs flight world_seed obs actions masks
 times energies served seed``).  Each append is flushed and fsync'd before it counts, so a
 ``kill -9`` loses nothing that was stored.  docs/protocol.md ("The demonstrations store") is the
 format's reference, for a reader written without this code.
