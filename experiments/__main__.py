@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .common import SCENARIO_SETS, SIZES
-    from .harness import ROOT, UsageError, ensure_key, log
+    from .output import ROOT, UsageError, ensure_key, log
 
     try:
         size = "quick" if args.quick else (args.size or "full")
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
             size_obj = dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
         methods = None
         if args.methods is not None:
-            from .harness import METHODS, PAPER_METHODS
+            from .methods import METHODS, PAPER_METHODS
 
             names = [m.strip() for m in args.methods.split(",") if m.strip()]
             names = [x for m in names for x in (PAPER_METHODS if m == "paper" else (m,))]
@@ -164,7 +164,7 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor, meth
     import importlib
 
     from .common import Context
-    from .harness import WORK, log
+    from .output import WORK, log
 
     from .common import SCENARIO_SETS
 
@@ -283,7 +283,7 @@ def _update_walls(path: Path, change) -> dict:
     import fcntl
     import json
 
-    from .harness import log, write_json
+    from .output import log, write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "w") as lock:

@@ -20,7 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .harness import LABELS, ROOT, TrainSpec, TwinOptions, UsageError, log, run_live, train, write_json
+from .executor import Executor
+from .harness import TwinOptions, run_live, run_method
+from .methods import ALL_METHODS, LABELS, METHODS
+from .output import ROOT, UsageError, log, write_json
+from .training import TrainSpec, train
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 CLUSTERS10 = ROOT / "scenarios" / "clusters10.toml"
@@ -42,7 +46,7 @@ class ScenarioSet:
     and a PPO trained on its onboard view (``shift_ppo``) is drawn beside the paper's PPO (which
     sees the truth in every set); False: every learner on the truth."""
     shift_ppo: str = "delayed"
-    """The perception (:func:`harness.perception_of`) of Fig. 2's PPO trained on its onboard view."""
+    """The perception (:func:`methods.perception_of`) of Fig. 2's PPO trained on its onboard view."""
     change_t_s: float = 600.0
     """Fig. 6: the time the changed clusters' requests move (0: their pattern moves)."""
     regime_age: str = "delay"
@@ -170,8 +174,6 @@ class Context:
     def __init__(self, size: Size, out: Path, reuse: Path | None = None, scenarios: ScenarioSet | None = None,
                  executor=None, methods: tuple | None = None):
         """``methods``: fly only these (``--methods``; brute force always); None: every one."""
-        from .executor import Executor
-
         self.methods = None if methods is None else tuple(dict.fromkeys(("brute_force", *methods)))
 
         self.executor = executor or Executor()
@@ -220,8 +222,8 @@ class Context:
     # -------------------------------------------------------------- models
     def ppo(self, seed: int, scenario: Path | None = None, tag: str = "paper", spec: TrainSpec | None = None,
             perception: str = "truth", dbs: int = 0) -> dict:
-        """A PPO policy trained on ``perception`` (:func:`harness.perception_of`: the truth for
-        the paper's PPO, a method's own view for ours, :attr:`harness.Method.policy`), once per
+        """A PPO policy trained on ``perception`` (:func:`methods.perception_of`: the truth for
+        the paper's PPO, a method's own view for ours, :attr:`methods.Method.policy`), once per
         run and cached: ``{"policy", "curve", ...}``.
         ``dbs``: for DBS ``dbs`` of the scenario's fleet (alone: its origin, battery, intent)."""
         scenario = scenario or self.base
@@ -462,7 +464,7 @@ def dodge(xs, n: int, frac: float = 0.5) -> list[float]:
 
 def errorbar_ci(ax, xs, cis, method: str, dx: float = 0.0, label: str | None = None, **kw):
     """Plot ``(mean, lo, hi)`` intervals at ``xs`` (shifted by ``dx``) as points with error bars
-    in ``method``'s style (no bar where there is no interval: NaN bounds, ``harness.mean_ci`` of
+    in ``method``'s style (no bar where there is no interval: NaN bounds, ``stats.mean_ci`` of
     one value)."""
     m, lo, hi = np.array([tuple(c) for c in cis], float).reshape(-1, 3).T
     yerr = np.nan_to_num([m - lo, hi - m], nan=0.0)
@@ -472,7 +474,7 @@ def errorbar_ci(ax, xs, cis, method: str, dx: float = 0.0, label: str | None = N
 
 
 def ci_note(seeds: int, flights: int | None, what: str = "live flights") -> str:
-    """What a :func:`harness.seed_ci` interval is, for a figure's note."""
+    """What a :func:`stats.seed_ci` interval is, for a figure's note."""
     each = f" of its {flights} {what}" if flights else ""
     if seeds >= 3:
         return f"95% t-intervals across the {seeds} training seeds (each seed's mean{each})"
@@ -516,15 +518,13 @@ def evaluate_methods(ctx: Context, tag: str, seed: int, flights: int, scenario: 
                      events: list | None = None, delay: float | None = None, noise: float | None = None,
                      ppo_tag: str | None = None, twin_tag: str | None = None, twin_info: dict | None = None,
                      ppo_info: dict | None = None) -> dict:
-    """Every method (default: all, :data:`harness.METHODS`) on the same ``flights`` live worlds
+    """Every method (default: all, :data:`methods.METHODS`) on the same ``flights`` live worlds
     with the models of training seed ``seed``; each onboard method flies the PPO its
-    :class:`harness.Method` names (trained on the truth for the paper's, on its own view for
+    :class:`methods.Method` names (trained on the truth for the paper's, on its own view for
     ours; ``ppo_info``: {training perception: model} given instead).  ``world_block`` shifts the
     world seeds (distinct realisations per block).  Models trained here are named by
     ``ppo_tag`` / ``twin_tag`` (default: "paper" on the run's base scenario, else the scenario
     file's name).  Returns ``{method: result dict}`` (see :func:`harness.run_method`)."""
-    from .harness import ALL_METHODS, METHODS, run_method
-
     methods = methods or ALL_METHODS
     scenario, _, _ = _own_tags(ctx, scenario, ppo_tag, twin_tag)
     specs = model_specs(ctx, seed, scenario, methods, ppo_tag, twin_tag, ppo_info, twin_info)
@@ -565,8 +565,6 @@ def model_specs(ctx: Context, seed: int, scenario: Path | None = None, methods=N
     """The models :func:`evaluate_methods` flies for those arguments and is not given
     (``ppo_info`` / ``twin_info``): ``{"ppo_<training perception>": PPO spec, "twin": twin spec}``
     (:meth:`Context.trained`)."""
-    from .harness import ALL_METHODS, METHODS
-
     methods = methods or ALL_METHODS
     scenario, ppo_tag, twin_tag = _own_tags(ctx, scenario, ppo_tag, twin_tag)
     views = sorted({METHODS[m].policy for m in methods} - {None} - set(ppo_info or {}))
@@ -593,8 +591,6 @@ def evaluate_many(ctx: Context, calls: list[dict], desc: str) -> list[dict]:
     """:func:`evaluate_methods` for each of ``calls`` (its keyword arguments), fanned out by the
     run's executor: first every model they need (one unit each), then one unit per call and
     method.  Returns one ``{method: result}`` per call, in order."""
-    from .harness import ALL_METHODS
-
     calls = [{**c, "methods": ctx.chosen(c.get("methods") or ALL_METHODS)} for c in calls]
     ctx.trained([s for c in calls for s in model_specs(ctx, **c).values()], f"{desc}: models")
     units = [(i, m) for i, c in enumerate(calls) for m in c["methods"]]

@@ -12,7 +12,6 @@ the paired difference of per-flight utilities with a 95% interval, in
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -23,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .live import free_port, start
 from bridge.cliargs import Parser, first_paragraph, nonneg_int, positive_float, positive_int
+from twin.options import TwinOptions
+
+from .live import DEMO, free_port, start
 
 
 def paired(a: list[dict], b: list[dict]) -> dict:
@@ -47,12 +48,13 @@ def main(argv=None) -> int:
     ap.add_argument("--flights", type=positive_int, default=50, metavar="N", help="flights per run (default 50)")
     ap.add_argument("--historical", type=nonneg_int, default=64, metavar="N",
                     help="run B: historical expert flights before the first (default 64)")
-    ap.add_argument("--warmup-epochs", type=nonneg_int, default=60, metavar="N",
-                    help="run B: the twin's GAIL epochs before its first actuation (default 60)")
-    ap.add_argument("--steps-per-epoch", type=positive_int, default=1000, metavar="N",
-                    help="run B: the twin's generator steps per epoch (default 1000)")
-    ap.add_argument("--train-every", type=positive_float, default=600.0, metavar="S",
-                    help="run B: scenario seconds between the twin's later epochs (default 600)")
+    every = TwinOptions().train_every_s  # run B trains as the twin does by default after the demo's warm-up
+    ap.add_argument("--warmup-epochs", type=nonneg_int, default=DEMO.warmup_epochs, metavar="N",
+                    help=f"run B: the twin's GAIL epochs before its first actuation (default {DEMO.warmup_epochs})")
+    ap.add_argument("--steps-per-epoch", type=positive_int, default=DEMO.steps_per_epoch, metavar="N",
+                    help=f"run B: the twin's generator steps per epoch (default {DEMO.steps_per_epoch})")
+    ap.add_argument("--train-every", type=positive_float, default=every, metavar="S",
+                    help=f"run B: scenario seconds between the twin's later epochs (default {every:g})")
     ap.add_argument("--out", default="results/delay_matters", metavar="DIR",
                     help="output directory (replaced; default results/delay_matters)")
     args = ap.parse_args(argv)

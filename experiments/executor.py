@@ -34,9 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-NO_BARS_ENV = "DRONETWIN_NO_BARS"
-"""Set in the workers: their units' own progress bars (flights, epochs) stay off, the sweep's
-one bar in the invoking process is the progress."""
+from .output import NO_BARS_ENV, WORK, UsageError, log, progress_bar
 PASSED_ENV = ("DRONETWIN_KEY", "DRONETWIN_SCENARIO_PATH", "OMP_NUM_THREADS")
 """What a worker needs of the invoking process's environment (the run's HMAC key, the scenario
 search path, one thread per unit)."""
@@ -61,6 +59,8 @@ class ContextSpec:
     token: str
     """The name of a file the invoking process wrote in ``out/.executor``: a worker that cannot
     see it is not on the run directory's filesystem."""
+    kind: Any = None
+    """The context's class (pickled by reference: the worker imports it)."""
 
 
 _CONTEXTS: dict = {}
@@ -68,8 +68,6 @@ _CONTEXTS: dict = {}
 
 def run_unit(spec: ContextSpec, fn: Callable, item, env: dict) -> tuple[Any, int]:
     """One unit in a worker: ``(fn(ctx, item), pieces of work done)``."""
-    from .harness import WORK
-
     os.environ.update(env)
     os.environ[NO_BARS_ENV] = "1"
     if not (Path(spec.out) / ".executor" / spec.token).is_file():
@@ -79,9 +77,7 @@ def run_unit(spec: ContextSpec, fn: Callable, item, env: dict) -> tuple[Any, int
                         "must be on a filesystem every node mounts at the same path")
     ctx = _CONTEXTS.get(spec.token)
     if ctx is None:
-        from .common import Context
-
-        ctx = _CONTEXTS[spec.token] = Context(spec.size, spec.out, spec.reuse, spec.scenarios)
+        ctx = _CONTEXTS[spec.token] = spec.kind(spec.size, spec.out, spec.reuse, spec.scenarios)
     work0 = WORK["done"]
     return fn(ctx, item), WORK["done"] - work0
 
@@ -107,8 +103,6 @@ class Sweep:
         self.bar = None
 
     def add(self, n: int, desc: str) -> None:
-        from .harness import progress_bar
-
         self.total += n
         if self.bar is None:
             self.bar = progress_bar(total=self.total, desc="units", unit="unit")
@@ -144,8 +138,6 @@ class Executor:
     def map(self, ctx, fn: Callable, items: list, desc: str) -> list:
         """``[fn(ctx, item) for item in items]``, each item a unit: retried once, reported if it
         fails twice (:class:`UnitsFailed`, after every other unit is done)."""
-        from .harness import WORK, UsageError, log
-
         items = list(items)
         if not items:
             return []
@@ -212,7 +204,7 @@ class _Pooled(Executor):
             self._token, self._dir = secrets.token_hex(8), d
             (d / self._token).write_text(f"{os.getpid()}\n")
         return ContextSpec(ctx.size, Path(ctx.out).resolve(), None if ctx.reuse is None else Path(ctx.reuse).resolve(),
-                           ctx.scenarios, self._token)
+                           ctx.scenarios, self._token, type(ctx))
 
     @staticmethod
     def env() -> dict:
@@ -306,8 +298,6 @@ class Ray(_Pooled):
             try:
                 import ray
             except ImportError:
-                from .harness import UsageError
-
                 raise UsageError("--executor ray: Ray is not installed (pip install -e '.[cluster]')") from None
             kw: dict = {"log_to_driver": True, "logging_level": "WARNING"}  # the environment goes with each task
             if self.address is None:
@@ -360,8 +350,6 @@ def cores() -> int:
 
 def parse(executor: str, jobs: int | None) -> Executor:
     """The executor a command line names (``UsageError`` for anything else)."""
-    from .harness import UsageError
-
     if jobs is not None and jobs < 1:
         raise UsageError(f"--jobs {jobs}: at least 1")
     if executor == "serial":
@@ -382,8 +370,6 @@ def parse(executor: str, jobs: int | None) -> Executor:
 
 
 def log_start(ex: Executor) -> None:
-    from .harness import log
-
     if ex.name == "local":
         log(f"executor local: {ex.jobs} worker processes")
     elif ex.name == "ray":

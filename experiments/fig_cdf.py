@@ -3,7 +3,7 @@ realisations, beside the CDF of G / G_bf (each flight over brute force's utility
 world); P(G > 0.8) and the mean per method.
 
 Every training seed flies its own block of distinct worlds (``cdf_flights`` in total), every
-method (the paper's and ours, :data:`harness.METHODS`) on the same worlds.  Means get a
+method (the paper's and ours, :data:`methods.METHODS`) on the same worlds.  Means get a
 t-interval across the training seeds; probabilities a bootstrap interval over the pooled flights.  Because our utility scale is lower than the paper's
 (the exact planner averages about 0.41 on this scenario), P(G / G_brute-force > 0.8) is reported
 beside P(G > 0.8).
@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from .common import BACKGROUND, REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, read_csv, save, write_csv
-from .harness import ALL_METHODS, LABELS, METHODS, bootstrap_ci, fmt_ci, log, mean_ci
+from .methods import ALL_METHODS, LABELS, METHODS
+from .output import log
+from .stats import bootstrap_ci, fmt_ci, mean_ci
 
 NAME = "fig3_cdf"
 
@@ -77,10 +79,12 @@ def run(ctx: Context) -> dict:
 
 def live_vs_held_out(ctx: Context, res: dict) -> dict:
     """Each learned method's live utility beside the same policy's offline utility on the same
-    worlds (:func:`harness.held_out_on`): ``{method: {live, offline, ratio (paired)}}``."""
+    worlds (:func:`training.held_out_on`): ``{method: {live, offline, ratio (paired)}}``."""
     from physical.scenario import load
 
-    from .harness import held_out_on, paired_ratio, perception_of, twin_view
+    from .methods import perception_of
+    from .stats import paired_ratio
+    from .training import held_out_on, twin_view
 
     sc = load(ctx.base, role="physical")
     out = {}
@@ -110,7 +114,7 @@ def draw_relative(d: Path) -> Path:
     README's headline."""
     import json
 
-    from .harness import METHODS
+    from .methods import METHODS
 
     nums = json.loads((d / "numbers.json").read_text())
     m = nums["methods"]

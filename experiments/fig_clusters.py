@@ -14,8 +14,10 @@ import numpy as np
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below,
                      plt, read_csv, save, write_csv, write_flights_csv)
-from .harness import (ALL_METHODS, LABELS, METHODS, epochs_to_converge, fmt_ci, log, mean_ci, seed_ci,
-                      write_scenario)
+from .harness import write_scenario
+from .methods import ALL_METHODS, LABELS, METHODS
+from .output import log
+from .stats import epochs_to_converge, fmt_ci, mean_ci, seed_ci
 
 #: the baselines the twin's methods are compared with, the paper's first
 BASELINES = ("ppo_delayed", "ppo_erroneous", "ppo", "ppo_delayed_own", "ppo_erroneous_own", "ppo_current")
@@ -143,7 +145,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               f"PPO x{growth['ppo']:.2f} ({fmt_ci(growth_ci['ppo'])}), proposed x{growth['proposed']:.2f} "
               f"({fmt_ci(growth_ci['proposed'])}). Epochs to converge: where a run's held-out utility reaches 95% "
               f"of its own plateau (the mean of its last three evaluations) for good, interpolated between "
-              f"evaluations (`harness.epochs_to_converge`); a later dip below that level moves it past the dip, "
+              f"evaluations (`stats.epochs_to_converge`); a later dip below that level moves it past the dip, "
               f"and in the per-seed ratios the denominator is floored at one epoch. With {sz.sweep_epochs} epochs "
               f"per run the plateau is the end of a short run. Intervals are t over {len(sz.sweep_seeds)} seeds, "
               f"so they can reach past the epochs trained. Every held-out curve: "

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import STYLE, Context, legend_below, plt, read_csv, save, write_csv
-from .harness import epochs_to_converge, fmt_ci, mean_ci
+from .stats import epochs_to_converge, fmt_ci, mean_ci
 
 NAME = "fig4_convergence"
 

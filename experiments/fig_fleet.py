@@ -40,8 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from .common import Context, errorbar_ci, legend_below, plt, save, write_csv
-from .harness import ROOT, TwinOptions, bootstrap_ci, fmt_ci, log, mean_ci, run_live, run_method, seed_ci, \
-    seed_ratio, write_json, write_scenario
+from .harness import TwinOptions, run_live, run_method, write_scenario
+from .output import ROOT, log, write_json
+from .stats import bootstrap_ci, fmt_ci, mean_ci, seed_ci, seed_ratio
 
 NAME = "fleet"
 FLEET4 = ROOT / "scenarios" / "fleet4.toml"

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt, save,
                      write_csv, write_flights_csv)
-from .harness import ALL_METHODS, LABELS, SWEEP_METHODS, fmt_ci, seed_ci
+from .methods import ALL_METHODS, LABELS, SWEEP_METHODS
+from .stats import fmt_ci, seed_ci
 
 METHODS = ALL_METHODS
 

@@ -14,7 +14,8 @@ import numpy as np
 
 from .common import (Context, ci_note, dodge, errorbar_ci, evaluate_many, kept_flights, legend_below, plt,
                      read_csv, save, write_csv, write_flights_csv)
-from .harness import ALL_METHODS, LABELS, SWEEP_METHODS, fmt_ci, fmt_pct, seed_ci
+from .methods import ALL_METHODS, LABELS, SWEEP_METHODS
+from .stats import fmt_ci, fmt_pct, seed_ci
 
 NAME = "fig6_reliability"
 PEAK_SHIFT_S = 1200.0

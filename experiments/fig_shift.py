@@ -36,7 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from .common import REFERENCE, STYLE, Context, _request, legend_below, plt, read_csv, save, write_csv
-from .harness import TwinOptions, did_work, fmt_ci, fmt_pct, log, mean_ci, progress_bar, write_json
+from .harness import TwinOptions
+from .output import did_work, log, progress_bar, write_json
+from .stats import fmt_ci, fmt_pct, mean_ci
 
 NAME = "fig2_shift"
 NAME_INTENT = "fig2b_intent_shift"
@@ -101,7 +103,7 @@ class Sight:
 
     def of(self, sc):
         """The perception on worlds of ``sc`` (None: the truth)."""
-        from .harness import perception_of
+        from .methods import perception_of
 
         if not self.on:
             return None

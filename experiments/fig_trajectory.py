@@ -11,7 +11,8 @@ import numpy as np
 
 from .common import (REFERENCE, STYLE, Context, evaluate_many, legend_below, plt, save, scenario_key, scenario_of,
                      write_csv)
-from .harness import ALL_METHODS, LABELS, brute_force_plans
+from .harness import brute_force_plans
+from .methods import ALL_METHODS, LABELS
 
 NAME = "fig1_trajectory"
 SIDESTEP_M = 170.0

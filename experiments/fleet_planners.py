@@ -92,7 +92,7 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int, steps: int |
     steps per epoch and ``worlds`` training worlds; None: PPOConfig's), flown together."""
     import dataclasses
 
-    from experiments.harness import log
+    from experiments.output import log
     from learning.ppo import PPOConfig, PPOTrainer
     from physical import fleet as F
 
@@ -123,7 +123,8 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int, steps: int |
 
 
 def main(argv=None) -> int:
-    from experiments.harness import bootstrap_ci, progress_bar
+    from experiments.output import progress_bar
+    from experiments.stats import bootstrap_ci
     from physical import fleet as F
     from physical.scenario import ScenarioError, load_or_exit
 

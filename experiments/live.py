@@ -31,6 +31,8 @@ import threading
 import time
 from pathlib import Path
 
+from twin.options import TwinOptions
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -153,9 +155,17 @@ def bridge_command() -> str:
         return str(exe)
 
 
+DEMO = TwinOptions(warmup_epochs=60, train_every_s=3600.0, steps_per_epoch=1000)
+"""The demo's twin (:class:`twin.options.TwinOptions`, the rest the twin's own defaults): 60 epochs
+of 1000 steps once the historical flights are in, then about one epoch a flight (3600 scenario
+seconds), so that the demo ends in about two minutes on two cores with a policy that flies."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from bridge.cliargs import Parser, nonneg_int, port_number, positive_float, positive_int
     from twin.fleet import COORDINATION, POLICIES
+
+    own = TwinOptions()
 
     ap = Parser(prog="python -m experiments.live",
                 description="Launch the live system (the physical and twin processes over zenoh on a loopback "
@@ -166,13 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--flights", type=positive_int, default=10, metavar="N", help="live flights (default 10)")
     ap.add_argument("--historical", type=nonneg_int, default=64, metavar="N",
                     help="historical expert flights first (default 64)")
-    ap.add_argument("--warmup-epochs", type=nonneg_int, default=60, metavar="N",
-                    help="twin: GAIL epochs before the first actuation (default 60)")
-    ap.add_argument("--train-every", type=positive_float, default=3600.0, metavar="S",
-                    help="twin: scenario seconds between later epochs (default 3600: about one a flight, so the "
-                         "demo ends in about two minutes; the twin's own default is 600)")
-    ap.add_argument("--steps-per-epoch", type=positive_int, default=1000, metavar="N",
-                    help="twin: generator steps per epoch (default 1000)")
+    ap.add_argument("--warmup-epochs", type=nonneg_int, default=DEMO.warmup_epochs, metavar="N",
+                    help=f"twin: GAIL epochs before the first actuation (default {DEMO.warmup_epochs})")
+    ap.add_argument("--train-every", type=positive_float, default=DEMO.train_every_s, metavar="S",
+                    help=f"twin: scenario seconds between later epochs (default {DEMO.train_every_s:g}: about one a "
+                         f"flight, so the demo ends in about two minutes; the twin's own default is "
+                         f"{own.train_every_s:g})")
+    ap.add_argument("--steps-per-epoch", type=positive_int, default=DEMO.steps_per_epoch, metavar="N",
+                    help=f"twin: generator steps per epoch (default {DEMO.steps_per_epoch})")
     ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",
                     help="twin: synthetic training worlds (default: the twin's, 4096)")
     ap.add_argument("--coordinate", choices=COORDINATION, default=None,

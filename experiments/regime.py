@@ -29,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from .common import Context, legend_below, plt, read_csv, save, scenario_key, write_csv, write_flights_csv
-from .harness import LABELS, fmt_ci, paired_ratio, write_scenario
+from .harness import write_scenario
+from .methods import LABELS
+from .stats import fmt_ci, paired_ratio
 
 NAME = "regime"
 PAPER_CLAIM = 2.5

@@ -16,7 +16,8 @@ from pathlib import Path
 from dataclasses import dataclass
 
 from .fig_shift import less_loss_text
-from .harness import LABELS, fmt_ci, fmt_pct
+from .methods import LABELS
+from .stats import fmt_ci, fmt_pct
 
 ORDER = ["fig1_trajectory", "fig2_shift", "fig2b_intent_shift", "fig3_cdf", "fig4_convergence", "fig5_clusters", "fig6_reliability",
          "fig7_scalability", "fig8_links", "regime", "fleet"]
@@ -384,7 +385,7 @@ def _relative(n: dict) -> list[str]:
     if not f3:
         return []
     m = f3["methods"]
-    from .harness import METHODS
+    from .methods import METHODS
 
     lines = ["## Utility relative to brute force", "", "![relative](fig3_cdf/relative.png)", "",
              f"Each method's mean live utility over brute force's on the same worlds (Fig. 3: "
@@ -459,7 +460,7 @@ def redraw(out: Path, size: str | None = None) -> tuple[list[Path], dict[str, st
     it was)."""
     from .common import SIZES
     from .fig_trajectory import Undrawable
-    from .harness import UsageError
+    from .output import UsageError
 
     out = Path(out)
     if not out.is_dir():
@@ -487,7 +488,7 @@ def main(argv=None) -> int:
 
     from bridge.cliargs import Parser
 
-    from .harness import UsageError, log
+    from .output import UsageError, log
 
     ap = Parser(prog="python -m experiments.report",
                 description="Draw every figure of run directories again from the CSVs and numbers.json beside "

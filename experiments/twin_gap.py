@@ -28,7 +28,8 @@ import numpy as np
 
 from bridge.cliargs import Parser, first_paragraph, nonneg_int, positive_int
 
-from .harness import fmt_ci, log, mean_ci, paired_ratio, progress_bar
+from .output import log, progress_bar
+from .stats import fmt_ci, mean_ci, paired_ratio
 
 
 def replan_on(sc, seeds, pattern) -> np.ndarray:

@@ -32,7 +32,9 @@ import numpy as np
 
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
-from .harness import fmt_ci, log, paired_ratio, progress_bar, write_scenario
+from .harness import write_scenario
+from .output import log, progress_bar
+from .stats import fmt_ci, paired_ratio
 
 VIEWS = ("delayed", "erroneous", "twin")
 LABELS = {"delayed": "DBS, delayed view (sensing)", "erroneous": "DBS, erroneous view (noise)",

@@ -42,7 +42,7 @@ def ray_cluster():
     tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's socket paths live under it
     token = tmp / "token"
     token.write_text(secrets.token_hex(32))
-    from experiments.harness import free_port
+    from experiments.output import free_port
 
     port = free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN_PATH": str(token)}
@@ -148,7 +148,7 @@ def test_a_worker_that_cannot_see_the_run_directory_says_so(tmp_path):
 
 def test_ray_missing_is_one_line_and_exit_2(monkeypatch):
     from experiments.executor import parse
-    from experiments.harness import UsageError
+    from experiments.output import UsageError
 
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
     with pytest.raises(UsageError, match=r"Ray is not installed \(pip install -e '\.\[cluster\]'\)"):

@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.harness import epochs_to_converge, fmt_pct, seed_ci, sensing_tables, write_scenario
+from experiments.harness import write_scenario
+from experiments.methods import sensing_tables
+from experiments.stats import epochs_to_converge, fmt_pct, seed_ci
 from experiments.report import _ci
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,7 +87,7 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
     import dataclasses
 
     from experiments import common
-    from experiments.harness import TrainSpec
+    from experiments.training import TrainSpec
 
     calls = []
 
@@ -111,7 +113,7 @@ def test_models_are_kept_and_reused_only_for_the_same_request(tmp_path, monkeypa
 
 def test_methods_narrow_what_a_run_flies_and_brute_force_stays(tmp_path):
     from experiments import common
-    from experiments.harness import ALL_METHODS, PAPER_METHODS
+    from experiments.methods import ALL_METHODS, PAPER_METHODS
 
     assert common.Context(common.SIZES["quick"], tmp_path / "a").chosen(ALL_METHODS) == ALL_METHODS
     ctx = common.Context(common.SIZES["quick"], tmp_path / "b", methods=("proposed", "ppo"))
@@ -125,7 +127,7 @@ def test_the_paper_s_perception_baselines_fly_the_full_knowledge_ppo_unchanged(t
     same policy file, deciding on the sensing link's delayed / noisy view; the proposed
     method's fallback is that policy too; ours beside them fly PPOs trained on their own view;
     each method's onboard view is the one it names."""
-    from experiments import common, harness
+    from experiments import common, harness, methods
     from physical.scenario import load
 
     trained, flown = [], {}
@@ -146,7 +148,7 @@ def test_the_paper_s_perception_baselines_fly_the_full_knowledge_ppo_unchanged(t
     monkeypatch.setattr(harness, "run_live", fake_live)
     monkeypatch.setattr(common.Context, "twin", lambda self, seed, **kw: {"ckpt_dir": str(tmp_path / "ck"), "epochs": 1})
     ctx = common.Context(common.SIZES["quick"], tmp_path / "run")
-    live = [m for m in harness.ALL_METHODS if m != "brute_force"]
+    live = [m for m in methods.ALL_METHODS if m != "brute_force"]
     common.evaluate_methods(ctx, "t", 0, 1, methods=live)
     assert sorted(trained) == ["delayed", "erroneous", "live", "truth"]  # one PPO per view, each trained once
     model = {v: str(ctx.models / f"ppo_paper_{v}_s0" / "policy.pt") for v in trained}
@@ -163,7 +165,7 @@ def test_the_paper_s_perception_baselines_fly_the_full_knowledge_ppo_unchanged(t
         assert flown[m]["sensing"]["delay"] == 0.0 and flown[m]["sensing"]["noise"]["wind_u"] == 3.0, m
     assert flown["ppo_current"]["sensing"] == {"delay": 0.0, "contact_period": 0.0, "contact_window": 0.0}
     assert flown["proposed"]["twin"].policy == "gail" and flown["proposed_planned"]["twin"].policy == "planned"
-    assert all(flown[m]["twin"] is None for m in live if not harness.METHODS[m].twin)
+    assert all(flown[m]["twin"] is None for m in live if not methods.METHODS[m].twin)
 
 
 def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
@@ -173,7 +175,7 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
     the part after the change."""
     import dataclasses
 
-    from experiments import common, fig_shift, harness
+    from experiments import common, fig_shift, output
 
     sz = dataclasses.replace(common.SIZES["quick"], seeds=(0,), shift_pre=2, shift_post=2, shift_demos=60, eval_seeds=20)
     ctx = common.Context(sz, tmp_path / "run")
@@ -200,14 +202,14 @@ def test_shift_curves_branch_from_one_checkpoint_found_and_kept(tmp_path):
             if e < 4:
                 tr.train_epoch()
         assert straight == curves[algo], algo
-    work = harness.WORK["done"]
+    work = output.WORK["done"]
     again = common.Context(sz, tmp_path / "run")
     refound = []
     assert fig_shift.curve("proposed_detect", 0, again, "intent", refound) == curves["proposed_detect"]
-    assert refound == found and harness.WORK["done"] == work  # read back
+    assert refound == found and output.WORK["done"] == work  # read back
     longer = common.Context(dataclasses.replace(sz, shift_post=3), tmp_path / "run")
     c = fig_shift.curve("ppo", 0, longer, "intent")
-    assert len(c) == 6 and c[:2] == curves["ppo"][:2] and harness.WORK["done"] == work + 1  # the checkpoint was kept
+    assert len(c) == 6 and c[:2] == curves["ppo"][:2] and output.WORK["done"] == work + 1  # the checkpoint was kept
 
 
 def test_shift_in_the_dt_regime_trains_each_learner_on_its_view(tmp_path):
@@ -266,7 +268,7 @@ def test_epochs_to_converge_and_intervals():
     assert math.isclose(m, np.mean([0.3, 0.3, 0.5])) and lo < m < hi  # three seeds: t across the seeds' means
     m, lo, hi = seed_ci([np.array([0.2, 0.4]), np.array([0.3])])  # fewer: t over the pooled flights
     assert math.isclose(m, 0.3) and lo < m < hi
-    from experiments.harness import seed_ratio
+    from experiments.stats import seed_ratio
 
     r = seed_ratio([np.array([2.0, 2.0]), np.array([3.0]), np.array([2.5])], [np.array([1.0, 1.0])] * 3)
     assert math.isclose(r[0], 2.5) and r[1] < 2.5 < r[2]  # per seed, then t
@@ -422,7 +424,7 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     by = {}
     for r in rows:
         by.setdefault(r["method"], []).append((r["training_seed"], r["world_seed"]))
-    from experiments.harness import ALL_METHODS
+    from experiments.methods import ALL_METHODS
 
     assert len({tuple(v) for v in by.values()}) == 1 and set(by) == set(ALL_METHODS)
     u = np.array([float(r["utility"]) for r in rows])
@@ -607,7 +609,7 @@ def test_dodge_spreads_series_symmetrically_within_the_spacing():
 
 
 def test_progress_bars_are_quiet_off_a_terminal_and_log_lines_unchanged(capsys):
-    from experiments.harness import log, progress_bar
+    from experiments.output import log, progress_bar
 
     bar = progress_bar(range(3), desc="units", unit="unit")
     assert bar.disable and list(bar) == [0, 1, 2]
