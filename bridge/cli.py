@@ -78,7 +78,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="bridge", description="Fault injection, live watch and link statistics for the "
                                                "dronetwin zenoh links; key files and a standalone router.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _fault_parser(sub, common)
+    _watch_parsers(sub, common)
+    _keys_and_router_parsers(sub)
+    _recording_parsers(sub, common)
+    return parser
 
+
+def _fault_parser(sub, common) -> None:
+    """``bridge fault set|clear|show``."""
     fault = sub.add_parser("fault", help="set, clear or show a link's faults")
     fsub = fault.add_subparsers(dest="fault_command", required=True, metavar="ACTION")
 
@@ -120,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     fshow.add_argument("links", nargs="*", type=_link_name, help=f"links (default: {' '.join(LINKS)})")
     fshow.add_argument("--json", action="store_true", help="one JSON object per endpoint")
 
+
+def _watch_parsers(sub, common) -> None:
+    """``bridge watch`` and ``bridge stats``."""
     watch = sub.add_parser("watch", parents=[common], help="print decoded messages live",
                            description="Print every message matching a key expression as it arrives, decoded.")
     watch.add_argument("keyexpr", help="zenoh key expression, e.g. 'dronetwin/**/actuation'")
@@ -132,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     stats.add_argument("links", nargs="*", type=_link_name, help=f"links (default: {' '.join(LINKS)})")
     stats.add_argument("--json", action="store_true", help="one JSON object per endpoint and link")
 
+
+def _keys_and_router_parsers(sub) -> None:
+    """``bridge keys new`` and ``bridge router``."""
     kp = sub.add_parser("keys", help="make the fleet's key files", description="Make the fleet's key files.")
     ksub = kp.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
     knew = ksub.add_parser("new", help="a new keys directory with a fresh random key per role (mode 0600)",
@@ -150,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--cfg", action="append", default=[], metavar="PATH:JSON", help="zenoh config override")
     rp.add_argument("--duration", type=positive_float, metavar="S", help="exit after S wall seconds")
 
+
+def _recording_parsers(sub, common) -> None:
+    """``bridge record``, ``bridge inspect`` and ``bridge replay``."""
     rec = sub.add_parser("record", parents=[common], help="record every message on the fleet's keys to an MCAP file",
                          description="Record every payload on the fleet's keys (default all of them) as zenoh "
                                      "delivers it, unchanged, to an MCAP file: one channel per key, and derived "
@@ -193,7 +210,6 @@ def build_parser() -> argparse.ArgumentParser:
                           "ack (default 60)")
     rpl.add_argument("--skip-damaged", action="store_true",
                      help="on a damaged part of the file, stop reading there but exit 0 (default: exit 1)")
-    return parser
 
 
 def spec_from_args(args: argparse.Namespace) -> LinkSpec:

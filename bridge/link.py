@@ -81,6 +81,80 @@ class _SourceTrack:
         self.max_seq: int | None = None
 
 
+class Faults:
+    """The random draws of a link's faults, one generator each (seeded from the link's seed, so a
+    link's faults are the same in every run): loss, Gilbert-Elliott bursts, value noise,
+    corruption, delay, duplication."""
+
+    def __init__(self, rng_seed: int) -> None:
+        rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(rng_seed).spawn(6)]
+        self._loss, self._ge, self._noise, self._corrupt, self._delay, self._dup = rngs
+        self._ge_bad = False
+
+    def lost(self, spec: LinkSpec) -> str | None:
+        """Why this message is lost (``partition``, ``loss``, ``burst``), or None."""
+        if spec.partition:
+            return "partition"
+        if spec.loss > 0 and self._loss.random() < spec.loss:
+            return "loss"
+        if spec.ge_p > 0 and self._ge_lost(spec):
+            return "burst"
+        return None
+
+    def _ge_lost(self, spec: LinkSpec) -> bool:
+        """Advance the Gilbert-Elliott chain one message; True if this message is lost."""
+        rng = self._ge
+        if self._ge_bad:
+            if rng.random() < spec.ge_r:
+                self._ge_bad = False
+        elif rng.random() < spec.ge_p:
+            self._ge_bad = True
+        p_ok = spec.ge_h if self._ge_bad else spec.ge_k
+        return rng.random() >= p_ok
+
+    def noised(self, msg: Message, spec: LinkSpec) -> Message | None:
+        """``msg`` with the spec's Gaussian value noise on its float fields, or None if none applies."""
+        names = set(msg.float_fields())
+        changes: dict[str, Any] = {}
+        rng = self._noise
+        for fname, sigma in spec.noise:
+            if fname not in names or sigma == 0:
+                continue
+            value = getattr(msg, fname)
+            if isinstance(value, float):
+                changes[fname] = value + float(rng.normal(0.0, sigma))
+            elif value and isinstance(value[0], list):
+                changes[fname] = [(np.asarray(row) + rng.normal(0.0, sigma, len(row))).tolist() for row in value]
+            else:
+                changes[fname] = (np.asarray(value, dtype=float) + rng.normal(0.0, sigma, len(value))).tolist()
+        return dataclasses.replace(msg, **changes) if changes else None
+
+    def corrupts(self, spec: LinkSpec) -> bool:
+        return spec.corrupt > 0 and self._corrupt.random() < spec.corrupt
+
+    def corrupted(self, payload: bytes) -> bytes:
+        """``payload`` with one byte flipped."""
+        buf = bytearray(payload)
+        pos = int(self._corrupt.integers(len(buf)))
+        buf[pos] ^= int(self._corrupt.integers(1, 256))
+        return bytes(buf)
+
+    def copies(self, spec: LinkSpec) -> int:
+        return 2 if spec.duplicate > 0 and self._dup.random() < spec.duplicate else 1
+
+    def delay(self, spec: LinkSpec) -> float:
+        rng = self._delay
+        if spec.delay_dist == "constant":
+            d = spec.delay
+        elif spec.delay_dist == "uniform":
+            d = spec.delay + rng.uniform(-spec.jitter, spec.jitter)
+        elif spec.delay_dist == "normal":
+            d = spec.delay + rng.normal(0.0, spec.jitter)
+        else:  # pareto: Lomax extra delay
+            d = spec.delay + spec.jitter * rng.pareto(spec.pareto_alpha)
+        return max(0.0, float(d))
+
+
 class FaultyLink:
     """One direction of a named link, applying a :class:`LinkSpec` in scenario time."""
 
@@ -97,9 +171,7 @@ class FaultyLink:
         self.baseline = spec if spec is not None else LinkSpec()
         self._spec = self.baseline
         self.rng_seed = rng_seed
-        rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(rng_seed).spawn(6)]
-        self._rng_loss, self._rng_ge, self._rng_noise, self._rng_corrupt, self._rng_delay, self._rng_dup = rngs
-        self._ge_bad = False
+        self._faults = Faults(rng_seed)
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._heap: list[tuple[float, int, str, bytes, bool, bool]] = []
@@ -144,19 +216,19 @@ class FaultyLink:
         spec = self._spec
         with self._lock:
             self._c["sent"] += 1
-            if spec.partition:
-                return self._drop("partition")
-            if spec.loss > 0 and self._rng_loss.random() < spec.loss:
-                return self._drop("loss")
-            if spec.ge_p > 0 and self._ge_lost(spec):
-                return self._drop("burst")
-            if spec.noise:
-                msg = self._add_noise(msg, spec)
+            cause = self._faults.lost(spec)
+            if cause is not None:
+                return self._drop(cause)
+            noised = self._faults.noised(msg, spec) if spec.noise else None
+            if noised is not None:
+                msg = noised
+                self._c["noised"] += 1
             payload = encode(msg, self._signer)
-            corrupted = spec.corrupt > 0 and self._rng_corrupt.random() < spec.corrupt
+            corrupted = self._faults.corrupts(spec)
             if corrupted:
-                payload = self._corrupt(payload)
-            copies = 2 if spec.duplicate > 0 and self._rng_dup.random() < spec.duplicate else 1
+                self._c["corrupted"] += 1
+                payload = self._faults.corrupted(payload)
+            copies = self._faults.copies(spec)
             if copies == 2:
                 self._c["duplicated"] += 1
             if spec.is_clean or (not spec.has_timing and not self._heap):
@@ -186,55 +258,6 @@ class FaultyLink:
         self._c["dropped_" + cause] += 1
         return False
 
-    def _ge_lost(self, spec: LinkSpec) -> bool:
-        """Advance the Gilbert-Elliott chain one message; True if this message is lost."""
-        rng = self._rng_ge
-        if self._ge_bad:
-            if rng.random() < spec.ge_r:
-                self._ge_bad = False
-        elif rng.random() < spec.ge_p:
-            self._ge_bad = True
-        p_ok = spec.ge_h if self._ge_bad else spec.ge_k
-        return rng.random() >= p_ok
-
-    def _add_noise(self, msg: Message, spec: LinkSpec) -> Message:
-        names = set(msg.float_fields())
-        changes: dict[str, Any] = {}
-        rng = self._rng_noise
-        for fname, sigma in spec.noise:
-            if fname not in names or sigma == 0:
-                continue
-            value = getattr(msg, fname)
-            if isinstance(value, float):
-                changes[fname] = value + float(rng.normal(0.0, sigma))
-            elif value and isinstance(value[0], list):
-                changes[fname] = [(np.asarray(row) + rng.normal(0.0, sigma, len(row))).tolist() for row in value]
-            else:
-                changes[fname] = (np.asarray(value, dtype=float) + rng.normal(0.0, sigma, len(value))).tolist()
-        if not changes:
-            return msg
-        self._c["noised"] += 1
-        return dataclasses.replace(msg, **changes)
-
-    def _corrupt(self, payload: bytes) -> bytes:
-        self._c["corrupted"] += 1
-        buf = bytearray(payload)
-        pos = int(self._rng_corrupt.integers(len(buf)))
-        buf[pos] ^= int(self._rng_corrupt.integers(1, 256))
-        return bytes(buf)
-
-    def _sample_delay(self, spec: LinkSpec) -> float:
-        rng = self._rng_delay
-        if spec.delay_dist == "constant":
-            d = spec.delay
-        elif spec.delay_dist == "uniform":
-            d = spec.delay + rng.uniform(-spec.jitter, spec.jitter)
-        elif spec.delay_dist == "normal":
-            d = spec.delay + rng.normal(0.0, spec.jitter)
-        else:  # pareto: Lomax extra delay
-            d = spec.delay + spec.jitter * rng.pareto(spec.pareto_alpha)
-        return max(0.0, float(d))
-
     def _schedule(self, key: str, payload: bytes, now: float, spec: LinkSpec, first: bool = True,
                   intact: bool = True) -> None:
         depart = now
@@ -245,7 +268,7 @@ class FaultyLink:
             self._busy_until = depart
         if spec.contact_period > 0:  # store and forward: wait for the next contact window
             depart = self.time_origin + spec.next_open(depart - self.time_origin)
-        due = depart + self._sample_delay(spec)
+        due = depart + self._faults.delay(spec)
         if not spec.reorder:
             due = max(due, self._last_due)
         self._last_due = max(self._last_due, due)

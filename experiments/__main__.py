@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from .output import ROOT, UsageError, ensure_key, log
+
 FIGS = {"fig1": "fig_trajectory", "fig2": "fig_shift", "fig3": "fig_cdf", "fig4": "fig_convergence",
         "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links",
         "regime": "regime", "fleet": "fig_fleet"}
@@ -72,11 +74,50 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _figures(asked: list) -> list:
+    """The figures to run, in order, for the positional arguments (``report`` alone: none)."""
+    what = []
+    for w in asked:
+        if w == "all":
+            what += ORDER_ALL
+        elif w == "report":
+            continue
+        elif w in FIGS:
+            what.append("fig5" if w == "fig7" else w)
+        else:
+            raise UsageError(f"unknown figure {w!r} (all, report, {', '.join(FIGS)})")
+    return what
+
+
+def _clusters_part(text: str, what: list, size: str, size_obj):
+    """The size with only the cluster counts of ``--clusters`` (Figs. 5 / 7 alone)."""
+    if set(what) != {"fig5"}:
+        raise UsageError("--clusters: only with fig5 or fig7 alone")
+    try:
+        part = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise UsageError(f"--clusters {text!r}: not a comma-separated list of cluster counts") from None
+    if not part or not set(part) <= set(size_obj.clusters):
+        raise UsageError(f"--clusters {text}: not among the {size} size's {list(size_obj.clusters)}")
+    return dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
+
+
+def _methods(text: str) -> tuple:
+    """The methods of ``--methods M,...`` (``paper``: the paper's five)."""
+    from .methods import METHODS, PAPER_METHODS
+    names = [m.strip() for m in text.split(",") if m.strip()]
+    names = [x for m in names for x in (PAPER_METHODS if m == "paper" else (m,))]
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise UsageError(f"--methods {text!r}: unknown method {bad[0] if bad else '(none)'!r} (one of "
+                         f"paper, {', '.join(METHODS)})")
+    return tuple(names)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .common import SCENARIO_SETS, SIZES
-    from .output import ROOT, UsageError, ensure_key, log
 
     try:
         size = "quick" if args.quick else (args.size or "full")
@@ -84,16 +125,7 @@ def main(argv=None) -> int:
             raise UsageError(f"--quick and --size {args.size} disagree")
         if size not in SIZES:
             raise UsageError(f"--size: unknown size {size!r} (one of {', '.join(SIZES)})")
-        what = []
-        for w in args.what:
-            if w == "all":
-                what += ORDER_ALL
-            elif w == "report":
-                continue
-            elif w in FIGS:
-                what.append("fig5" if w == "fig7" else w)
-            else:
-                raise UsageError(f"unknown figure {w!r} (all, report, {', '.join(FIGS)})")
+        what = _figures(args.what)
         if args.scenario not in SCENARIO_SETS:
             raise UsageError(f"--scenario: unknown scenario set {args.scenario!r} (one of {', '.join(SCENARIO_SETS)})")
         out = Path(args.out) if args.out else ROOT / "results" / (size if args.scenario == "paper" else f"{size}_{args.scenario}")
@@ -108,26 +140,8 @@ def main(argv=None) -> int:
                 raise UsageError(f"--out {out}: no figure's output (*/numbers.json) to report: run a figure first")
         size_obj = SIZES[size]
         if args.clusters is not None:
-            if set(what) != {"fig5"}:
-                raise UsageError("--clusters: only with fig5 or fig7 alone")
-            try:
-                part = tuple(int(x) for x in args.clusters.split(","))
-            except ValueError:
-                raise UsageError(f"--clusters {args.clusters!r}: not a comma-separated list of cluster counts") from None
-            if not part or not set(part) <= set(size_obj.clusters):
-                raise UsageError(f"--clusters {args.clusters}: not among the {size} size's {list(size_obj.clusters)}")
-            size_obj = dataclasses.replace(size_obj, clusters=tuple(c for c in size_obj.clusters if c in part))
-        methods = None
-        if args.methods is not None:
-            from .methods import METHODS, PAPER_METHODS
-
-            names = [m.strip() for m in args.methods.split(",") if m.strip()]
-            names = [x for m in names for x in (PAPER_METHODS if m == "paper" else (m,))]
-            bad = [m for m in names if m not in METHODS]
-            if bad or not names:
-                raise UsageError(f"--methods {args.methods!r}: unknown method {bad[0] if bad else '(none)'!r} (one of "
-                                 f"paper, {', '.join(METHODS)})")
-            methods = tuple(names)
+            size_obj = _clusters_part(args.clusters, what, size, size_obj)
+        methods = None if args.methods is None else _methods(args.methods)
         from .executor import parse
 
         executor = parse(args.executor, args.jobs)
@@ -164,7 +178,7 @@ def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor, meth
     import importlib
 
     from .common import Context
-    from .output import WORK, log
+    from .output import WORK
 
     from .common import SCENARIO_SETS
 
@@ -283,7 +297,7 @@ def _update_walls(path: Path, change) -> dict:
     import fcntl
     import json
 
-    from .output import log, write_json
+    from .output import write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "w") as lock:

@@ -274,7 +274,7 @@ class Context:
         def held_out(tw):
             """The twin's policy on the held-out worlds, seen as the twin sees (the backhaul,
             and its forecast with the pattern it has learned so far)."""
-            from learning.vec_env import Perception
+            from physical.perception import Perception
             from physical.endpoint import link_spec
 
             seen = Perception.through(sc_phys, link_spec(sc_phys, "backhaul", "up"), forecast=tw.mirror.pattern)

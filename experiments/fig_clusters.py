@@ -71,9 +71,15 @@ def sweep(ctx: Context) -> dict:
 
 
 def run(ctx: Context, data: dict | None = None) -> dict:
-    sz = ctx.size
     data = data or sweep(ctx)
-    d5, d7 = ctx.fig_dir(NAME5), ctx.fig_dir(NAME7)
+    return {"fig5": _fig5(ctx, data), "fig7": _fig7(ctx, data)}
+
+
+def _fig5(ctx: Context, data: dict) -> dict:
+    """Fig. 5 from the sweep: utility per cluster count and method, and the twin's ratios."""
+    sz = ctx.size
+    d5 = ctx.fig_dir(NAME5)
+
     def u(n, s, m):  # the live utilities of method m, n clusters, training seed s
         return data[(n, s)]["live"][m]["utilities"]
 
@@ -122,7 +128,13 @@ def run(ctx: Context, data: dict | None = None) -> dict:
     lines += ["", f"Every flight: `{NAME5}/flights.csv`.", ""]
     ctx.record(NAME5, nums5, "\n".join(lines))
     draw5(d5, sz)
-    # Fig. 7
+    return nums5
+
+
+def _fig7(ctx: Context, data: dict) -> dict:
+    """Fig. 7 from the same sweep: epochs to converge per cluster count."""
+    sz = ctx.size
+    d7 = ctx.fig_dir(NAME7)
     conv = {a: {n: [epochs_to_converge(data[(n, s)][key]) for s in sz.sweep_seeds] for n in sz.clusters}
             for a, key in (("ppo", "ppo_curve"), ("proposed", "twin_curve"))}
     write_csv(d7 / "epochs_to_converge.csv", ["method", "clusters", "seed", "epochs"],
@@ -152,7 +164,7 @@ def run(ctx: Context, data: dict | None = None) -> dict:
               f"`{NAME7}/learning_curves.csv`.", ""]
     ctx.record(NAME7, nums7, "\n".join(lines))
     draw7(d7, sz)
-    return {"fig5": nums5, "fig7": nums7}
+    return nums7
 
 
 def draw5(d: Path, size) -> Path:

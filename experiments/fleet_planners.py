@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.cliargs import Parser, first_paragraph, positive_int
+from experiments.stats import bootstrap_ci
 
 PLANNERS = ("exact", "independent", "best_response", "twin_inferred")
 LEARNED = ("independent_ppo", "ppo_deconflicted")
@@ -122,9 +123,36 @@ def independent_ppo(sc, n_clusters: int, fleet, seeds, epochs: int, steps: int |
     return rows
 
 
+def write_report(out: Path, rows: list[dict], sc, args) -> list[str]:
+    """``planners.csv`` (every world and plan) and ``report.md`` (per cluster count and planner: the
+    mean total and its ratio to the exact joint plan); -> the report's lines."""
+    with open(out / "planners.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = [f"# Fleet planners ({sc.fleet.size} DBSs of `{args.scenario}`, {args.worlds} worlds per cluster count)", "",
+             "| clusters | planner | mean total | total / exact [95% bootstrap] | = exact | visits to a served cluster "
+             "per world | s per world |", "|---|---|---|---|---|---|---|"]
+    shown = PLANNERS + (LEARNED if args.ppo_epochs else ())
+    for n in args.clusters:
+        by = {p: sorted((r for r in rows if r["clusters"] == n and r["planner"] == p), key=lambda r: r["world_seed"])
+              for p in shown}
+        ex = np.array([r["total"] for r in by["exact"]])
+        for p in shown:
+            tot = np.array([r["total"] for r in by[p]])
+            ratio = bootstrap_ci(np.where(ex > 0, tot / np.where(ex > 0, ex, 1), 1.0))
+            same = np.mean(np.abs(tot - ex) <= 1e-9)
+            twice = np.mean([r["served_twice"] for r in by[p]])
+            wall = np.mean([r["wall_s"] for r in by[p]])
+            lines.append(f"| {n} | {p} | {tot.mean():.3f} | {ratio[0]:.3f} [{ratio[1]:.3f}, {ratio[2]:.3f}] | "
+                         f"{100 * same:.0f}% | {twice:.2f} | {wall:.2f} |")
+    lines += ["", "Every world and plan: `planners.csv`.", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return lines
+
+
 def main(argv=None) -> int:
     from experiments.output import progress_bar
-    from experiments.stats import bootstrap_ci
     from physical import fleet as F
     from physical.scenario import ScenarioError, load_or_exit
 
@@ -183,28 +211,7 @@ def main(argv=None) -> int:
                              **{f"utility_{d}": u for d, u in enumerate(plan.utilities)},
                              "served_twice": int(f.twice()[0]), "evaluated": plan.evaluated, "wall_s": wall,
                              "plan": " | ".join(" ".join(f"C{k + 1}" for k in s) or "home" for s in plan.sequences)})
-    with open(out / "planners.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    lines = [f"# Fleet planners ({sc.fleet.size} DBSs of `{args.scenario}`, {args.worlds} worlds per cluster count)", "",
-             "| clusters | planner | mean total | total / exact [95% bootstrap] | = exact | visits to a served cluster "
-             "per world | s per world |", "|---|---|---|---|---|---|---|"]
-    shown = PLANNERS + (LEARNED if args.ppo_epochs else ())
-    for n in args.clusters:
-        by = {p: sorted((r for r in rows if r["clusters"] == n and r["planner"] == p), key=lambda r: r["world_seed"])
-              for p in shown}
-        ex = np.array([r["total"] for r in by["exact"]])
-        for p in shown:
-            tot = np.array([r["total"] for r in by[p]])
-            ratio = bootstrap_ci(np.where(ex > 0, tot / np.where(ex > 0, ex, 1), 1.0))
-            same = np.mean(np.abs(tot - ex) <= 1e-9)
-            twice = np.mean([r["served_twice"] for r in by[p]])
-            wall = np.mean([r["wall_s"] for r in by[p]])
-            lines.append(f"| {n} | {p} | {tot.mean():.3f} | {ratio[0]:.3f} [{ratio[1]:.3f}, {ratio[2]:.3f}] | "
-                         f"{100 * same:.0f}% | {twice:.2f} | {wall:.2f} |")
-    lines += ["", "Every world and plan: `planners.csv`.", ""]
-    (out / "report.md").write_text("\n".join(lines))
+    lines = write_report(out, rows, sc, args)
     print("\n".join(lines))
     return 0
 

@@ -110,6 +110,45 @@ class LiveResult:
         return [int(s["world_seed"]) for s in self.summaries]
 
 
+def _twin_state(state: Path, twin: TwinOptions, sc_phys) -> Path:
+    """The live twin's state directory, with the checkpoints it starts from copied in
+    (``restore_from``; ``restore_fleet``: each DBS's learner, from a fleet at least as large)."""
+    if twin.restore_from is not None:
+        shutil.copytree(twin.restore_from, state / "ckpt")
+    if twin.restore_fleet is not None:
+        n = sc_phys.fleet.size
+        for d in range(n):
+            shutil.copytree(Path(twin.restore_fleet) / f"dbs{d}" / "ckpt", state / (f"dbs{d}" if n > 1 else "") / "ckpt")
+    return state
+
+
+def _epochs_bar(tw, twin: TwinOptions):
+    """A progress bar of every learner's training epochs (one per DBS) when the twin trains a
+    warm-up, counted as each epoch ends; None otherwise."""
+    if not (twin.warmup_epochs > 0 and twin.max_epochs):
+        return None
+    bar = progress_bar(total=twin.max_epochs * len(tw.learners), desc="twin GAIL", unit="epoch")
+    for L in tw.learners:
+        def counted(train_epoch=L.trainer.train_epoch):
+            m = train_epoch()
+            bar.update()
+            return m
+
+        L.trainer.train_epoch = counted
+    return bar
+
+
+def _twin_done(res: LiveResult, tw, checkpoint: bool) -> None:
+    """The twin's counts into ``res`` (a fleet's: its least trained learner's), its checkpoint if
+    asked for and trained, and the twin closed."""
+    res.twin_epochs = min(L.trainer.epoch for L in tw.learners)
+    res.twin_demos = min(len(L.trainer.demos) for L in tw.learners)
+    res.actuations = tw.counters["actuations"]
+    if checkpoint and res.twin_epochs > 0:
+        tw.checkpoint()
+    tw.close()
+
+
 def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=None, twin: TwinOptions | None = None,
              historical: int = 0, quiet: bool = True, on_twin: Callable[[Any], None] | None = None,
              checkpoint: bool = False, desc: str = "flights") -> LiveResult:
@@ -123,8 +162,6 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
     experiments use it to score the twin's policy during training).  ``checkpoint``: write the
     twin's checkpoint (``out_dir/twin/ckpt``) at the end.  ``desc`` names the progress bar of the
     flights (the twin's training epochs get one too).  Returns the flight summaries."""
-    import shutil
-
     from bridge.clock import ManualClock
     from bridge.keys import liveliness
     from bridge.lockstep import watch_liveliness
@@ -163,28 +200,12 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
 
             watch_liveliness(tp, liveliness(sc_phys.scenario.fleet, "twin"),
                              lambda k, a: alive.set() if a else alive.clear())
-            state = out / "twin"
-            if twin.restore_from is not None:
-                shutil.copytree(twin.restore_from, state / "ckpt")
-            if twin.restore_fleet is not None:  # each DBS's learner, from a fleet at least as large
-                n = sc_phys.fleet.size
-                for d in range(n):
-                    shutil.copytree(Path(twin.restore_fleet) / f"dbs{d}" / "ckpt",
-                                    state / (f"dbs{d}" if n > 1 else "") / "ckpt")
             tt = ZenohTransport(zenoh_config(connect=[ep], mode="peer"), name="twin")
-            tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), state, lockstep=True, options=twin,
-                             echo=echo)
+            tw = TwinProcess(load(scenario, role="twin"), tt, ManualClock(), _twin_state(out / "twin", twin, sc_phys),
+                             lockstep=True, options=twin, echo=echo)
             if on_twin is not None:
                 on_twin(tw)
-            if twin.warmup_epochs > 0 and twin.max_epochs:  # every learner's epochs (one per DBS)
-                trained = progress_bar(total=twin.max_epochs * len(tw.learners), desc="twin GAIL", unit="epoch")
-                for L in tw.learners:
-                    def counted(train_epoch=L.trainer.train_epoch):
-                        m = train_epoch()
-                        trained.update()
-                        return m
-
-                    L.trainer.train_epoch = counted
+            trained = _epochs_bar(tw, twin)
             th = threading.Thread(target=tw.run, args=(stop,), name="twin", daemon=True)
             th.start()
             if not alive.wait(30):
@@ -199,13 +220,8 @@ def run_live(scenario: str | Path, out_dir: str | Path, flights: int, onboard=No
         flown.close()
         if trained is not None:
             trained.close()
-        if tw is not None:  # a fleet's: its least trained learner's
-            res.twin_epochs = min(L.trainer.epoch for L in tw.learners)
-            res.twin_demos = min(len(L.trainer.demos) for L in tw.learners)
-            res.actuations = tw.counters["actuations"]
-            if checkpoint and res.twin_epochs > 0:
-                tw.checkpoint()
-            tw.close()
+        if tw is not None:
+            _twin_done(res, tw, checkpoint)
         if phys is not None:
             phys.close()
         if tt is not None:

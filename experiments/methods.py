@@ -114,8 +114,8 @@ def sensing_tables(sc, method: str, delay: float | None = None, noise: float | N
 
 def perception_of(sc, kind: str):
     """The offline perception a policy of ``kind`` sees (what the method's sensing link brings
-    live): :meth:`learning.vec_env.Perception.named`."""
-    from learning.vec_env import Perception
+    live): :meth:`physical.perception.Perception.named`."""
+    from physical.perception import Perception
 
     try:
         return Perception.named(sc, kind)

@@ -18,7 +18,7 @@ from .output import UsageError, did_work, log, progress_bar
 
 def held_out_on(scenario: str | Path, seeds, policy: str | Path, perception=None) -> np.ndarray:
     """The utilities of a TorchScript policy flown offline (learning.evaluate) on the worlds
-    ``seeds`` of a scenario, seen with ``perception`` (a ``learning.vec_env.Perception``): what
+    ``seeds`` of a scenario, seen with ``perception`` (a ``physical.perception.Perception``): what
     the same policy scores on the worlds a live run flew, for the live vs held-out gap."""
     from learning.evaluate import evaluate_act
     from learning.vec_env import WorldPool

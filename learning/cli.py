@@ -168,14 +168,39 @@ def _demonstrations(sc, n: int, chunk: int = 200, perception=None) -> list:
     return demos
 
 
-def cmd_train(args) -> int:
+def _add_demonstrations(trainer, sc_phys, args, seen) -> None:
+    """GAIL's expert demonstrations (``--demos``, encoded in the view ``seen``; ``--shuffle-demos``)."""
+    from .experts import shuffled_actions
+
+    t0 = time.time()
+    demos = _demonstrations(sc_phys, args.demos, perception=seen)
+    if args.shuffle_demos:
+        demos = shuffled_actions(demos, np.random.default_rng(args.seed))
+    trainer.add_demonstrations(demos)
+    print(f"{len(demos)} expert demonstrations ({sum(len(d) for d in demos)} decisions) "
+          f"in {time.time() - t0:.1f} s", file=sys.stderr)
+
+
+def _write_run(path: Path, args, cfg, sc_phys) -> None:
+    """``config.json``: what the run was made from (its arguments, configuration, worlds, torch)."""
     import torch
 
+    from .vec_env import DEMO_OFFSET, EVAL_OFFSET
+
+    first = int(sc_phys.scenario.seed + EVAL_OFFSET)
+    run = {"algo": args.algo, "scenario": str(args.scenario), "seed": args.seed, "config": dataclasses.asdict(cfg),
+           "demos": args.demos if args.algo == "gail" else 0, "shuffled_demos": bool(args.shuffle_demos),
+           "perception": args.perception, "eval_seeds": [first, first + args.eval_seeds],
+           "train_seed_offset": TRAIN_OFFSET, "demo_seed_offset": DEMO_OFFSET, "torch": torch.__version__}
+    path.write_text(json.dumps(run, indent=2))
+
+
+def cmd_train(args) -> int:
+    from physical.perception import Perception
+
     from .evaluate import eval_pool, evaluate_act
-    from .experts import shuffled_actions
     from .gail import GAILConfig, GailTrainer
     from .ppo import PPOConfig, PPOTrainer
-    from .vec_env import DEMO_OFFSET, EVAL_OFFSET, Perception
 
     sc_phys = _load_physical(args.scenario, "training and scoring need the intent table")
     sc_twin = load(args.scenario, role="twin") if args.algo == "gail" else None
@@ -205,21 +230,8 @@ def cmd_train(args) -> int:
         del state
         print(f"resumed from {ckpt} at epoch {trainer.epoch}", file=sys.stderr)
     elif args.algo == "gail":
-        t0 = time.time()
-        demos = _demonstrations(sc_phys, args.demos, perception=seen)
-        if args.shuffle_demos:
-            demos = shuffled_actions(demos, np.random.default_rng(args.seed))
-        trainer.add_demonstrations(demos)
-        print(f"{len(demos)} expert demonstrations ({sum(len(d) for d in demos)} decisions) "
-              f"in {time.time() - t0:.1f} s", file=sys.stderr)
-    run = {"algo": args.algo, "scenario": str(args.scenario), "seed": args.seed, "config": dataclasses.asdict(cfg),
-           "demos": args.demos if args.algo == "gail" else 0, "shuffled_demos": bool(args.shuffle_demos),
-           "perception": args.perception,
-           "eval_seeds": [int(sc_phys.scenario.seed + EVAL_OFFSET), int(sc_phys.scenario.seed + EVAL_OFFSET +
-                                                                    args.eval_seeds)],
-           "train_seed_offset": TRAIN_OFFSET, "demo_seed_offset": DEMO_OFFSET,
-           "torch": torch.__version__}
-    (out / "config.json").write_text(json.dumps(run, indent=2))
+        _add_demonstrations(trainer, sc_phys, args, seen)
+    _write_run(out / "config.json", args, cfg, sc_phys)
     pool = eval_pool(sc_phys, args.eval_seeds, seen)
     metrics_path = out / "metrics.csv"
     fields = ["epoch", "wall_s", "eval_utility"] + (
@@ -263,9 +275,11 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    from physical.perception import Perception
+    from physical.policy_file import PolicyFileError, load_torchscript
+
     from .evaluate import BASELINES, evaluate_held_out
-    from .perception import PolicyFileError, load_torchscript
-    from .vec_env import Perception, eval_seeds
+    from .vec_env import eval_seeds
 
     sc = _load_physical(args.scenario, "evaluation scores with the intent table")
     if args.policy in BASELINES:
@@ -328,7 +342,7 @@ def cmd_solve(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .vec_env import Perception
+    from physical.perception import Perception
 
     ap = Parser(prog="learning", description="Train, evaluate and solve the DBS task: PPO with the intent, "
                                               "GAIL from expert demonstrations, scored on held-out worlds.")

@@ -46,8 +46,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from physical.observation import obs_dim
+from physical.perception import Perception
 
-from .vec_env import Perception, VecEnv, WorldPool, train_seeds
+from .vec_env import VecEnv, WorldPool, train_seeds
 
 OBS_BOUND = 1000.0
 

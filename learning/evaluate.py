@@ -4,7 +4,7 @@ random), all scored with the normalised eq. 7 utility in the truth.
 Evaluation needs the intent to score, so it takes a physical-role scenario; the policies
 evaluated never see it.  A learned policy is any ``act(obs (N, D) float32, mask (N, C+1)
 bool) -> actions (N,)``; it decides on the pool's view (perfect knowledge, or a
-:class:`~learning.vec_env.Perception` snapshot) and flies in the truth.
+:class:`~physical.perception.Perception` snapshot) and flies in the truth.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ from typing import Callable
 import numpy as np
 
 from physical.core import utility_of
+from physical.perception import Perception
 from physical.planner import solve
 from physical.policies import greedy, make_random, rollout
 
-from .vec_env import Perception, VecEnv, WorldPool, eval_seeds
+from .vec_env import VecEnv, WorldPool, eval_seeds
 
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 

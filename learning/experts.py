@@ -19,9 +19,10 @@ import numpy as np
 
 from physical.core import State, action_mask, evaluate_targets, step
 from physical.observation import observe
+from physical.perception import Perception
 from physical.planner import solve
 
-from .vec_env import Perception, WorldPool, demo_seeds
+from .vec_env import WorldPool, demo_seeds
 
 
 @dataclass(frozen=True)

@@ -44,10 +44,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from physical.perception import Perception
+
 from .experts import Demo, stack_demos
 from .nets import ActorCritic, Discriminator, export_torchscript, masked_logits
 from .ppo import PPOConfig, adam, collect_rollout, entropy_coef, ppo_update, read_checkpoint, save_atomic
-from .vec_env import Perception, VecEnv, WorldPool, train_seeds
+from .vec_env import VecEnv, WorldPool, train_seeds
 
 
 @dataclass(frozen=True)

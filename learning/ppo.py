@@ -19,8 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from physical.perception import Perception
+
 from .nets import MASKED_LOGIT, ActorCritic, tanh_linears
-from .vec_env import Perception, VecEnv, WorldPool, train_seeds
+from .vec_env import VecEnv, WorldPool, train_seeds
 
 
 @dataclass(frozen=True)

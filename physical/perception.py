@@ -14,9 +14,14 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from bridge.faults import LinkSpec, spec_for
+
+from .core import Batch, ForecastTable
+from .forecast import Pattern
 from .world import Params, View, WindField, cluster_sites, user_rates
 
 
@@ -83,8 +88,9 @@ class _FlightKnowledge:
     newest_t: float = -np.inf
 
 
-class Perception:
-    """What one observer has heard, per flight; thread-safe (callbacks add, the loop reads)."""
+class Reports:
+    """What one observer has heard, per flight, and the views it makes (:meth:`view`); thread-safe
+    (callbacks add, the loop reads).  How a decision maker perceives, offline: :class:`Perception`."""
 
     def __init__(self, sc, predict_wind: bool = False):
         self.params = Params.from_scenario(sc)
@@ -222,3 +228,115 @@ class Perception:
                 ids[c, j] = u
         newest = float(max([t for t, _, _ in wind.values()] or [-np.inf]))
         return View(p, self.origin, self.centers, rt, tr, kn, wf, newest, None, forecast, ids)
+
+
+@dataclass(frozen=True)
+class Perception:
+    """How a decision maker perceives a world.
+
+    ``kind="truth"``: perfect knowledge (every request, the true wind: the planner's view).
+    ``kind="link"``: what arrives through a link (:meth:`through`): at each decision, the
+    reports made every ``report_interval_s`` from ``-history_s`` that have arrived by then
+    (the link's ``delay_s`` and contact windows, :class:`physical.perception.Schedule`), so
+    the requests announced by that time and the wind held as last reported, with Gaussian
+    value noise ``wind_noise_mps`` / ``time_noise_s`` (``noise_seed`` seeds it per world:
+    ``[world seed, noise_seed]``), and with ``forecast`` (a :class:`physical.forecast.Pattern`)
+    the requests not yet announced, forecast: the view a policy has live, so it is trained on
+    it.  ``kind="snapshot"``: the reports made ``delay_s`` before launch, fixed for the flight.
+    """
+
+    kind: str = "truth"
+    delay_s: float = 0.0
+    wind_noise_mps: float = 0.0
+    time_noise_s: float = 0.0
+    noise_seed: int = 0
+    contact_period_s: float = 0.0
+    contact_window_s: float = 0.0
+    report_interval_s: float = 60.0
+    history_s: float = 1800.0
+    forecast: Any = None
+    """A :class:`physical.forecast.Pattern`, or ``"world"``: each world's own (synthetic worlds,
+    whose generator knows the pattern it drew)."""
+    _scenario: Any = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.kind not in ("truth", "link", "snapshot"):
+            raise ValueError(f"perception kind must be 'truth', 'link' or 'snapshot', not {self.kind!r}")
+
+    @classmethod
+    def through(cls, scenario, spec=None, forecast=None, noise_seed: int = 0) -> "Perception":
+        """What arrives through a link of :class:`bridge.faults.LinkSpec` ``spec`` (None: a
+        perfect one) with the scenario's report interval and history: its delay, contact
+        windows and value noise (``wind_u`` / ``wind_v``, ``request_times``)."""
+        spec = spec or LinkSpec()
+        noise = spec.noise_map
+        return cls("link", spec.delay, max(noise.get("wind_u", 0.0), noise.get("wind_v", 0.0)),
+                   noise.get("request_times", 0.0), noise_seed, spec.contact_period, spec.contact_window,
+                   scenario.live.report_interval_s, scenario.wind.history_s, forecast,
+                   scenario if forecast == "world" else None)
+
+    NAMED = ("truth", "live", "delayed", "erroneous")
+    """The views :meth:`named` gives, by the onboard method that decides on each."""
+
+    @classmethod
+    def named(cls, scenario, kind: str) -> "Perception":
+        """The onboard view of a method: ``truth`` everything, ``live`` what a perfect sensing
+        link brings (current reports), ``delayed`` the scenario's own sensing link,
+        ``erroneous`` current reports with the scenario's value noise."""
+        if kind == "truth":
+            return cls()
+        if kind == "live":
+            return cls.through(scenario)
+        if kind == "delayed":
+            return cls.delayed(scenario)
+        if kind == "erroneous":
+            return cls.erroneous(scenario)
+        raise ValueError(f"unknown perception {kind!r} (one of {', '.join(cls.NAMED)})")
+
+    @classmethod
+    def delayed(cls, scenario, noise_seed: int = 0) -> "Perception":
+        """The scenario's onboard perception: what its ``sensing`` link delivers."""
+        return cls.through(scenario, spec_for(scenario.links, "sensing", "up"), noise_seed=noise_seed)
+
+    @classmethod
+    def erroneous(cls, scenario, noise_seed: int = 0) -> "Perception":
+        """Current reports with the scenario's value noise (``[perception]``)."""
+        p = scenario.perception
+        spec = LinkSpec(noise={"wind_u": p.wind_noise_mps, "wind_v": p.wind_noise_mps,
+                               "request_times": p.request_time_noise_s})
+        return cls.through(scenario, spec, noise_seed=noise_seed)
+
+    def schedule(self):
+        spec = LinkSpec(delay=self.delay_s, contact_period=self.contact_period_s,
+                        contact_window=self.contact_window_s)
+        return Schedule(spec, self.report_interval_s, self.history_s)
+
+    def _rng(self, world):
+        return np.random.default_rng([int(world.seed), int(self.noise_seed), 0x9E7])
+
+    def view(self, world) -> View:
+        """The view of one world (a fixed snapshot; "link" views are :meth:`batch`)."""
+        if self.kind == "truth":
+            return View.truth(world)
+        if self.kind == "link":
+            if self.wind_noise_mps > 0 or self.time_noise_s > 0:
+                return View.noisy(world, self.wind_noise_mps, self.time_noise_s, self._rng(world))
+            return View.truth(world)
+        return View.snapshot(world, -float(self.delay_s), self.wind_noise_mps, self.time_noise_s, self._rng(world))
+
+    def batch(self, worlds, truth=None) -> Batch:
+        """The perceived batch of ``worlds`` (``truth``: their truth batch, reused when it is
+        the same data)."""
+        if self.kind == "truth":
+            return truth if truth is not None else Batch.stack([View.truth(w) for w in worlds])
+        if self.kind == "snapshot":
+            return Batch.stack([self.view(w) for w in worlds])
+        noisy = self.wind_noise_mps > 0 or self.time_noise_s > 0
+        base = Batch.stack([self.view(w) for w in worlds]) if noisy or truth is None else truth
+        if self.forecast is None:
+            fc = None
+        elif isinstance(self.forecast, str):  # "world": the pattern each world was drawn from
+            fc = ForecastTable.stack([Pattern.of_world(self._scenario, w) for w in worlds], worlds[0].n_clusters)
+        else:
+            fc = ForecastTable.of(self.forecast, len(worlds))
+        return base.perceived(self.schedule(), fc)

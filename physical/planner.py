@@ -80,6 +80,28 @@ def _value(batch, w, den, state):
     return (w[None, :] * state.served).sum(axis=1) / den
 
 
+def _upper_bound(p, st: State, tg, cval, par, kk, w, den: float, dist, home_d, exp_sorted, pmin: float):
+    """For each child (parent ``par``, cluster ``kk``): its value plus every request still alive
+    at a cluster it could yet reach (straight via that cluster then home, at the least possible
+    power ``pmin``), weighted: no completion of it can do better (the bound that prunes it)."""
+    dep = tg.depart[par, kk]
+    e_after = tg.energy[par, kk]
+    vis = st.visited[par].copy()
+    vis[np.arange(len(par)), kk] = True
+    ub = cval[par, kk].copy()
+    for j in range(len(exp_sorted)):
+        path = dist[kk + 1, j + 1] + 2.0 * p.cluster_radius + home_d[j]
+        t_need = path / p.ground_speed
+        reach = (~vis[:, j]) & (e_after + t_need * pmin <= p.energy_j * (1 + 1e-12)) & (
+            dep + t_need <= p.horizon_s + 1e-9)
+        if not reach.any() or len(exp_sorted[j]) == 0:
+            continue
+        alive = len(exp_sorted[j]) - np.searchsorted(exp_sorted[j], dep + dist[kk + 1, j + 1] / p.ground_speed,
+                                                       side="left")
+        ub += np.where(reach, w[j] * alive / den, 0.0)
+    return ub
+
+
 def solve(batch: Batch, weights, b: int = 0, start: State | None = None, prune: bool = True,
           incumbent: tuple | None = None) -> Plan:
     """Optimal plan on world ``b`` of ``batch`` from ``start`` (default: launch).
@@ -130,22 +152,7 @@ def solve(batch: Batch, weights, b: int = 0, start: State | None = None, prune: 
             keep = feas.copy()
             if prune and keep.any():
                 par, kk = np.nonzero(keep)
-                dep = tg.depart[par, kk]
-                e_after = tg.energy[par, kk]
-                vis = st.visited[par].copy()
-                vis[np.arange(len(par)), kk] = True
-                ub = cval[par, kk].copy()
-                for j in range(C):
-                    # reachable: straight via j then home, at the least possible power
-                    path = dist[kk + 1, j + 1] + 2.0 * p.cluster_radius + home_d[j]
-                    t_need = path / p.ground_speed
-                    reach = (~vis[:, j]) & (e_after + t_need * pmin <= p.energy_j * (1 + 1e-12)) & (
-                        dep + t_need <= p.horizon_s + 1e-9)
-                    if not reach.any() or len(exp_sorted[j]) == 0:
-                        continue
-                    alive = len(exp_sorted[j]) - np.searchsorted(exp_sorted[j], dep + dist[kk + 1, j + 1] / p.ground_speed,
-                                                                   side="left")
-                    ub += np.where(reach, w[j] * alive / den, 0.0)
+                ub = _upper_bound(p, st, tg, cval, par, kk, w, den, dist, home_d, exp_sorted, pmin)
                 good = ub > best_val + 1e-12
                 par, kk = par[good], kk[good]
             else:

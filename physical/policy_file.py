@@ -1,8 +1,8 @@
 """Exported policy files: load a TorchScript policy and check it decides for a scenario.
 
 The one home of reading a policy file, used by the DBS's onboard controller
-(:class:`physical.dbs.OnboardController`, ``physical --onboard``) and by ``learning`` (which
-re-exports it from :mod:`learning.perception`).  torch is imported here only to load the file.
+(:class:`physical.dbs.OnboardController`, ``physical --onboard``) and by ``learning evaluate``.
+torch is imported here only to load the file.
 """
 
 from __future__ import annotations

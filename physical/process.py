@@ -46,9 +46,10 @@ from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, Wi
 
 from .core import Batch
 from .dbs import Flight, OnboardController, expert_flight
-from .endpoint import Endpoint, link_spec, own_dbs
+from .endpoint import Endpoint, own_dbs
 from .fleet import member, seen_by
-from .perception import Perception
+from .perception import Reports
+from .sensors import Sensors
 from .scenario import Scenario
 from .world import View, make_world
 
@@ -67,6 +68,18 @@ class Member:
     def seen(self, batch):
         """``batch`` as this DBS flies it (its origin as node 0, its battery)."""
         return seen_by(batch, self.origin, self.battery_j)
+
+
+def flight_line(s: dict) -> str:
+    """The line a finished flight's summary ``s`` is said in (a fleet's: each DBS's utility too)."""
+    ages = [d["perception_age"] for d in s["decisions"]]
+    age = f"perception age max {max(ages) if ages else 0:.0f} s"
+    if isinstance(s.get("dbs"), list):
+        return (f"physical: flight {s['flight']:3d} utility {s['utility']:.3f} (" + ", ".join(
+            f"DBS {p['dbs']} {p['utility']:.3f}" for p in s["dbs"]) + f") decisions twin {s['twin']} onboard "
+            f"{s['onboard']} overridden {s['overridden']} visits to a cluster already served {s['twice']} {age}")
+    return (f"physical: flight {s['flight']:3d} utility {s['utility']:.3f} decisions twin {s['twin']} "
+            f"onboard {s['onboard']} overridden {s['overridden']} energy {s['energy_wh']:.1f} Wh {age}")
 
 
 class PhysicalProcess:
@@ -94,7 +107,8 @@ class PhysicalProcess:
         self.members = [Member(sc, d, up, down) for d, (up, down) in enumerate(ep.air)]
         self.air_up, self.air_down = self.members[0].up, self.members[0].down
         self.stamp = Stamper("physical", clock, start=time.time_ns() // 1000)  # above a previous run's numbers
-        self.perception = Perception(sc)
+        self.perception = Reports(sc)
+        self.sensors = Sensors(sc, self.sense, self.back, self.stamp)
         # each DBS's onboard controller: ``onboard`` for all, or a list with one per DBS
         per = list(onboard) if isinstance(onboard, (list, tuple)) else [onboard] * len(self.members)
         if len(per) != len(self.members):
@@ -140,28 +154,6 @@ class PhysicalProcess:
             return self._inbox.pop((m.id, flight, step), None)
 
     # ------------------------------------------------------------------ sending
-    def _report(self, flight: int, world, t_local: float, since: float) -> None:
-        """Wind stations now, and requests announced in (since, t_local]."""
-        wf = world.wind
-        xy = wf.station_xy()
-        w = wf.at(xy, np.full(len(xy), t_local))
-        for sidx in range(len(xy)):
-            msg = WindReport(station=sidx, x=float(xy[sidx, 0]), y=float(xy[sidx, 1]), wind_u=float(w[sidx, 0]),
-                             wind_v=float(w[sidx, 1]), flight=flight, t_local=t_local)
-            self._both(keys.sensing(self.fleet, "wind"), keys.backhaul(self.fleet, "wind"), msg)
-        new = (world.announce_t > since) & (world.announce_t <= t_local)
-        for c in np.unique(world.user_cluster[new]):
-            idx = np.flatnonzero(new & (world.user_cluster == c))
-            msg = RequestReport(cluster=int(c), users=[int(u) for u in idx],
-                                request_times=[float(world.request_t[u]) for u in idx],
-                                sizes_bits=[float(world.request_bits[u]) for u in idx], flight=flight,
-                                t_local=t_local)
-            self._both(keys.sensing(self.fleet, "requests"), keys.backhaul(self.fleet, "requests"), msg)
-
-    def _both(self, k_sense: str, k_back: str, msg: Any) -> None:
-        self.sense.send(k_sense, self.stamp(msg))
-        self.back.send(k_back, self.stamp(msg))
-
     def _telemetry(self, f: Flight, m: Member) -> None:
         st = f.state
         node = int(st.node[0])
@@ -175,40 +167,11 @@ class PhysicalProcess:
         m.up.send(keys.telemetry(self.fleet, m.id), self.stamp(msg))
         self.counters["telemetry"] += 1
 
-    def _archive(self, flight: int, world, since: float, decision_times=None) -> None:
-        """The sensors' archive of a flight, on `backhaul` only (the DBS at home needs none of
-        it): every request announced after ``since`` (flight-local), each with the report time
-        that would have carried it, so a twin learning the pattern sees whole flights; and,
-        for a historical flight (``decision_times``), the wind stations at the twin's
-        information time of each of the flight's decisions, so it can see the flight as it
-        would have seen it live.  None of this reaches the DBS's own perception."""
-        from .perception import Schedule, report_time
-
-        interval, history = self.sc.live.report_interval_s, self.sc.wind.history_s
-        if decision_times is not None:
-            sched = Schedule.of_link(self.sc, "backhaul", link_spec(self.sc, "backhaul", "up"))
-            wf = world.wind
-            xy = wf.station_xy()
-            for r in sorted(set(float(x) for x in sched.info(np.asarray(decision_times, float)))):
-                w = wf.at(xy, np.full(len(xy), r))
-                for sidx in range(len(xy)):
-                    self.back.send(keys.backhaul(self.fleet, "wind"), self.stamp(WindReport(
-                        station=sidx, x=float(xy[sidx, 0]), y=float(xy[sidx, 1]), wind_u=float(w[sidx, 0]),
-                        wind_v=float(w[sidx, 1]), flight=flight, t_local=r)))
-        heard = report_time(world.announce_t, interval, history)
-        new = world.announce_t > since
-        for r in np.unique(heard[new]):
-            for c in np.unique(world.user_cluster[new & (heard == r)]):
-                idx = np.flatnonzero(new & (heard == r) & (world.user_cluster == c))
-                self.back.send(keys.backhaul(self.fleet, "requests"), self.stamp(RequestReport(
-                    cluster=int(c), users=[int(u) for u in idx], request_times=[float(world.request_t[u]) for u in idx],
-                    sizes_bits=[float(world.request_bits[u]) for u in idx], flight=flight, t_local=float(r))))
-
     def _demo(self, flight: int, world) -> None:
         """Each DBS's expert flight of ``world`` (alone, with its own intent), on its air link."""
         exs = [expert_flight(world, m.weights, m.origin, m.battery_j) for m in self.members]
         if flight < 0:  # a historical flight: the twin gets its archive with it
-            self._archive(flight, world, -np.inf, [t for ex in exs for t in ex.times])
+            self.sensors.archive(flight, world, -np.inf, [t for ex in exs for t in ex.times])
         for m, ex in zip(self.members, exs):
             self._send_demo(flight, world, m, ex)
 
@@ -277,7 +240,7 @@ class PhysicalProcess:
             while not all(f.done for f in fs):
                 now_local = self.clock.now() - launch
                 if now_local >= next_report - 1e-9:
-                    self._report(fi, world, now_local, last_report)
+                    self.sensors.report(fi, world, now_local, last_report)
                     last_report, next_report = now_local, next_report + interval
                 if telemetry_at is not None and now_local >= telemetry_at - 1e-9:
                     for f, m in zip(fs, self.members):
@@ -317,7 +280,7 @@ class PhysicalProcess:
                 nxt = self._next_time(now_local, [x for x in targets if x is not None], launch)
                 self._advance(launch + nxt, wake=any(f.phase == "deciding" for f in fs))
             self._finish(fs)
-            self._archive(fi, world, last_report)  # the rest of the flight's requests, for the twin
+            self.sensors.archive(fi, world, last_report)  # the rest of the flight's requests, for the twin
             if lv.hindsight_demos:
                 self._demo(fi, world)
             launch = launch + max(float(f.state.t[0]) for f in fs) + history
@@ -407,17 +370,7 @@ class PhysicalProcess:
             fh.write(json.dumps(s) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
-        ages = [d["perception_age"] for d in s["decisions"]]
-        if len(fs) > 1:
-            self.echo(f"physical: flight {s['flight']:3d} utility {s['utility']:.3f} (" + ", ".join(
-                f"DBS {p['dbs']} {p['utility']:.3f}" for p in s["dbs"]) + f") decisions twin {s['twin']} onboard "
-                f"{s['onboard']} overridden {s['overridden']} visits to a cluster already served {s['twice']} "
-                f"perception age max {max(ages) if ages else 0:.0f} s")
-            return s
-        f = fs[0]
-        self.echo(f"physical: flight {f.flight:3d} utility {s['utility']:.3f} decisions twin {s['twin']} "
-                  f"onboard {s['onboard']} overridden {s['overridden']} energy {s['energy_wh']:.1f} Wh "
-                  f"perception age max {max(ages) if ages else 0:.0f} s")
+        self.echo(flight_line(s))
         return s
 
     def close(self) -> None:

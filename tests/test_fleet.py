@@ -262,7 +262,8 @@ def test_what_others_served_is_gone_from_every_part_of_a_view():
     (its expected unannounced mass does not grow)."""
     from physical.core import State, evaluate_targets, hop
     from physical.observation import PER_PAIR, PER_PAIR_NEXT, observe
-    from learning.vec_env import Perception, WorldPool
+    from physical.perception import Perception
+    from learning.vec_env import WorldPool
 
     sc = load(ROOT / "scenarios" / "paper_dt.toml")
     C = sc.clusters.count

@@ -131,7 +131,7 @@ def test_eval_limit_is_the_held_out_range():
 
 def test_evaluate_json_is_one_object_and_the_numbers(run5):
     from learning.evaluate import eval_pool, evaluate_act
-    from learning.perception import load_torchscript
+    from physical.policy_file import load_torchscript
 
     r = learning("evaluate", "--scenario", PAPER, "--policy", run5 / "policy.pt", "--seeds", "7", "--json")
     assert r.returncode == 0 and r.stderr == "", r.stderr  # no bar: stderr is not a terminal

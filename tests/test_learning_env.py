@@ -10,7 +10,8 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from physical.core import utility_of
 from physical.policies import greedy, rollout
 from learning.env import DBSGymEnv, DBSParallelEnv
-from learning.vec_env import Perception, VecEnv, WorldPool, demo_seeds, eval_seeds, train_seeds
+from physical.perception import Perception
+from learning.vec_env import VecEnv, WorldPool, demo_seeds, eval_seeds, train_seeds
 
 from tests.model_fixtures import paper
 

@@ -7,7 +7,8 @@ import torch
 
 from learning.nets import ActorCritic, Dropout, mlp, tanh_linears
 from learning.ppo import _ppo_terms, ppo_gradients
-from learning.vec_env import Perception, VecEnv, WorldPool, train_seeds
+from physical.perception import Perception
+from learning.vec_env import VecEnv, WorldPool, train_seeds
 
 from tests.model_fixtures import paper
 

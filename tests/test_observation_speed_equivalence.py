@@ -15,7 +15,8 @@ import pytest
 from physical import scenario as scn
 from physical.core import LazyRows, State, evaluate_targets, step
 from physical.observation import Encoder, obs_dim, observe
-from learning.vec_env import Perception, VecEnv, WorldPool, train_seeds
+from physical.perception import Perception
+from learning.vec_env import VecEnv, WorldPool, train_seeds
 
 from tests.model_fixtures import ROOT, paper, small_scenario
 from tests.observation_reference import observe as reference

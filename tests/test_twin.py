@@ -212,9 +212,9 @@ def test_mirror_predicts_state_at_decision_time(tmp_path):
     # as it was at t = 1050: only the first report
     assert m.perception.view(3, at=1050.0).wind.at([2500.0, 2500.0], 1100.0)[0] == pytest.approx(8.0)
     # an Ornstein-Uhlenbeck forecast relaxes from the last report (2 m/s) toward the running mean (5 m/s)
-    from physical.perception import Perception
+    from physical.perception import Reports
 
-    ou = Perception(sc, predict_wind=True)
+    ou = Reports(sc, predict_wind=True)
     for w in (8.0, 2.0):
         ou.add_wind(3, 0, 1000.0 if w == 8.0 else 1100.0, w, 0.0)
     vo = ou.view(3)

@@ -1,7 +1,7 @@
 """The mirror and predictor: the twin's picture of the world and of the DBS.
 
 The world comes only from sensor reports that crossed the `backhaul` link (a
-:class:`~physical.perception.Perception`), the DBS only from its telemetry on `air`/up.  The
+:class:`~physical.perception.Reports`), the DBS only from its telemetry on `air`/up.  The
 predictor (:class:`twin.predictor.PatternLearner`) learns the request pattern from the flights
 the twin has seen, and the mirror's view of a flight forecasts the requests not yet announced
 (:mod:`physical.forecast`) on top of those heard.  The wind is each station's latest report,
@@ -24,8 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from physical.core import Batch, State, action_mask, evaluate_targets
+from physical.endpoint import link_spec
 from physical.observation import observe
-from physical.perception import Perception, Schedule
+from physical.perception import Perception, Reports, Schedule
 
 from .predictor import PatternLearner
 
@@ -35,7 +36,7 @@ class Mirror:
         if sc.intent is not None:
             raise ValueError("the mirror is built from the twin-role scenario")
         self.sc = sc
-        self.perception = Perception(sc)
+        self.perception = Reports(sc)
         self.n_clusters = sc.clusters.count
         self.schedule = Schedule.of_link(sc, "backhaul")
         self.learner = PatternLearner(self.n_clusters, window=pattern_window,
@@ -200,10 +201,7 @@ def training_world(sc, pat):
     """Where the twin trains: ``(world model, perception)``, the synthetic worlds of
     :func:`world_model` seen through the backhaul, each forecast with its own pattern; None if
     ``pat`` is None."""
-    from learning.vec_env import Perception as Seen
-    from physical.endpoint import link_spec
-
     model = world_model(sc, pat)
     if model is None:
         return None
-    return model, Seen.through(model, link_spec(model, "backhaul", "up"), forecast="world")
+    return model, Perception.through(model, link_spec(model, "backhaul", "up"), forecast="world")

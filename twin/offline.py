@@ -14,7 +14,8 @@ them.
 
 from __future__ import annotations
 
-import numpy as np
+from physical.endpoint import link_spec
+from physical.perception import Perception
 
 from .mirror import training_world
 from .predictor import PatternLearner
@@ -75,9 +76,6 @@ class OfflineTwin:
     def view(self, sc=None):
         """What the twin sees of worlds of ``sc`` (default: the flights' scenario): the
         backhaul's reports plus, once learned, the forecast of its pattern."""
-        from learning.vec_env import Perception
-        from physical.endpoint import link_spec
-
         sc = sc or self.sc
         return Perception.through(sc, link_spec(sc, "backhaul", "up"), forecast=self.pattern)
 
@@ -93,9 +91,6 @@ class OfflineTwin:
         """The twin's world model and the view of its synthetic worlds, ``(scenario,
         perception)``: the learned pattern, each world forecast with its own; the twin-role
         scenario seen through the backhaul before a pattern is learned (or without a forecast)."""
-        from learning.vec_env import Perception
-        from physical.endpoint import link_spec
-
         return training_world(self.twin_sc, self.pattern) or \
             (self.twin_sc, Perception.through(self.twin_sc, link_spec(self.twin_sc, "backhaul", "up")))
 

@@ -49,8 +49,8 @@ from bridge import keys
 from bridge.auth import KeyRing
 from bridge.messages import Demonstration, RequestReport, Stamper, Telemetry, WindReport
 from learning.gail import GAILConfig, GailTrainer
-from learning.vec_env import Perception as Seen
 from physical.endpoint import Endpoint, link_spec, own_dbs
+from physical.perception import Perception
 
 from .actuator import Actuator
 from .coordinator import Coordinator
@@ -87,7 +87,7 @@ class TwinProcess:
         self.mirror = Mirror(sc, pattern_window=o.pattern_window)
         self.counters = Counter()
         # each DBS's learner, trained as it flies: on what the backhaul brings (and, once learned, the forecast)
-        seen = Seen.through(sc, link_spec(sc, "backhaul", "up"))
+        seen = Perception.through(sc, link_spec(sc, "backhaul", "up"))
         self.learners = [self._learner(d, up, down, config or o.gail(), seen) for d, (up, down) in enumerate(ep.air)]
         self.air_up, self.air_down = ep.air[0]
         self.coordinator = Coordinator(sc, self.mirror, self.learners, clock, lockstep)
