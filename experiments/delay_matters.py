@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from bridge.cliargs import Parser, first_paragraph, nonneg_int, positive_float, positive_int
-from twin.options import TwinOptions
 
 from .live import DEMO, free_port, start
 
@@ -48,7 +47,7 @@ def main(argv=None) -> int:
     ap.add_argument("--flights", type=positive_int, default=50, metavar="N", help="flights per run (default 50)")
     ap.add_argument("--historical", type=nonneg_int, default=64, metavar="N",
                     help="run B: historical expert flights before the first (default 64)")
-    every = TwinOptions().train_every_s  # run B trains as the twin does by default after the demo's warm-up
+    every = DEMO.train_every_s
     ap.add_argument("--warmup-epochs", type=nonneg_int, default=DEMO.warmup_epochs, metavar="N",
                     help=f"run B: the twin's GAIL epochs before its first actuation (default {DEMO.warmup_epochs})")
     ap.add_argument("--steps-per-epoch", type=positive_int, default=DEMO.steps_per_epoch, metavar="N",

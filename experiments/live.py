@@ -155,17 +155,17 @@ def bridge_command() -> str:
         return str(exe)
 
 
-DEMO = TwinOptions(warmup_epochs=60, train_every_s=3600.0, steps_per_epoch=1000)
-"""The demo's twin (:class:`twin.options.TwinOptions`, the rest the twin's own defaults): 60 epochs
-of 1000 steps once the historical flights are in, then about one epoch a flight (3600 scenario
-seconds), so that the demo ends in about two minutes on two cores with a policy that flies."""
+DEMO = TwinOptions(warmup_epochs=60, steps_per_epoch=1000)
+"""The demo's twin (:class:`twin.options.TwinOptions`, the rest the twin's own defaults, an epoch
+every 600 scenario seconds as it flies): 60 epochs of 1000 steps once the historical flights are
+in, so that the twin actuates from the first flight and the demo ends in about two minutes on two
+cores."""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from bridge.cliargs import Parser, nonneg_int, port_number, positive_float, positive_int
     from twin.fleet import COORDINATION, POLICIES
 
-    own = TwinOptions()
 
     ap = Parser(prog="python -m experiments.live",
                 description="Launch the live system (the physical and twin processes over zenoh on a loopback "
@@ -179,9 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warmup-epochs", type=nonneg_int, default=DEMO.warmup_epochs, metavar="N",
                     help=f"twin: GAIL epochs before the first actuation (default {DEMO.warmup_epochs})")
     ap.add_argument("--train-every", type=positive_float, default=DEMO.train_every_s, metavar="S",
-                    help=f"twin: scenario seconds between later epochs (default {DEMO.train_every_s:g}: about one a "
-                         f"flight, so the demo ends in about two minutes; the twin's own default is "
-                         f"{own.train_every_s:g})")
+                    help=f"twin: scenario seconds between later epochs (default {DEMO.train_every_s:g}, the twin's: "
+                         f"about nine a flight; 3600, about one a flight, ends the demo sooner)")
     ap.add_argument("--steps-per-epoch", type=positive_int, default=DEMO.steps_per_epoch, metavar="N",
                     help=f"twin: generator steps per epoch (default {DEMO.steps_per_epoch})")
     ap.add_argument("--train-worlds", type=positive_int, default=None, metavar="N",
