@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     if not check_record_path("physical", args.record):
         return 2
     try:
-        sc, transport, endpoints, clock, ring = open_session(
+        session = open_session(
             "physical", args.scenario, "physical", args.listen, args.connect, mode=args.mode, default_mode="router",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, echo=lambda s: print(s, flush=True))
@@ -155,42 +155,38 @@ def main(argv=None) -> int:
     except PeerError as e:
         print(e, file=sys.stderr)
         return 1
+    sc, endpoints = session.sc, session.endpoints
 
     def on_twin(alive, instance):
         print(f"physical: twin {'appeared' if alive else 'disappeared'}", flush=True)
 
-    proc = tap = None
-    try:
-        signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
-        tap = open_session_tap(args, sc, transport, ring, "physical")
-        proc = PhysicalProcess(sc, transport, clock, args.out, onboard=args.onboard,
-                               lockstep=args.clock == "lockstep", flights=args.flights, historical=args.historical,
-                               echo=lambda s: print(s, flush=True), keys_=ring, on_twin=on_twin)
-        proc.presence.start()
-        if args.wait_twin > 0:
-            print(f"physical: listening on {', '.join(endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
-                  f"{args.clock}); waiting up to {args.wait_twin:g} s for the twin", flush=True)
-            if not proc.presence.wait(args.wait_twin) and proc.presence.mismatch is None:
-                print(f"physical: no twin appeared within {args.wait_twin:g} s: flying on the onboard controller "
-                      f"(start `twin --scenario {args.scenario} --connect {(endpoints or ['ENDPOINT'])[0]}` to "
-                      f"join)", flush=True)
-        t0 = time.time()
-        summaries = proc.run()
-        tw = sum(s["twin"] for s in summaries)
-        ob = sum(s["onboard"] for s in summaries)
-        mean_u = sum(s["utility"] for s in summaries) / max(len(summaries), 1)
-        print(json.dumps({"flights": len(summaries), "mean_utility": round(mean_u, 4), "decisions_twin": tw,
-                          "decisions_onboard": ob, "auth": proc.auth_stats(),
-                          "wall_s": round(time.time() - t0, 1)}), flush=True)
-    except KeyboardInterrupt:
-        print("physical: interrupted", flush=True)
-        return 130
-    finally:
-        if proc is not None:
-            proc.close()
-        if tap is not None:
-            tap.close()
-        transport.close()
+    with session:  # the process, the tap, then the zenoh session, closed whatever happens
+        try:
+            signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+            session.keep(open_session_tap(args, sc, session.transport, session.ring, "physical"))
+            proc = session.keep(PhysicalProcess(sc, session.transport, session.clock, args.out, onboard=args.onboard,
+                                                lockstep=args.clock == "lockstep", flights=args.flights,
+                                                historical=args.historical, echo=lambda s: print(s, flush=True),
+                                                keys_=session.ring, on_twin=on_twin))
+            proc.presence.start()
+            if args.wait_twin > 0:
+                print(f"physical: listening on {', '.join(endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
+                      f"{args.clock}); waiting up to {args.wait_twin:g} s for the twin", flush=True)
+                if not proc.presence.wait(args.wait_twin) and proc.presence.mismatch is None:
+                    print(f"physical: no twin appeared within {args.wait_twin:g} s: flying on the onboard controller "
+                          f"(start `twin --scenario {args.scenario} --connect {(endpoints or ['ENDPOINT'])[0]}` to "
+                          f"join)", flush=True)
+            t0 = time.time()
+            summaries = proc.run()
+            tw = sum(s["twin"] for s in summaries)
+            ob = sum(s["onboard"] for s in summaries)
+            mean_u = sum(s["utility"] for s in summaries) / max(len(summaries), 1)
+            print(json.dumps({"flights": len(summaries), "mean_utility": round(mean_u, 4), "decisions_twin": tw,
+                              "decisions_onboard": ob, "auth": proc.auth_stats(),
+                              "wall_s": round(time.time() - t0, 1)}), flush=True)
+        except KeyboardInterrupt:
+            print("physical: interrupted", flush=True)
+            return 130
     return 0
 
 

@@ -32,6 +32,7 @@ faults apart).  The twin hears no `sensing`: that is the DBS's own view.
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Callable
 
@@ -79,9 +80,8 @@ def open_session(prog: str, scenario_path: str, role: str, listen: list, connect
     connects to it, and waits up to
     ``connect_wait_s`` wall seconds for it).
 
-    Returns (scenario, transport, endpoints, clock, keyring); raises :class:`StartError` with a
-    one-line message naming the file and key (bad input), or :class:`PeerError` when the
-    endpoint to connect to never answers."""
+    Returns the :class:`Session`; raises :class:`StartError` with a one-line message naming the
+    file and key (bad input), or :class:`PeerError` when the endpoint to connect to never answers."""
     default = default or default_endpoint()
 
     try:
@@ -121,7 +121,25 @@ def open_session(prog: str, scenario_path: str, role: str, listen: list, connect
                             f"--connect ENDPOINT") from None
         raise StartError(f"{prog}: error: {e}") from None
     clk = ManualClock() if clock == "lockstep" else RealtimeClock(time_scale or sc.live.time_scale)
-    return sc, transport, shown, clk, key
+    return Session(sc, transport, shown, clk, key)
+
+
+class Session(ExitStack):
+    """What :func:`open_session` opened: ``sc`` (the scenario in the role), ``transport`` (the zenoh
+    session), ``endpoints`` (those it listens on or connects to, for messages), ``clock`` and
+    ``ring`` (the role's keys).  Closing it (``with session:``) closes what was kept on it
+    (:meth:`keep`), the last kept first, then the transport."""
+
+    def __init__(self, sc: Scenario, transport: Any, endpoints: list, clock: Any, ring: KeyRing):
+        super().__init__()
+        self.sc, self.transport, self.endpoints, self.clock, self.ring = sc, transport, endpoints, clock, ring
+        self.callback(transport.close)
+
+    def keep(self, obj):
+        """Close ``obj`` (if not None) when the session closes, before anything kept earlier."""
+        if obj is not None:
+            self.callback(obj.close)
+        return obj
 
 
 class PeerError(Exception):

@@ -96,7 +96,7 @@ def main(argv=None) -> int:
               f"{'--no-coordinate' if args.no_coordinate else '--coordinate ' + args.coordinate}", file=sys.stderr)
         return 2
     try:
-        sc, transport, connect, clock, ring = open_session(
+        session = open_session(
             "twin", args.scenario, "twin", args.listen, args.connect, mode=args.mode, default_mode="client",
             config_file=args.zenoh_config, cfg=args.cfg, clock=args.clock, time_scale=args.time_scale,
             keys_dir=args.keys, connect_wait_s=args.wait_physical, echo=lambda s: print(s, flush=True))
@@ -117,13 +117,15 @@ def main(argv=None) -> int:
     def on_physical(alive, instance):
         print(f"twin: physical {'appeared' if alive else 'disappeared'}", flush=True)
 
-    proc = tap = None
-    try:
-        tap = open_session_tap(args, sc, transport, ring, "twin")
-        proc = TwinProcess(sc, transport, clock, args.state, lockstep=args.clock == "lockstep", options=opts,
-                           echo=lambda s: print(s, flush=True), keys_=ring, on_physical=on_physical)
-        print(f"twin: connected to {', '.join(connect) or '-'} (fleet {sc.scenario.fleet}, clock {args.clock}); "
-              f"serving", flush=True)
+    sc = session.sc
+    with session:  # the process, the tap, then the zenoh session, closed whatever happens
+        session.keep(open_session_tap(args, sc, session.transport, session.ring, "twin"))
+        proc = session.keep(TwinProcess(sc, session.transport, session.clock, args.state,
+                                        lockstep=args.clock == "lockstep", options=opts,
+                                        echo=lambda s: print(s, flush=True), keys_=session.ring,
+                                        on_physical=on_physical))
+        print(f"twin: connected to {', '.join(session.endpoints) or '-'} (fleet {sc.scenario.fleet}, clock "
+              f"{args.clock}); serving", flush=True)
         proc.run(stop, idle_exit_s=args.exit_idle)
         if proc.mismatch is not None:
             print(f"twin: error: {proc.mismatch}", file=sys.stderr, flush=True)
@@ -131,30 +133,29 @@ def main(argv=None) -> int:
         for L in proc.learners:
             if L.trainer.epoch > 0:
                 proc.checkpoint(L)
-        import json
-
-        epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
-        demos = "/".join(str(len(L.store)) for L in proc.learners)
-        planned = (f" ({proc.counters['planned_decisions']} as planned; {proc.planner.cut} plans cut at "
-                   f"the realtime deadline)" if proc.coordination == "planned" and len(proc.learners) > 1
-                   else f" ({proc.counters['planned_decisions']} as planned)" if proc.coordination == "planned" else "")
-        print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
-              f"actuations {proc.counters['actuations']}{planned}; refused {json.dumps(proc.refusals())}", flush=True)
-        untrained = [L for L in proc.learners if L.trainer.epoch == 0]
-        if untrained:  # said plainly: a partition (or too short a run) kept it from learning
-            who = "" if len(proc.learners) == 1 else " for DBS " + ", ".join(str(L.index) for L in untrained)
-            print(f"twin: never trained{who}: {'/'.join(str(len(L.store)) for L in untrained)} demonstrations "
-                  f"arrived ({args.min_demos} needed, then {args.warmup_epochs} warm-up epochs), 0 epochs; it sent "
-                  f"{proc.counters['actuations']} actuations", flush=True)
-        elif proc.counters["actuations"] == 0:
-            print(f"twin: trained ({epochs} epochs) but sent no actuation: no telemetry asked for one", flush=True)
-    finally:
-        if proc is not None:
-            proc.close()
-        if tap is not None:
-            tap.close()
-        transport.close()
+        _say_stopped(proc, args)
     return 0
+
+
+def _say_stopped(proc, args) -> None:
+    """What the twin did, on one line; and plainly when it never trained or never actuated."""
+    import json
+
+    epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
+    demos = "/".join(str(len(L.store)) for L in proc.learners)
+    planned = (f" ({proc.counters['planned_decisions']} as planned; {proc.planner.cut} plans cut at "
+               f"the realtime deadline)" if proc.coordination == "planned" and len(proc.learners) > 1
+               else f" ({proc.counters['planned_decisions']} as planned)" if proc.coordination == "planned" else "")
+    print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
+          f"actuations {proc.counters['actuations']}{planned}; refused {json.dumps(proc.refusals())}", flush=True)
+    untrained = [L for L in proc.learners if L.trainer.epoch == 0]
+    if untrained:  # said plainly: a partition (or too short a run) kept it from learning
+        who = "" if len(proc.learners) == 1 else " for DBS " + ", ".join(str(L.index) for L in untrained)
+        print(f"twin: never trained{who}: {'/'.join(str(len(L.store)) for L in untrained)} demonstrations "
+              f"arrived ({args.min_demos} needed, then {args.warmup_epochs} warm-up epochs), 0 epochs; it sent "
+              f"{proc.counters['actuations']} actuations", flush=True)
+    elif proc.counters["actuations"] == 0:
+        print(f"twin: trained ({epochs} epochs) but sent no actuation: no telemetry asked for one", flush=True)
 
 
 if __name__ == "__main__":
