@@ -428,7 +428,11 @@ def _claims_section(n: dict, sset: str) -> list[str]:
              "retrained on those views (train as you fly), a PPO on a perfect current link, and the twin planning on "
              "the intent it inferred. The proposed method is the DBS (drone base station) following the twin's "
              "actuations over the `air` link. An epoch is one update round of a trainer.", ""]
-    return lines + claims_table(claims(n, sset)) + [""]
+    rows = claims(n, sset)
+    shown = [r for r in rows if r.ours != NA]
+    left = [r.claim for r in rows if r.ours == NA]
+    note = [f"Not in this run (the figures they come from were not flown): {'; '.join(left)}.", ""] if left else []
+    return lines + claims_table(shown) + [""] + note
 
 
 def drawers() -> dict:

@@ -532,6 +532,23 @@ def test_redraw_makes_every_committed_figure_from_its_own_data_and_changes_nothi
     assert all(after[p] == b for p, b in before.items() if p.suffix != ".png")
 
 
+def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
+    """The committed Fig.-3-only run, its report rebuilt: no claims row says "not run"; the claims of
+    the figures it did not fly are named in one line under the table."""
+    import shutil
+
+    d = shutil.copytree(COMMITTED["medium_dt_fig3"], tmp_path / "run")
+    (d / "report.md").unlink()
+    p = subprocess.run([sys.executable, "-m", "experiments", "report", "--size", "medium", "--scenario", "paper_dt",
+                        "--out", str(d)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    report = (d / "report.md").read_text()
+    assert "| not run |" not in report and "P(G > 0.8), proposed" in report
+    left = [line for line in report.splitlines() if line.startswith("Not in this run")]
+    assert len(left) == 1 and "less loss across a change" in left[0] and "P(G > 0.8)" not in left[0]
+    assert report == (COMMITTED["medium_dt_fig3"] / "report.md").read_text()
+
+
 def test_fig3_ratio_cdf_data_is_keyed_by_world():
     """utilities.csv holds, per flight, brute force's utility on the same world: the column matches
     the brute-force rows of the same (training seed, world), and the share of flights with
