@@ -500,7 +500,8 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
 COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium",
              "medium_dt": ROOT / "docs" / "results" / "medium_dt",
              "medium_late": ROOT / "docs" / "results" / "medium_late", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet",
-             "medium_dt_fig3": ROOT / "docs" / "results" / "medium_dt_fig3"}
+             "medium_dt_fig3": ROOT / "docs" / "results" / "medium_dt_fig3",
+             "medium_fig3": ROOT / "docs" / "results" / "medium_fig3"}
 
 
 def _png_of(d: Path) -> Path:

@@ -36,7 +36,7 @@ def test_the_readme_s_ratios_are_the_committed_report_s():
     """Each share of brute force and each ratio the headline states, recomputed from the fig3
     numbers.json of the report it links (ratio of the mean live utilities on the same worlds)."""
     head = " ".join(_headline().split())
-    late, paper = _methods("medium_late"), _methods("medium")
+    late, paper, dt = _methods("medium_late"), _methods("medium_fig3"), _methods("medium_dt_fig3")
 
     def share(m: dict, k: str) -> str:
         return f"{m[k]['mean_ratio_to_brute_force'][0]:.2f}"
@@ -50,5 +50,7 @@ def test_the_readme_s_ratios_are_the_committed_report_s():
            "better" in head, head
     assert f"full-knowledge PPO itself keeps {share(late, 'ppo')}" in head, head
     assert f"gives {ratio(paper, 'proposed', 'ppo_delayed')} and {ratio(paper, 'proposed', 'ppo_erroneous')}" in head
+    assert f"`scenarios/paper_dt.toml` {ratio(dt, 'proposed', 'ppo_delayed')} and " \
+           f"{ratio(dt, 'proposed', 'ppo_erroneous')}" in head, head
     flights = sum(1 for _ in (ROOT / "docs/results/medium_late/fig3_cdf/utilities.csv").open()) - 1
     assert f"{flights // len(late)} live flights per method" in head
