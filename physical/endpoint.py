@@ -11,9 +11,9 @@ the scenario in one place for both processes.
 ::
 
     ep = Endpoint(sc, transport, clock, "twin")
-    ep.back.subscribe(...); ep.air[d][0].subscribe(...)       # the process's own receivers
-    ep.follow(lockstep=True, on_step=step)                   # or ep.lead(...) on the physical side
-    ep.greet(lockstep=True, on_change=...).start()           # last: every subscription is in place
+    ep.back.subscribe(...); ep.air[d][0].subscribe(...)         # the process's own receivers
+    ep.follow(True, on_step=step, on_rejoin=..., on_tick=...)  # or ep.lead(...) on the physical side
+    ep.greet(True, on_change=...).start()                      # last: every subscription is in place
     ...
     ep.close()
 
