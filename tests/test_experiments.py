@@ -1,5 +1,5 @@
-"""The experiments: harness pieces, bad input, and the quick run of every figure end to end
-(live flights over zenoh on loopback; a few minutes)."""
+"""The experiments: harness pieces, bad input, and the quick run of every figure end to end, in
+three parts that run beside one another (live flights over zenoh on loopback; about a minute each)."""
 
 from __future__ import annotations
 
@@ -379,16 +379,60 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+QUICK_PARTS = {"sweeps": ["fig5", "regime"], "headline": ["fig3", "fig1", "fig4"], "faults": ["fig2", "fig6", "fig8"]}
+"""The quick run of every figure, in three parts that run beside one another (each trains the
+models it needs in its own run directory)."""
+
+
+QUICK_ENV = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+
+
+def _quick(out: Path, *what: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``python -m experiments WHAT... --quick --out OUT``; its exit code checked."""
+    p = subprocess.run([sys.executable, "-m", "experiments", *what, "--quick", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=timeout, env=QUICK_ENV)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def _claims_table(report: str) -> str:
+    return report.split("## The paper's numbers beside ours")[1].split("\n## ")[0]
+
+
+def _check_quick_report(out: Path, figures: list[str], claims: tuple[str, ...]) -> str:
+    """Every figure's files are there; the report holds the figures' claims and names the rest as
+    not in this run (never rows of "not run")."""
+    for f in figures:
+        assert list((out / f).glob("*.png")) and list((out / f).glob("*.csv")), f
+        assert json.loads((out / f / "numbers.json").read_text())
+    report = (out / "report.md").read_text()
+    table = _claims_table(report)
+    for claim in claims:
+        assert claim in table, claim
+    assert "not run" not in report and "Not in this run" in table
+    assert "The quick size is a smoke test" in report.split("## The paper's numbers")[0]
+    return report
+
+
+def test_all_is_every_figure_of_the_quick_runs_below():
+    """``all`` runs the figures the three quick runs below cover between them (the fleet is not in
+    ``all``), so together they run what ``all`` runs; the report code is the same for any subset."""
+    from experiments.__main__ import ORDER_ALL, _figures
+
+    assert _figures(["all"]) == ORDER_ALL
+    assert sorted(ORDER_ALL) == sorted(QUICK_PARTS["sweeps"] + QUICK_PARTS["headline"] + QUICK_PARTS["faults"])
+    assert _figures(["fig7", "report"]) == ["fig5"]
+
+
 @pytest.mark.longest
-def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
+def test_quick_fig5_swept_in_parts_then_drawn_and_the_regime_map(tmp_path):
     """Fig. 5's sweep first, as two ``fig5 --clusters`` invocations on the run directory at the
-    same time (each sweeps its cluster counts, draws no figure, keeps its wall time); then ``all``
-    draws Figs. 5 and 7 from the kept sweeps (training and flying nothing for them, adding no
-    time) and runs every other figure: every figure's files and the claims table."""
+    same time (each sweeps its cluster counts, draws no figure, keeps its wall time); then
+    ``fig5 regime`` draws Figs. 5 and 7 from the kept sweeps (training and flying nothing for
+    them, adding no time) and runs the regime map; their files and claims."""
     out = tmp_path / "quick"
-    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
     base = [sys.executable, "-m", "experiments", "fig5", "--quick", "--out", str(out)]
-    ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    ps = [subprocess.Popen(base + ["--clusters", c], cwd=ROOT, stderr=subprocess.PIPE, text=True, env=QUICK_ENV)
           for c in ("2", "3")]
     try:
         errs = [p.communicate(timeout=400)[1] for p in ps]
@@ -401,25 +445,37 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert not (out / "fig5_clusters").exists() and not (out / "report.md").exists()
     parts = json.loads((out / "wall_times.json").read_text())
     assert parts["fig5 (clusters 2)"] > 0 and parts["fig5 (clusters 3)"] > 0
-    p = subprocess.run([sys.executable, "-m", "experiments", "all", "--quick", "--out", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=840, env=env)
-    assert p.returncode == 0, p.stderr[-3000:]
+    p = _quick(out, *QUICK_PARTS["sweeps"])
     assert "fig5 drawn in" in p.stderr and "from the kept sweeps of" in p.stderr
     walls = json.loads((out / "wall_times.json").read_text())
-    assert "fig5" not in walls and {k: walls[k] for k in parts} == parts
+    assert "fig5" not in walls and {k: walls[k] for k in parts} == parts and walls["regime"] > 0
     assert sorted({int(r["clusters"]) for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}) == [2, 3]
-    assert "fig5 (clusters 3)" in (out / "report.md").read_text()
-    report = (out / "report.md").read_text()
+    report = _check_quick_report(out, ["fig5_clusters", "fig7_scalability", "regime"],
+                                 ("2.5x", "137% / 62%", "6% / 22%", "2.36x", "2.5x (Fig. 5)"))
+    assert "fig5 (clusters 3)" in report
+    # the sweeps' per-flight CSVs hold the flights their means were made of
+    flights = {}
+    for r in _rows(out / "fig5_clusters" / "flights.csv"):
+        flights.setdefault((r["clusters"], r["seed"], r["method"]), []).append(float(r["utility"]))
+    means = {(r["clusters"], r["seed"], r["method"]): float(r["mean_utility"])
+             for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}
+    assert flights.keys() == means.keys()
+    from experiments.common import SIZES
+
+    assert all(len(v) == SIZES["quick"].cluster_flights and np.mean(v) == pytest.approx(means[k], rel=1e-5)
+               for k, v in flights.items())
+
+
+@pytest.mark.longest
+def test_quick_headline_figures_fly_every_method_on_the_same_worlds_and_read_back(tmp_path):
+    """Figs. 3, 1 and 4: their files and claims; in Fig. 3 every method flew the same worlds and
+    the twin decided the proposed flights, never the others; a second run of a figure reads
+    everything back and keeps the wall time of the run that made it; the twin learned from
+    demonstrations over the link."""
+    out = tmp_path / "quick"
+    _quick(out, *QUICK_PARTS["headline"])
+    report = _check_quick_report(out, ["fig1_trajectory", "fig3_cdf", "fig4_convergence"], ("84%", "0.69"))
     assert report.index("## The paper's numbers beside ours") < report.index("## Fig. 1")
-    for claim in ("85%", "2.5x", "137% / 62%", "84%", "0.69", "40% vs 6%", "30 vs 15", "0.64 -> 0.25", "2.36x",
-                  "6% / 22%"):
-        assert claim in report, claim
-    assert "not run" not in report
-    assert "The quick size is a smoke test" in report.split("## The paper's numbers")[0]
-    for f in (f for f in FIGS if f != "fleet"):  # the fleet is not in `all`
-        assert list((out / f).glob("*.png")) and list((out / f).glob("*.csv")), f
-        assert json.loads((out / f / "numbers.json").read_text())
-    # Fig. 3: every method flew the same worlds; the twin decided the proposed flights, never the others
     rows = _rows(out / "fig3_cdf" / "utilities.csv")
     by = {}
     for r in rows:
@@ -433,17 +489,23 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert n3["proposed"]["twin_decisions"] > 0 and n3["proposed"]["onboard_decisions"] == 0
     assert n3["proposed_planned"]["twin_decisions"] > 0
     assert all(n3[m]["twin_decisions"] == 0 for m in ALL_METHODS if not m.startswith("proposed"))
-    # the sweeps' per-flight CSVs hold the flights their means were made of
-    flights = {}
-    for r in _rows(out / "fig5_clusters" / "flights.csv"):
-        flights.setdefault((r["clusters"], r["seed"], r["method"]), []).append(float(r["utility"]))
-    means = {(r["clusters"], r["seed"], r["method"]): float(r["mean_utility"])
-             for r in _rows(out / "fig5_clusters" / "utility_vs_clusters.csv")}
-    assert flights.keys() == means.keys()
-    from experiments.common import SIZES
+    walls = json.loads((out / "wall_times.json").read_text())
+    p2 = _quick(out, "fig3", timeout=300)
+    assert "fig3 re-read from the kept results" in p2.stderr, p2.stderr[-2000:]
+    assert json.loads((out / "wall_times.json").read_text())["fig3"] == walls["fig3"] > 0
+    twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
+    assert twin_meta["epochs"] >= 1 and 0.9 * twin_meta["historical"] <= twin_meta["demos_received"] <= \
+        twin_meta["demos_sent"]
 
-    assert all(len(v) == SIZES["quick"].cluster_flights and np.mean(v) == pytest.approx(means[k], rel=1e-5)
-               for k, v in flights.items())
+
+@pytest.mark.longest
+def test_quick_change_reliability_and_link_fault_figures(tmp_path):
+    """Figs. 2 (and 2b), 6 and 8: their files and claims; Fig. 8 sweeps the three faults, and with
+    the air link fully lossy the proposed DBS gets no actuation."""
+    out = tmp_path / "quick"
+    _quick(out, *QUICK_PARTS["faults"])
+    _check_quick_report(out, ["fig2_shift", "fig2b_intent_shift", "fig6_reliability", "fig8_links"],
+                        ("85%", "40% vs 6%", "30 vs 15", "0.64 -> 0.25"))
     assert {r["sweep"] for r in _rows(out / "fig8_links" / "flights.csv")} == {"delay", "noise", "air_loss"}
     # with the air link fully lossy the proposed DBS gets no actuation: it flies its onboard
     # PPO on delayed perception, after waiting for the twin (it is there, only unreachable) up
@@ -456,16 +518,6 @@ def test_quick_run_writes_every_figure_and_the_claims_table(tmp_path):
     assert lost and all(d["source"] == "onboard" for d in lost)
     assert max(d["waited"] for d in lost) == pytest.approx(30.0) and all(d["waited"] <= 30.0 + 1e-6 for d in lost)
     assert all(d["waited"] == 0.0 and d["source"] == "onboard" for d in decisions("ppo_delayed"))
-    # a second run of a figure reads everything back and keeps the wall time of the run that made it
-    walls = json.loads((out / "wall_times.json").read_text())
-    p2 = subprocess.run([sys.executable, "-m", "experiments", "fig3", "--quick", "--out", str(out)], cwd=ROOT,
-                        capture_output=True, text=True, timeout=300)
-    assert p2.returncode == 0 and "fig3 re-read from the kept results" in p2.stderr, p2.stderr[-2000:]
-    assert json.loads((out / "wall_times.json").read_text())["fig3"] == walls["fig3"] > 0
-    # the trained models are the run's own: the twin learned from demonstrations over the link
-    twin_meta = json.loads((out / "models" / "twin_paper_s0" / "meta.json").read_text())
-    assert twin_meta["epochs"] >= 1 and 0.9 * twin_meta["historical"] <= twin_meta["demos_received"] <= \
-        twin_meta["demos_sent"]
 
 
 def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
