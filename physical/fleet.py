@@ -375,7 +375,8 @@ def solve_independent(fleet: Fleet, b: int = 0) -> JointPlan:
 
 def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequence[Sequence[int]] | None = None,
                         done: Sequence[bool] | None = None, start: Sequence[Sequence[int]] | None = None,
-                        first: int | None = None, deadline: float | None = None) -> JointPlan:
+                        first: int | None = None, deadline: float | None = None,
+                        wide: bool = False) -> JointPlan:
     """A scalable joint planner: coordinate-wise best response, from several starts.  In a round
     each DBS in turn takes the sequence that maximises the fleet's total with the others' plans
     held (each of its candidate sequences flown with them: every sequence up to 6 clusters, else
@@ -393,7 +394,9 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
 
     Anytime: ``first`` (a DBS) takes its best response first in every round; past ``deadline``
     (a ``time.monotonic()`` instant) the search stops after ``first``'s first best response and
-    keeps the best plan found so far (every plan it holds is a whole one, never below its start)."""
+    keeps the best plan found so far (every plan it holds is a whole one, never below its start).
+    ``wide``: from ``start`` too, every sequence is a candidate (up to 6 clusters), not only the
+    local moves."""
     if flown is None:
         ind = solve_independent(fleet, b)
         starts = [list(ind.sequences)] + [[s if e == d else () for e, s in enumerate(ind.sequences)]
@@ -409,7 +412,8 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
     for i, seqs in enumerate(starts):
         if i and _past(deadline):
             break
-        seqs, total, n = _best_response(fleet, b, seqs, rounds, flown, done, local=flown is not None and local,
+        seqs, total, n = _best_response(fleet, b, seqs, rounds, flown, done,
+                                        local=flown is not None and local and not wide,
                                         first=first, deadline=deadline)
         count += n
         if best is None or total > best[1] + 1e-12:

@@ -477,3 +477,102 @@ def test_the_live_planner_plans_afresh_for_a_dbs_heard_from_late():
     stale = F.solve_best_response(two, flown=flown, done=[False, False],
                                   start=F.solve_best_response(two, flown=[(), ()], done=[False, True]).sequences)
     assert stale.sequences[1] == ()
+
+
+def _four(world: int = 1):
+    from twin.fleet import Planner
+
+    sc = load(ROOT / "scenarios" / "fleet4.toml")
+    truth = truth_of(sc, [world])
+    fleet = F.Fleet.from_scenario(sc, truth)
+    return truth, fleet, Planner([(tuple(o), None) for o in sc.fleet.origins_m], sc.clusters.count)
+
+
+def test_the_realtime_launch_is_answered_from_one_whole_plan():
+    """At a launch every DBS decides at the same instant and the realtime twin answers them in
+    turn: the first decision, even with no time left (its deadline past), plans the whole fleet
+    from each DBS's own optimal plan (never below them), and the others are answered from that
+    plan at once, each with its part's first cluster; a decision at another instant, or one the
+    plan no longer holds for (a DBS went elsewhere), is planned again; one whose own search would
+    end after its answer must be sent is answered from its start."""
+    import math
+    import time
+
+    truth, fleet, pl = _four()
+    ws = list(fleet.weights)
+    none, past = [()] * 4, -math.inf
+    a0 = pl.next_hop(truth, 0, 0, ws, none, [False] * 4, deadline=past, t=0.0)
+    plan = pl._last[1]
+    ind = F.solve_independent(fleet)
+    assert all(len(p) for p, q in zip(plan, ind.sequences) if q)  # a plan for every DBS, not the first alone
+    assert F.evaluate_joint(fleet, [plan])[0].sum() >= ind.total - 1e-12
+    assert a0 == (plan[0][0] + 1 if plan[0] else 0)
+    flown = [plan[0][:1], (), (), ()]
+    for d in (1, 2, 3):
+        a = pl.next_hop(truth, 0, d, ws, flown, [False] * 4, deadline=past, t=0.0)
+        assert a == (plan[d][0] + 1 if plan[d] else 0) and pl.shared == d and pl._last[1] is plan
+        flown[d] = plan[d][:1]
+    other = next(k for k in range(truth.n_clusters) if k not in plan[0][:1])
+    pl.next_hop(truth, 0, 1, ws, [(other,), (), (), ()], [False] * 4, deadline=past, t=0.0)  # does not hold
+    assert pl.shared == 3 and pl._last[1] is not plan
+    pl.next_hop(truth, 0, 1, ws, flown, [False] * 4, deadline=past, t=60.0)  # another instant
+    assert pl.shared == 3
+    pl._respond_s = 10.0  # a response would end after the instant the answer must be sent: the start, unsearched
+    start = pl.whole_start(fleet, 0, flown, (False,) * 4)
+    a = pl.next_hop(truth, 0, 2, ws, flown, [False] * 4, deadline=past, t=120.0, late=time.monotonic() + 1.0)
+    assert pl.unsearched == 1 and pl._last[1] == start and a == (start[2][1] + 1 if len(start[2]) > 1 else 0)
+    _, _, lockstep = _four()
+    lockstep.next_hop(truth, 0, 0, ws, none, [False] * 4, t=0.0)
+    lockstep.next_hop(truth, 0, 1, ws, flown, [False] * 4, t=0.0)
+    assert lockstep.shared == 0 and not lockstep.step_ahead()  # no deadline (lockstep): planned each time, nothing ahead
+
+
+def test_a_plan_made_ahead_goes_on_from_the_decision_until_a_round_changes_nothing():
+    """After a realtime decision cut at once, :meth:`Planner.step_ahead` improves the flight's
+    last plan one DBS at a time (every sequence a candidate), never below it, until a round of
+    every DBS changes nothing; a decision it still holds for is then answered from it at once;
+    none is begun when a DBS is due before it would be done; a decision that plans anew ends the
+    job of the plan before it.  On 4 worlds with 2 DBSs (seeded), decisions cut at once with the
+    plan made ahead between them reach at least 0.9 of the twin's without a deadline
+    (measured 0.93), more than those cut at once without it (0.85), and far more than the rule
+    before the whole start (0.59); bench/bench_fleet_decisions.py measures more worlds."""
+    import math
+    import time
+
+    truth, fleet, pl = _four()
+    ws = list(fleet.weights)
+    pl.next_hop(truth, 0, 0, ws, [()] * 4, [False] * 4, deadline=-math.inf, t=0.0)
+    start = pl._last[1]
+    totals, steps = [F.evaluate_joint(fleet, [start])[0].sum()], 0
+    while pl.step_ahead():
+        steps += 1
+        totals.append(F.evaluate_joint(fleet, [pl._last[1]])[0].sum())
+        assert steps <= 4 * 4
+    assert all(b >= a - 1e-12 for a, b in zip(totals, totals[1:])) and steps >= 4 and steps % 4 == 0
+    assert pl._last[1] != start and pl.ahead == steps
+    assert steps < 4 * 4 and pl._settled is pl._last[1]  # its last round changed nothing: made to its end
+    ahead = pl._last[1]
+    first = tuple(p[:1] for p in ahead)
+    pl.next_hop(truth, 0, 1, ws, [first[0], (), (), ()], [False] * 4, deadline=-math.inf, t=5.0)
+    assert pl._last[1] is ahead and (pl.ready, pl.shared) == (1, 0)  # answered at once from it, at any instant
+    pl.next_hop(truth, 0, 2, ws, [first[0], first[1], (), ()], [False] * 4, deadline=-math.inf, t=5.0)
+    assert (pl.ready, pl.shared) == (2, 0)
+    assert pl._job is not None  # and a job from it
+    assert not pl.step_ahead(until=time.monotonic()) and pl._job is not None  # a DBS due before a step is done: wait
+    pl._last = (1,) + pl._last[1:]  # the next flight has planned since: the job is over
+    assert not pl.step_ahead() and pl._job is None
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_fleet_decisions", ROOT / "bench" / "bench_fleet_decisions.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    sc = load(ROOT / "scenarios" / "fleet4.toml")
+    rng = np.random.default_rng(7)
+    got = {h: [] for h in ("cut, as before", "cut", "cut, planned ahead", "no deadline")}
+    for w in range(4):
+        weights = [rng.uniform(0.1, 1.0, 5) for _ in range(2)]
+        for h in got:
+            got[h].append(bench.quality(sc, 2, w, weights, h))
+    full = np.mean(got["no deadline"])
+    ahead, cut, before = (np.mean(got[h]) / full for h in ("cut, planned ahead", "cut", "cut, as before"))
+    assert ahead >= 0.9 and ahead > cut and ahead > before + 0.2, (ahead, cut, before)

@@ -339,14 +339,14 @@ def test_the_planned_twin_sends_each_dbs_where_the_fleet_s_plan_does(tmp_path, m
         head = tw.coordinator.heading.get((0, 0))
         assert (head[0] if head else -1) == (plan[0][0] if plan[0] else -1)
         # who is done, as DBS 0 decides at 5000 s: DBS 1 on its way to cluster 0, due at 4000 s
-        seen = []
-        deadlines = []
-        monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done, deadline=None:
-                            seen.append(done) or deadlines.append(deadline) or 0)
+        seen, deadlines, instants = [], [], []
+        monkeypatch.setattr(tw.planner, "next_hop", lambda view, f, d, w, flown, done, deadline=None, t=None, late=None:
+                            seen.append(done) or deadlines.append(deadline) or instants.append(t) or 0)
         at = lambda t: tel(0, 0, 0, t, ())  # noqa: E731
         tw.coordinator.planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s - 1.0))
         tw.coordinator.planned(0, tw.learners[0], at(4000.0 + sc.live.actuation_timeout_s + 1.0))
         assert seen == [[False, False], [False, True]]  # its arrival and the wait past, unheard: done
+        assert instants == [4000.0 + sc.live.actuation_timeout_s - 1.0, 4000.0 + sc.live.actuation_timeout_s + 1.0]
         # a clock that waits for it (here a manual one) sets no deadline; a realtime one sets it a
         # quarter of the actuation timeout after the DBS began to wait (flight-local: the flight's
         # reports place it on the clock), in wall seconds, and now when that is past

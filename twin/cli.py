@@ -143,8 +143,12 @@ def _say_stopped(proc, args) -> None:
 
     epochs = "/".join(str(L.trainer.epoch) for L in proc.learners)
     demos = "/".join(str(len(L.store)) for L in proc.learners)
-    planned = (f" ({proc.counters['planned_decisions']} as planned; {proc.planner.cut} plans cut at "
-               f"the realtime deadline)" if proc.coordination == "planned" and len(proc.learners) > 1
+    pl = proc.planner
+    planned = (f" ({proc.counters['planned_decisions']} as planned; {pl.cut} plans cut at the realtime deadline, "
+               f"{pl.shared} answered from the plan of a decision at the same instant, {pl.ready} from a plan "
+               f"made ahead to its end, {pl.unsearched} from their start with no time to search; {pl.ahead} "
+               f"best responses made ahead)"
+               if proc.coordination == "planned" and len(proc.learners) > 1
                else f" ({proc.counters['planned_decisions']} as planned)" if proc.coordination == "planned" else "")
     print(f"twin: stopped; epochs {epochs}, demonstrations {demos}, "
           f"actuations {proc.counters['actuations']}{planned}; refused {json.dumps(proc.refusals())}", flush=True)

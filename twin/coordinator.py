@@ -27,6 +27,10 @@ from .mirror import Mirror
 PLAN_SHARE = 0.25
 """With the realtime clock, the share of ``live.actuation_timeout_s`` a fleet's plan may take (the
 link's delay both ways and the DBS's own wait are the rest)."""
+ANSWER_SHARE = 0.75
+"""With the realtime clock, the share of ``live.actuation_timeout_s`` by which an answer must be
+sent (the rest is the link's delay both ways and a margin): a decision whose own search would
+end later is answered from the plan it starts from (:meth:`twin.fleet.Planner.next_hop`)."""
 
 
 class Coordinator:
@@ -186,7 +190,8 @@ class Coordinator:
                                             or (head is not None and head[1] + grace < now)))
         flown = [self.flown(flight, M.index, upto=int(tel.step) if M is L else None) for M in self.learners]
         return self.planner.next_hop(view, flight, L.index, weights, flown, done,
-                                     deadline=self.plan_deadline(flight, now))
+                                     deadline=self.plan_deadline(flight, now), t=now,
+                                     late=self.plan_deadline(flight, now, ANSWER_SHARE))
 
     def fit_weights(self) -> list | None:
         """Each DBS's inferred weights (:meth:`twin.fleet.Planner.weights`: fitted again only when
@@ -198,17 +203,35 @@ class Coordinator:
         return [self.planner.weights(M.index, M.trainer.training_demos(), len(M.trainer.demos))
                 for M in self.learners]
 
-    def plan_deadline(self, flight: int, t_decide: float) -> float | None:
+    def next_decision(self) -> float | None:
+        """The earliest a DBS may next decide, as a ``time.monotonic()`` instant: the soonest
+        arrival the twin has sent a DBS to (each decides at its cluster, after serving there);
+        now while a DBS of the newest flight is heard from but neither headed anywhere nor sent
+        home (it may be deciding, or deciding on its own); None with the lockstep clock, or when
+        no DBS is headed anywhere on a flight the reports have placed on the clock."""
+        if self.lockstep or not hasattr(self.clock, "wall_seconds"):
+            return None
+        with self._lock:
+            newest = max((f for f, _ in self.seen), default=None)
+            if any(k[0] == newest and k not in self.heading and k not in self.home for k in self.seen):
+                return time.monotonic()
+            due = [self.origin[f] + head[1] for (f, _), head in self.heading.items() if f in self.origin]
+        if not due:
+            return None
+        return time.monotonic() + self.clock.wall_seconds(max(min(due) - self.clock.now(), 0.0))
+
+    def plan_deadline(self, flight: int, t_decide: float, share: float = PLAN_SHARE) -> float | None:
         """When the plan of a decision the DBS begins waiting for at flight-local time ``t_decide``
         must be done (a ``time.monotonic()`` instant): never with the lockstep clock (it waits);
         with the realtime one, once :data:`PLAN_SHARE` of the actuation timeout has passed since
         then (the rest is the link's and the margin), so that a fleet's plan does not make the DBS
         give up on the twin; when that is past already (several DBSs decided at once) only the
         DBS's own best response is made.  The flight's origin on the clock comes from its reports
-        (scenario time less flight-local time); before one has come, the share counts from now."""
+        (scenario time less flight-local time); before one has come, the share counts from now.
+        Another ``share`` of the timeout (:data:`ANSWER_SHARE`): by when the answer must be sent."""
         if self.lockstep or not hasattr(self.clock, "wall_seconds"):
             return None
-        share = PLAN_SHARE * float(self.sc.live.actuation_timeout_s)
+        share = share * float(self.sc.live.actuation_timeout_s)
         with self._lock:
             origin = self.origin.get(flight)
         left = share if origin is None else origin + t_decide + share - self.clock.now()

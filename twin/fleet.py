@@ -20,6 +20,8 @@ own intent then scores.
 
 from __future__ import annotations
 
+import math
+import threading
 import time
 from typing import Sequence
 
@@ -111,13 +113,33 @@ class Planner:
     (:func:`physical.fleet.solve_best_response`) from what each DBS has flown so far; the
     deciding DBS is sent to its plan's next cluster.  The last plan of the flight is the next
     decision's start (if the same DBSs are done), so a plan that still holds costs one round of
-    local moves."""
+    local moves.
+
+    With a deadline (the realtime clock) the plan is shared and made ahead: the decisions of one
+    instant (a launch: every DBS decides at once, and the twin answers them in turn) are answered
+    from the plan the first of them made, while it holds (``shared`` counts them); and between
+    decisions :meth:`step_ahead` goes on improving the flight's last plan, one DBS's best
+    response at a time, while the DBSs fly, so that the next decision starts from a plan that
+    has had whole rounds (``ahead`` counts the responses made so; a decision the finished plan
+    still holds for is answered from it at once, ``ready``).  The twin's serving loop calls
+    it when nothing waits for an answer and no DBS is due to decide before a step would be done:
+    the same thread, so a search never shares the interpreter with a decision."""
 
     def __init__(self, members: Sequence[tuple], n_clusters: int):
         self.members, self.n_clusters = list(members), n_clusters
         self._weights: dict[int, tuple] = {}  # dbs -> (demonstrations seen, the first fitted on, weights)
-        self._last: tuple = (None, None, None)  # the last plan: its flight, the plan, which DBSs were done
+        self._lock = threading.Lock()
+        # the last plan: its flight, the plan, which DBSs were done, the decision time it was made for
+        self._last: tuple = (None, None, None, None)
         self.cut = 0  # plans cut at their deadline
+        self.shared = 0  # decisions answered from the plan made for another decision of the same instant
+        self.ahead = 0  # best responses made ahead, between decisions
+        self._job: list | None = None  # the plan being improved ahead: inputs, next DBS, rounds, changed
+        self._step_s = 0.0  # how long the last step ahead took (s)
+        self._settled = None  # the last plan, once made ahead to its end (a round changed nothing)
+        self.ready = 0  # decisions answered at once from a plan made ahead to its end
+        self._respond_s: float | None = None  # how long the last decision's search with a deadline took (s)
+        self.unsearched = 0  # decisions answered from their whole start: no time for their own response
 
     def weights(self, d: int, demos: Sequence, seen: int | None = None) -> np.ndarray:
         """(C,) DBS d's weights inferred from the demonstrations its learner trains on
@@ -141,23 +163,134 @@ class Planner:
         plan = solve(view, np.asarray(weights, float), b=0, start=state)
         return int(plan.sequence[0]) + 1 if plan.sequence else 0
 
+    def fleet(self, view, weights: Sequence[np.ndarray]):
+        from physical.fleet import Fleet
+
+        return Fleet.of(view, np.stack(weights), [m[0] for m in self.members], [m[1] for m in self.members])
+
     def next_hop(self, view, flight: int, d: int, weights: Sequence[np.ndarray], flown: Sequence[Sequence[int]],
-                 done: Sequence[bool], deadline: float | None = None) -> int:
+                 done: Sequence[bool], deadline: float | None = None, t: float | None = None,
+                 late: float | None = None) -> int:
         """DBS d's next action (0: home, k + 1: cluster k) in the fleet's plan on ``view`` (one
         world, as the mirror sees the flight from the scenario's origin) with ``weights`` per DBS,
         every DBS's plan beginning with what it has ``flown``.  ``deadline`` (a
         ``time.monotonic()`` instant): the plan is cut there, d's own best response first
-        (:func:`physical.fleet.solve_best_response`); ``self.cut`` counts the plans cut."""
-        from physical.fleet import Fleet, solve_best_response
+        (:func:`physical.fleet.solve_best_response`), from a whole plan (:meth:`whole_start`);
+        ``self.cut`` counts the plans cut; when d's response would not be done by ``late`` (the
+        instant its answer must be sent; as long as the last response took, halved at each such
+        answer so that a slow one is tried again, or the last step ahead before any, and never in
+        time before either: a first launch is answered from its start) the whole start is the plan
+        (``unsearched``).  With a deadline,
+        a decision the last plan still holds
+        for is answered from it at once when that plan was made for a decision at the same
+        flight-local time ``t`` (``shared``), or has been made ahead to its end since
+        (:meth:`step_ahead`: a round of every DBS changed nothing; ``ready``); and the plan is
+        then improved ahead until the next decision."""
+        from physical.fleet import solve_best_response
 
-        fleet = Fleet.of(view, np.stack(weights), [m[0] for m in self.members], [m[1] for m in self.members])
         done = tuple(bool(x) for x in done)
-        last_flight, last, was_done = self._last  # a DBS done then, heard from now: plan afresh
-        start = last if last_flight == flight and was_done == done else None
-        plan = solve_best_response(fleet, flown=flown, done=done, start=start,
-                                   first=d if deadline is not None else None, deadline=deadline).sequences
-        if deadline is not None and time.monotonic() > deadline:
-            self.cut += 1
-        self._last = (flight, plan, done)
+        flown = [tuple(int(k) for k in f) for f in flown]
+        with self._lock:
+            last_flight, last, was_done, last_t = self._last
+        if deadline is not None and last_flight == flight and holds(last, flown, done) and \
+                ((t is not None and last_t == t) or self._settled is last):
+            if self._settled is last:  # made ahead to its end since the last decision
+                self.ready += 1
+            else:
+                self.shared += 1
+            plan = last
+        else:
+            fleet = self.fleet(view, weights)
+            if deadline is None:  # a DBS done then, heard from now: plan afresh
+                start = last if last_flight == flight and was_done == done else None
+            else:
+                start = self.whole_start(fleet, flight, flown, done)
+            took = self._respond_s if self._respond_s is not None else (self._step_s or math.inf)
+            if late is not None and start is not None and time.monotonic() + took > late:
+                plan = start  # d's response would not be done in time (as long as the last one took): the start
+                self.unsearched += 1
+                if self._respond_s is not None:  # a slow response (training beside it) is not the rule: try again soon
+                    self._respond_s *= 0.5
+            else:
+                t0 = time.monotonic()
+                plan = solve_best_response(fleet, flown=flown, done=done, start=start,
+                                           first=d if deadline is not None else None, deadline=deadline).sequences
+                self._respond_s = time.monotonic() - t0 if deadline is not None else self._respond_s
+            if deadline is not None and time.monotonic() > deadline:
+                self.cut += 1
+            with self._lock:
+                self._last = (flight, plan, done, t)
         rest = plan[d][len(flown[d]):]
+        if deadline is not None:  # improved ahead from the DBS after d, until a round changes nothing,
+            nxt = (d + 1) % len(flown)  # d's part beginning with the cluster it is sent to (or ending: home)
+            flown_now = [f + tuple(rest[:1]) if e == d else f for e, f in enumerate(flown)]
+            done_now = tuple(o or (e == d and not rest) for e, o in enumerate(done))
+            self._job = [view, [np.asarray(w) for w in weights], flight, flown_now, done_now, nxt, nxt, 0, False]
         return int(rest[0]) + 1 if rest else 0
+
+    def whole_start(self, fleet, flight: int, flown: Sequence[tuple], done: Sequence[bool]) -> tuple | None:
+        """Where a plan with a deadline starts: a whole plan of the fleet that begins with what each
+        DBS has ``flown``, so that the search is local moves from it and what it holds when cut
+        is a plan for every DBS, not the deciding DBS's alone.  The flight's last plan, each DBS's
+        part kept where it still begins with what that DBS has flown (cut there if it is
+        ``done``), else what it has flown; at the launch (nothing flown, no plan yet) each DBS's
+        own optimal plan (:func:`physical.fleet.solve_independent`, one exact plan per DBS on its
+        inferred weights); else None (afresh, from what each has flown)."""
+        from physical.fleet import solve_independent
+
+        with self._lock:
+            last_flight, last = self._last[:2]
+        if last_flight == flight and last is not None:
+            return tuple(f if o or tuple(s[:len(f)]) != f else tuple(s) for s, f, o in zip(last, flown, done))
+        if not any(flown):
+            return tuple(() if o else tuple(s) for s, o in zip(solve_independent(fleet).sequences, done))
+        return None
+
+    def step_ahead(self, until: float | None = None, rounds: int = 4) -> bool:
+        """One step of the plan made ahead: the next DBS's best response to the others in the
+        flight's last plan (every sequence a candidate, on the view and weights of the last
+        decision), which becomes the last plan if it is better; the job ends once a round of every
+        DBS changed nothing, or after ``rounds`` rounds.  ``until`` (a ``time.monotonic()``
+        instant): when the next decision may come; a step that would likely not be done by then
+        (twice the last step's time) is not begun, so that it does not hold up that decision.
+        -> whether a step was made."""
+        from physical.fleet import solve_best_response
+
+        job = self._job
+        if job is None or (until is not None and time.monotonic() + 2.0 * self._step_s > until):
+            return False
+        view, weights, flight, flown, done, begin, m, r, changed = job
+        with self._lock:
+            last_flight, plan, was_done, t = self._last
+        if last_flight != flight or not holds(plan, flown, done):  # a decision has planned since
+            self._job = None
+            return False
+        if not done[m]:
+            t0 = time.monotonic()
+            got = solve_best_response(self.fleet(view, weights), flown=flown, done=done, start=plan, first=m,
+                                      deadline=-math.inf, wide=True).sequences
+            self._step_s = time.monotonic() - t0
+            self.ahead += 1
+            if got != plan:
+                changed = True
+                with self._lock:
+                    if self._last[1] is plan:
+                        self._last = (flight, got, was_done, t)
+        m = (m + 1) % len(flown)
+        if m == begin:  # a round of every DBS is over
+            if not changed or r + 1 >= rounds:
+                self._job = None
+                if not changed:
+                    with self._lock:
+                        self._settled = self._last[1]
+                return True
+            r, changed = r + 1, False
+        self._job = [view, weights, flight, flown, done, begin, m, r, changed]
+        return True
+
+
+def holds(plan, flown: Sequence[tuple], done: Sequence[bool]) -> bool:
+    """``plan`` (a sequence per DBS) still holds: each DBS's part begins with what it has
+    ``flown``, and ends there for a DBS ``done``."""
+    return plan is not None and all(tuple(s[:len(f)]) == f and (not o or len(s) == len(f))
+                                    for s, f, o in zip(plan, flown, done))

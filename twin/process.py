@@ -227,8 +227,9 @@ class TwinProcess:
                     break
             else:
                 self.actuator.actuate()  # a DBS waiting for an answer first; then what came in to learn from
-                if not self.intake.encode(self.clock.now()):
-                    time.sleep(0.02)
+                if not self.intake.encode(self.clock.now()) and \
+                        not self.planner.step_ahead(until=self.coordinator.next_decision()):
+                    time.sleep(0.02)  # nothing to answer, learn or plan ahead
         if self._thread is not None:
             self._thread.join(timeout=60)
 
