@@ -21,7 +21,6 @@ own intent then scores.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import Sequence
 
@@ -123,12 +122,12 @@ class Planner:
     has had whole rounds (``ahead`` counts the responses made so; a decision the finished plan
     still holds for is answered from it at once, ``ready``).  The twin's serving loop calls
     it when nothing waits for an answer and no DBS is due to decide before a step would be done:
-    the same thread, so a search never shares the interpreter with a decision."""
+    the same thread, so a search never shares the interpreter with a decision (every call to the
+    planner's plans comes from that thread; no lock)."""
 
     def __init__(self, members: Sequence[tuple], n_clusters: int):
         self.members, self.n_clusters = list(members), n_clusters
         self._weights: dict[int, tuple] = {}  # dbs -> (demonstrations seen, the first fitted on, weights)
-        self._lock = threading.Lock()
         # the last plan: its flight, the plan, which DBSs were done, the decision time it was made for
         self._last: tuple = (None, None, None, None)
         self.cut = 0  # plans cut at their deadline
@@ -190,8 +189,7 @@ class Planner:
 
         done = tuple(bool(x) for x in done)
         flown = [tuple(int(k) for k in f) for f in flown]
-        with self._lock:
-            last_flight, last, was_done, last_t = self._last
+        last_flight, last, was_done, last_t = self._last
         if deadline is not None and last_flight == flight and holds(last, flown, done) and \
                 ((t is not None and last_t == t) or self._settled is last):
             if self._settled is last:  # made ahead to its end since the last decision
@@ -218,8 +216,7 @@ class Planner:
                 self._respond_s = time.monotonic() - t0 if deadline is not None else self._respond_s
             if deadline is not None and time.monotonic() > deadline:
                 self.cut += 1
-            with self._lock:
-                self._last = (flight, plan, done, t)
+            self._last = (flight, plan, done, t)
         rest = plan[d][len(flown[d]):]
         if deadline is not None:  # improved ahead from the DBS after d, until a round changes nothing,
             nxt = (d + 1) % len(flown)  # d's part beginning with the cluster it is sent to (or ending: home)
@@ -238,8 +235,7 @@ class Planner:
         inferred weights); else None (afresh, from what each has flown)."""
         from physical.fleet import solve_independent
 
-        with self._lock:
-            last_flight, last = self._last[:2]
+        last_flight, last = self._last[:2]
         if last_flight == flight and last is not None:
             return tuple(f if o or tuple(s[:len(f)]) != f else tuple(s) for s, f, o in zip(last, flown, done))
         if not any(flown):
@@ -260,8 +256,7 @@ class Planner:
         if job is None or (until is not None and time.monotonic() + 2.0 * self._step_s > until):
             return False
         view, weights, flight, flown, done, begin, m, r, changed = job
-        with self._lock:
-            last_flight, plan, was_done, t = self._last
+        last_flight, plan, was_done, t = self._last
         if last_flight != flight or not holds(plan, flown, done):  # a decision has planned since
             self._job = None
             return False
@@ -273,16 +268,13 @@ class Planner:
             self.ahead += 1
             if got != plan:
                 changed = True
-                with self._lock:
-                    if self._last[1] is plan:
-                        self._last = (flight, got, was_done, t)
+                self._last = (flight, got, was_done, t)
         m = (m + 1) % len(flown)
         if m == begin:  # a round of every DBS is over
             if not changed or r + 1 >= rounds:
                 self._job = None
                 if not changed:
-                    with self._lock:
-                        self._settled = self._last[1]
+                    self._settled = self._last[1]
                 return True
             r, changed = r + 1, False
         self._job = [view, weights, flight, flown, done, begin, m, r, changed]
