@@ -405,8 +405,7 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
     else:
         flown = [tuple(int(k) for k in f) for f in flown]
         done = [False] * fleet.size if done is None else [bool(x) for x in done]
-        local = start is not None and all(tuple(s[:len(f)]) == f and (not o or len(s) == len(f))
-                                          for s, f, o in zip(start, flown, done))
+        local = holds(start, flown, done)
         starts = [[tuple(int(k) for k in s) for s in start]] if local else [list(flown)]
         best, count = None, 0
     for i, seqs in enumerate(starts):
@@ -420,6 +419,13 @@ def solve_best_response(fleet: Fleet, b: int = 0, rounds: int = 4, flown: Sequen
             best = (seqs, total)
     u = evaluate_joint(fleet, [tuple(best[0])], b)[0]
     return JointPlan(tuple(best[0]), tuple(float(x) for x in u), float(u.sum()), count)
+
+
+def holds(plan, flown: Sequence[tuple], done: Sequence[bool]) -> bool:
+    """``plan`` (a sequence per DBS) still holds mid-flight: each DBS's part begins with what it
+    has ``flown``, and ends there for a DBS ``done``."""
+    return plan is not None and all(tuple(s[:len(f)]) == tuple(f) and (not o or len(s) == len(f))
+                                    for s, f, o in zip(plan, flown, done))
 
 
 def _past(deadline: float | None) -> bool:

@@ -179,13 +179,12 @@ class Planner:
         instant its answer must be sent; as long as the last response took, halved at each such
         answer so that a slow one is tried again, or the last step ahead before any, and never in
         time before either: a first launch is answered from its start) the whole start is the plan
-        (``unsearched``).  With a deadline,
-        a decision the last plan still holds
-        for is answered from it at once when that plan was made for a decision at the same
-        flight-local time ``t`` (``shared``), or has been made ahead to its end since
-        (:meth:`step_ahead`: a round of every DBS changed nothing; ``ready``); and the plan is
-        then improved ahead until the next decision."""
-        from physical.fleet import solve_best_response
+        (``unsearched``).  With a deadline, a decision the last plan still holds for is answered
+        from it at once when that plan was made for a decision at the same flight-local time ``t``
+        (``shared``), or has been made ahead to its end since (:meth:`step_ahead`: a round of every
+        DBS changed nothing; ``ready``); and the plan is then improved ahead until the next
+        decision."""
+        from physical.fleet import holds, solve_best_response
 
         done = tuple(bool(x) for x in done)
         flown = [tuple(int(k) for k in f) for f in flown]
@@ -213,7 +212,8 @@ class Planner:
                 t0 = time.monotonic()
                 plan = solve_best_response(fleet, flown=flown, done=done, start=start,
                                            first=d if deadline is not None else None, deadline=deadline).sequences
-                self._respond_s = time.monotonic() - t0 if deadline is not None else self._respond_s
+                if deadline is not None:
+                    self._respond_s = time.monotonic() - t0
             if deadline is not None and time.monotonic() > deadline:
                 self.cut += 1
             self._last = (flight, plan, done, t)
@@ -250,7 +250,7 @@ class Planner:
         instant): when the next decision may come; a step that would likely not be done by then
         (twice the last step's time) is not begun, so that it does not hold up that decision.
         -> whether a step was made."""
-        from physical.fleet import solve_best_response
+        from physical.fleet import holds, solve_best_response
 
         job = self._job
         if job is None or (until is not None and time.monotonic() + 2.0 * self._step_s > until):
@@ -279,10 +279,3 @@ class Planner:
             r, changed = r + 1, False
         self._job = [view, weights, flight, flown, done, begin, m, r, changed]
         return True
-
-
-def holds(plan, flown: Sequence[tuple], done: Sequence[bool]) -> bool:
-    """``plan`` (a sequence per DBS) still holds: each DBS's part begins with what it has
-    ``flown``, and ends there for a DBS ``done``."""
-    return plan is not None and all(tuple(s[:len(f)]) == f and (not o or len(s) == len(f))
-                                    for s, f, o in zip(plan, flown, done))
