@@ -71,15 +71,6 @@ class Clock:
                 return
 
 
-def under_way(sim, d: int) -> tuple[list, list]:
-    """What the twin knows of the flight as DBS d decides (episode 0): the clusters each DBS has
-    visited and is on its way to, in order (``flown``), and which of the others are home."""
-    n = sim.fleet.size
-    flown = [tuple([k for (o, k, _, _) in sim.visits[0] if o == m]
-                   + ([int(sim.action[m, 0]) - 1] if sim.going[m, 0] else [])) for m in range(n)]
-    return flown, [bool(sim.states[m].done[0]) and m != d for m in range(n)]
-
-
 def fly(sc, n: int, world: int, weights: list, deadline_share: float | None, ahead: bool = True,
         planner=None) -> tuple[list, float]:
     """One flight of ``n`` DBSs, every decision planned by the twin (``deadline_share``: of the
@@ -105,7 +96,7 @@ def fly(sc, n: int, world: int, weights: list, deadline_share: float | None, ahe
             return out, float(sim.flight().utilities(fleet).sum())
         d = int(who[0])
         st = sim.state(d, [0])
-        flown, done = under_way(sim, d)
+        flown, done = sim.under_way(d)
         arrive = float(st.t[0]) / scale
         # the twin steps ahead only until the soonest arrival it sent a DBS to (one already past,
         # a DBS at its cluster, stops it: it may decide at any moment): on the way, or the last
@@ -166,33 +157,21 @@ def quality(sc, n: int, world: int, weights: list, how: str, plan_weights: list 
     truth, with ``plan_weights`` (default the true ones); deterministic."""
     import math
 
-    from physical.core import evaluate_targets
-    from physical.fleet import Plans, Sim, fly, solve_best_response
-    from twin.fleet import Planner
+    from physical.fleet import Plans, fly, solve_best_response
+    from twin.fleet import Planner, fly_planned
 
     view, members, fleet = world_fleet(sc, n, world, weights)
     if how == "joint plan":
         return float(fly(fleet, [Plans([s]) for s in solve_best_response(fleet).sequences]).utilities(fleet).sum())
-    plan_w = list(weights if plan_weights is None else plan_weights)
     planner = Planner(members, view.n_clusters)
     if how == "cut, as before":
         def before(fleet, flight, flown, done):
             f, last, was_done, _ = planner._last
             return last if f == flight and was_done == tuple(done) else None
         planner.whole_start = before
-    deadline = None if how.startswith("no deadline") else -math.inf
-    sim = Sim(fleet, [0])
-    while True:
-        who, live = sim.pending()
-        if not live[0]:
-            return float(sim.flight().utilities(fleet).sum())
-        d = int(who[0])
-        st = sim.state(d, [0])
-        flown, done = under_way(sim, d)
-        a = planner.next_hop(view, 0, d, plan_w, flown, done, deadline=deadline, t=float(st.t[0]))
-        while how == "cut, planned ahead" and planner.step_ahead():
-            pass
-        sim.decide(d, [0], [a], evaluate_targets(fleet.truths[d], st))
+    return float(fly_planned(fleet, planner, list(weights if plan_weights is None else plan_weights),
+                             deadline=None if how.startswith("no deadline") else -math.inf,
+                             ahead=how == "cut, planned ahead").utilities(fleet).sum())
 
 
 def quality_table(sc, sizes, worlds: int) -> None:

@@ -131,6 +131,9 @@ class Size:
     """... its sensing noise levels (multiples of the scenario's [perception] sigmas)."""
     regime_flights: int = 40
     regime_seeds: tuple = (0, 1)
+    cause_flights: int = 10
+    """The fleet's cause table: the first this many of each seed's live worlds, flown again offline
+    by the twin's planner one cause at a time (experiments/fig_fleet.py, CAUSES)."""
 
 
 SIZES = {
@@ -141,7 +144,7 @@ SIZES = {
                   cluster_flights=1, live_seeds=(0,), sweep_seeds=(0,), sweep_epochs=2, sweep_demos=16,
                   portions=(0.0, 1.0), delays=(900.0,), noises=(2.0,), air_losses=(1.0,),
                   regime_leads=(120.0,), regime_periods=(1800.0,), regime_delays=(1800.0,), regime_noises=(2.0,),
-                  regime_flights=1, regime_seeds=(0,)),
+                  regime_flights=1, regime_seeds=(0,), cause_flights=1),
     "medium": Size("medium", seeds=(0, 1, 2), ppo=TrainSpec(epochs=30, steps_per_epoch=4000, train_worlds=2048,
                                                                 eval_every=5, eval_seeds=200),
                    twin_epochs=30, twin_steps=4000, twin_worlds=2048, historical=300, eval_every=5,

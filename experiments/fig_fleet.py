@@ -42,7 +42,7 @@ import numpy as np
 from .common import Context, errorbar_ci, legend_below, plt, save, write_csv
 from .harness import TwinOptions, run_live, run_method, write_scenario
 from .output import ROOT, log, write_json
-from .stats import bootstrap_ci, fmt_ci, mean_ci, seed_ci, seed_ratio
+from .stats import bootstrap_ci, fmt_ci, mean_ci, paired_ratio, seed_ci, seed_ratio
 
 NAME = "fleet"
 FLEET4 = ROOT / "scenarios" / "fleet4.toml"
@@ -145,17 +145,23 @@ def plan_unit(ctx: Context, call: dict) -> dict:
     in ``plans/``, with the request that made them: an interrupted run does not plan again)."""
     from .common import _request
 
-    path = ctx.fig_dir(NAME) / "plans" / f"n{call['n']}_w{call['world_seeds'][0]}.json"
     request = _request(scenario(ctx, call["n"]), world_seeds=list(call["world_seeds"]),
                        exact_up_to=exact_up_to(ctx))
+    return kept_or_made(ctx, "plans", call, request, plans_of)
+
+
+def kept_or_made(ctx: Context, kind: str, call: dict, request: dict, make) -> dict:
+    """``make(ctx, call)``, kept in ``<fig dir>/<kind>/`` with the ``request`` that made it (an
+    interrupted run does not make it again), or read back from there."""
+    path = ctx.fig_dir(NAME) / kind / f"n{call['n']}_w{call['world_seeds'][0]}.json"
     try:
         kept = json.loads(path.read_text())
         if kept.get("request") == request:
-            return kept["plans"]
+            return kept[kind]
     except (OSError, ValueError):
         pass
-    out = plans_of(ctx, call)
-    write_json(path, {"request": request, "plans": out})
+    out = make(ctx, call)
+    write_json(path, {"request": request, kind: out})
     return out
 
 
@@ -174,6 +180,86 @@ def plans_of(ctx: Context, call: dict) -> dict:
             out[name].append(plan.total)
             out[f"{name}_per_dbs"].append(list(plan.utilities))
             out[f"{name}_twice"].append(int(fly(fleet, [Plans([s]) for s in plan.sequences]).twice()[0]))
+    return out
+
+
+# ---------------------------------------------------------------------------- where the twin loses
+CAUSES = ("replanned", "replanned_inferred", "replanned_view", "replanned_view_inferred")
+"""The twin's planner flown offline on the live twin's worlds (:func:`twin.fleet.fly_planned`:
+the plan made in full at every decision, as the lockstep twin makes it), one cause at a time:
+on the truth with the true intents (what the search loses against the joint plan made at the
+launch), with the intents the twin infers, on the twin's view with the true intents, and with
+both (the lockstep twin's plan, without the live system)."""
+#: the cause table's fleet sizes: those of the aim (its replanning at every decision costs about
+#: a minute of one core per world at 4 DBSs)
+CAUSES_UP_TO = 3
+CAUSE_LABELS = {"replanned": "replanned, truth, true intents", "replanned_inferred": "replanned, truth, inferred intents",
+                "replanned_view": "replanned, twin's view, true intents",
+                "replanned_view_inferred": "replanned, twin's view, inferred intents"}
+
+
+def historical_seeds(sc, n: int) -> list[int]:
+    """The worlds of the ``n`` historical expert flights a live run publishes
+    (physical.process: ``seed + live.world_seed_offset + 500000 + j``)."""
+    base = sc.scenario.seed + sc.live.world_seed_offset + 500_000
+    return [base + j for j in range(n)]
+
+
+def intent_unit(ctx: Context, spec: dict) -> list:
+    """A unit: DBS ``dbs``'s weights as the twin infers them (:func:`twin.fleet.fit_intent`) from
+    its ``historical`` expert flights (its intent, from its origin, alone), encoded in the
+    twin's view after it has watched those flights (:class:`twin.offline.OfflineTwin`), as its
+    learner receives them live."""
+    from physical.fleet import member
+    from physical.scenario import load
+    from twin.fleet import fit_intent
+    from twin.offline import OfflineTwin
+
+    path = scenario(ctx, max(sizes(ctx)))
+    sc = load(path)
+    origin, battery, w = member(sc, spec["dbs"])
+    own = sc.with_overrides(weights=list(map(float, w)), area={"origin_m": list(origin)}) if origin else \
+        sc.with_overrides(weights=list(map(float, w)))
+    seeds = historical_seeds(sc, ctx.size.historical)
+    tw = OfflineTwin(own, load(path, role="twin"))
+    tw.watch(seeds)
+    return [float(x) for x in fit_intent(tw.demos(seeds=seeds), sc.clusters.count)]
+
+
+def cause_unit(ctx: Context, call: dict) -> dict:
+    """A unit: the flights of :data:`CAUSES` for a fleet of ``n`` on the given worlds (kept in
+    ``causes/`` with the request that made them), the fleet's utility per world."""
+    from .common import _request
+
+    request = _request(scenario(ctx, call["n"]), world_seeds=list(call["world_seeds"]), inferred=call["inferred"],
+                       historical=ctx.size.historical)
+    return kept_or_made(ctx, "causes", call, request, causes_of)
+
+
+def causes_of(ctx: Context, call: dict) -> dict:
+    from physical.core import Batch
+    from physical.demo import link_info, seen_at
+    from physical.fleet import Fleet, member
+    from physical.scenario import load
+    from physical.world import View, make_world
+    from twin.fleet import Planner, fly_planned
+    from twin.offline import OfflineTwin
+
+    path = scenario(ctx, call["n"])
+    sc = load(path)
+    tw = OfflineTwin(sc, load(path, role="twin"))
+    tw.watch(historical_seeds(sc, ctx.size.historical))  # the pattern the twin's mirror learned, if any
+    info = link_info(sc, "backhaul")
+    members = [member(sc, d)[:2] for d in range(call["n"])]
+    out = {k: [] for k in CAUSES}
+    for seed in call["world_seeds"]:
+        world = make_world(sc, seed)
+        fleet = Fleet.from_scenario(sc, Batch.stack([View.truth(world)]))
+        for k in CAUSES:
+            weights = [np.asarray(w, float) for w in call["inferred"]] if k.endswith("inferred") else list(fleet.weights)
+            view_at = seen_at(world, info, forecast=tw.pattern) if "view" in k else None
+            f = fly_planned(fleet, Planner(members, sc.clusters.count), weights, view_at)
+            out[k].append(float(f.utilities(fleet).sum()))
     return out
 
 
@@ -243,12 +329,39 @@ def run(ctx: Context) -> dict:
     nums["decisions"] = {f"{n}/{m}": [sum(got[(n, s, m)]["twin_decisions"] for s in seeds),
                                       sum(got[(n, s, m)]["onboard_decisions"] for s in seeds)]
                          for n in ns for m in LIVE}
+    nums.update(cause_numbers(ctx, got, plans))
     aims = verdicts(nums)
     nums["aims"] = aims
     ctx.record(NAME, nums, section(nums))
     draw(d)
     log(f"{NAME}: " + "; ".join(f"{n} DBSs twin/joint {nums['over_joint'][str(n)]['twin'][0]:.2f}" for n in ns))
     return nums
+
+
+def cause_numbers(ctx: Context, got: dict, plans: dict) -> dict:
+    """The cause table's numbers: the intents the twin infers, then :data:`CAUSES` flown on the
+    first ``cause_flights`` worlds of each seed's live flights (fleets of up to
+    :data:`CAUSES_UP_TO`), each over the joint plan on those worlds, with the live planned twin
+    beside them (``got``: the live units' results, ``plans``: the plan units')."""
+    from physical.fleet import member
+    from physical.scenario import load
+
+    sz, ns, seeds = ctx.size, sizes(ctx), ctx.size.live_seeds
+    top, cf = max(ns), ctx.size.cause_flights
+    inferred = ctx.map(intent_unit, [{"dbs": d} for d in range(top)], f"{NAME}: the intents the twin infers")
+    keys = [(n, s) for n in ns if n <= CAUSES_UP_TO for s in seeds]
+    causes = dict(zip(keys, ctx.map(cause_unit, [
+        {"n": n, "world_seeds": got[(n, s, "twin")]["world_seeds"][:cf], "inferred": inferred[:n]}
+        for n, s in keys], f"{NAME}: where the planned twin loses")))
+    out = {"inferred_weights": inferred, "historical": sz.historical, "cause_flights": cf, "causes": {},
+           "true_weights": [list(map(float, member(load(scenario(ctx, top)), d)[2])) for d in range(top)]}
+    for n in sorted({n for n, _ in keys}):
+        joint = np.concatenate([plans[(n, s)]["joint"][:cf] for s in seeds])
+        flown = {c: np.concatenate([causes[(n, s)][c] for s in seeds]) for c in CAUSES}
+        flown["twin_planned"] = np.concatenate([got[(n, s, "twin_planned")]["utilities"][:cf] for s in seeds])
+        row = out["causes"][str(n)] = {c: paired_ratio(v, joint) for c, v in flown.items()}
+        row["live_over_offline"] = paired_ratio(flown["twin_planned"], flown["replanned_view_inferred"])
+    return out
 
 
 def gain_difference(tw_n, pd_n, tw_1, pd_1) -> tuple[float, float, float]:
@@ -316,6 +429,26 @@ def section(nums: dict) -> str:
                      f"{'met' if a['within_10pct_of_joint'] else 'not met'}; over PPO delayed "
                      f"{fmt_ci(a['twin_over_ppo_delayed'])} against {fmt_ci(a['alone'])} alone, difference "
                      f"{fmt_ci(a['gain_over_alone'])}: {'met' if a['ahead_of_ppo_more_than_alone'] else 'not met'}.")
+    if nums.get("causes"):
+        ns_c = sorted(nums["causes"], key=int)
+        cols = list(CAUSES) + ["twin_planned"]
+        lines += ["", f"Where the planned twin loses, cause by cause: the twin's planner flown again offline "
+                  f"(`twin.fleet.fly_planned`, the plan made in full at every decision as the lockstep twin "
+                  f"makes it) on the first {nums['cause_flights']} worlds of each seed's live flights, beside the "
+                  f"live planned twin on the same worlds; the fleet's utility over the joint plan's, paired, "
+                  f"bootstrap over the worlds. The twin's view: what the `backhaul` holds at each decision "
+                  f"(its delay and reports) with the forecast of the pattern the twin learns from the historical "
+                  f"flights; the inferred intents: `fit_intent` on each DBS's {nums.get('historical', 'historical')} "
+                  f"historical flights as the twin encodes them. Live over offline: the live planned twin over the "
+                  f"last offline column, what the live system costs beyond both.", "",
+                  "| DBSs | " + " | ".join(CAUSE_LABELS.get(c, "twin, planned on inferred weights (live)")
+                                         for c in cols) + " | live / offline |",
+                  "|---" * (len(cols) + 2) + "|"]
+        lines += [f"| {k} | " + " | ".join(fmt_ci(nums["causes"][k][c]) for c in cols)
+                  + f" | {fmt_ci(nums['causes'][k]['live_over_offline'])} |" for k in ns_c]
+        lines += ["", "Inferred weights per DBS (the largest 1) against the true ones: "
+                  + "; ".join(f"DBS {d}: {[round(x, 2) for x in w]} (true {[round(x, 2) for x in t]})"
+                              for d, (w, t) in enumerate(zip(nums["inferred_weights"], nums["true_weights"]))) + "."]
     lines += ["", f"Decisions (twin, onboard) per fleet size and method: {json.dumps(nums['decisions'])}. "
               f"Every flight: `{NAME}/flights.csv`.", ""]
     return "\n".join(lines)

@@ -23,25 +23,33 @@ from .scenario import load_or_exit
 from .world import View, make_world
 
 
-def replan(world, weights, info=None, wind_noise=0.0, time_noise=0.0, forecast=None, seed=0) -> float:
-    """The exact planner replanning at every hop (receding horizon) on what a perceiver holds at
-    each decision, flown in the truth: a snapshot of the reports made by the information time
-    ``info(t)`` of a decision at ``t`` (default ``t``: fresh reports), optionally with value
-    noise (drawn anew for each decision's reports) and a ``forecast`` (a
-    :class:`physical.forecast.Pattern`) of the requests not yet announced.  The plan at each
-    decision uses only what is known then (a snapshot, not a view that learns as the plan
+def seen_at(world, info=None, wind_noise=0.0, time_noise=0.0, forecast=None, seed=0):
+    """What a perceiver holds of ``world`` for a decision at flight-local time ``t``, as a
+    function of ``t`` returning a Batch of one world: a snapshot of the reports made by the
+    information time ``info(t)`` (default ``t``: fresh reports), optionally with value noise
+    (drawn anew at each call, from one stream seeded ``seed``) and a ``forecast`` (a
+    :class:`physical.forecast.Pattern`) of the requests not yet announced.  The view at each
+    decision uses only what is known then (a snapshot, not a view that learns as a plan on it
     unfolds)."""
     from dataclasses import replace
 
+    rng = np.random.default_rng(seed)
+
+    def view(t: float) -> Batch:
+        v = View.snapshot(world, float(t) if info is None else float(info(float(t))), wind_noise, time_noise, rng)
+        return Batch.stack([v if forecast is None else replace(v, forecast=forecast)])
+
+    return view
+
+
+def replan(world, weights, info=None, wind_noise=0.0, time_noise=0.0, forecast=None, seed=0) -> float:
+    """The exact planner replanning at every hop (receding horizon) on what a perceiver holds at
+    each decision (:func:`seen_at`), flown in the truth."""
     truth = Batch.stack([View.truth(world)])
     st = State.start([0], world.n_clusters)
-    rng = np.random.default_rng(seed)
+    view_at = seen_at(world, info, wind_noise, time_noise, forecast, seed)
     while not st.done[0]:
-        at = float(st.t[0]) if info is None else float(info(float(st.t[0])))
-        view = View.snapshot(world, at, wind_noise, time_noise, rng)
-        if forecast is not None:
-            view = replace(view, forecast=forecast)
-        plan = solve(Batch.stack([view]), weights, b=0, start=st)
+        plan = solve(view_at(float(st.t[0])), weights, b=0, start=st)
         a = plan.sequence[0] + 1 if plan.sequence else 0
         st, _, _ = step(truth, st, np.array([a]))
     return float(utility_of(truth, weights, st)[0])
@@ -56,10 +64,17 @@ def replan_through(sc, world, weights, link: str, forecast=None, wind_noise=0.0,
     """:func:`replan` on what link ``link`` of the scenario holds at each decision (its delay and
     contact windows, reports every ``live.report_interval_s``: :class:`physical.perception.Schedule`),
     with a ``forecast`` pattern and value noise if given."""
+    return replan(world, weights, link_info(sc, link), wind_noise, time_noise, forecast, seed)
+
+
+def link_info(sc, link: str):
+    """The information time of what link ``link`` of the scenario holds for a decision at ``t``
+    (its delay and contact windows, reports every ``live.report_interval_s``:
+    :class:`physical.perception.Schedule`), as a function of ``t``."""
     from .perception import Schedule
 
     sched = Schedule.of_link(sc, link)
-    return replan(world, weights, lambda t: float(sched.info(np.array([t]))[0]), wind_noise, time_noise, forecast, seed)
+    return lambda t: float(sched.info(np.array([t]))[0])
 
 
 def main(argv=None) -> int:

@@ -264,6 +264,14 @@ class Sim:
     def flight(self) -> "Flight":
         return Flight(self.states, self.served_by, self.visits)
 
+    def under_way(self, d: int, i: int = 0) -> tuple[list, list]:
+        """What a twin that watches the whole fleet knows of episode ``i`` as DBS d decides: the
+        clusters each DBS has visited and is on its way to, in order (``flown``), and which of the
+        others are home (``done``)."""
+        flown = [tuple([k for (o, k, _, _) in self.visits[i] if o == m]
+                       + ([int(self.action[m, i]) - 1] if self.going[m, i] else [])) for m in range(self.fleet.size)]
+        return flown, [bool(self.states[m].done[i]) and m != d for m in range(self.fleet.size)]
+
     def claimed(self, d: int, idx, arrive: np.ndarray) -> np.ndarray:
         """(len(idx), C) the clusters another DBS is on its way to and will reach before DBS d
         would (``arrive``: d's arrival time at each cluster from its decision point)."""

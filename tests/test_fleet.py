@@ -576,3 +576,31 @@ def test_a_plan_made_ahead_goes_on_from_the_decision_until_a_round_changes_nothi
     full = np.mean(got["no deadline"])
     ahead, cut, before = (np.mean(got[h]) / full for h in ("cut, planned ahead", "cut", "cut, as before"))
     assert ahead >= 0.9 and ahead > cut and ahead > before + 0.2, (ahead, cut, before)
+
+
+def test_the_twin_s_planner_flown_offline_plans_on_what_its_view_holds():
+    """:func:`twin.fleet.fly_planned` (the fleet's cause table): one DBS on the truth with its
+    true intent, replanning at every decision, flies its exact plan; on a view that holds only
+    the requests announced by each decision (:func:`physical.demo.seen_at`, a late link) it is
+    never better than on the truth, and a decision's view holds no request announced after its
+    information time."""
+    from physical.demo import seen_at
+    from twin.fleet import Planner, fly_planned
+
+    sc = load(ROOT / "scenarios" / "fleet4.toml")
+    late = []
+    for seed in (3, 4, 5):
+        world = make_world(sc, seed)
+        truth = truth_of(sc, [seed])
+        one = F.Fleet.of(truth, np.asarray(sc.intent.weights, float)[None])
+        exact = solve(truth, one.weights[0], b=0).utility
+        u = float(fly_planned(one, Planner([(None, None)], 5), list(one.weights)).utilities(one).sum())
+        assert u == pytest.approx(exact, abs=1e-9)
+        view_at = seen_at(world, lambda t: t - 1800.0)
+        v = view_at(600.0)
+        assert int(v.known.sum()) == int((world.announce_t <= -1200.0).sum()) < len(world.announce_t)
+        late.append(float(fly_planned(one, Planner([(None, None)], 5), list(one.weights), view_at)
+                          .utilities(one).sum()))
+        assert late[-1] <= exact + 1e-9
+    assert np.mean(late) < np.mean([solve(truth_of(sc, [s]), np.asarray(sc.intent.weights, float), b=0).utility
+                                    for s in (3, 4, 5)])

@@ -255,6 +255,27 @@ def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
             if n == "1":
                 assert nums["over_joint"][n]["independent"][0] == pytest.approx(1.0)
     assert "2" in nums["aims"] and "## A fleet, live" in (out / "report.md").read_text()
+    # the cause table: every cause and the live planned twin on the same worlds; with one DBS on
+    # the truth and its true intent, the plan made at every decision is the joint (solo) plan
+    assert sorted(nums["causes"]) == ["1", "2"]
+    for n in ("1", "2"):
+        assert set(nums["causes"][n]) == {"replanned", "replanned_inferred", "replanned_view",
+                                          "replanned_view_inferred", "twin_planned", "live_over_offline"}
+    assert nums["causes"]["1"]["replanned"][0] == pytest.approx(1.0)
+    assert len(nums["inferred_weights"]) == 2 and max(nums["inferred_weights"][0]) == pytest.approx(1.0)
+    assert "Where the planned twin loses, cause by cause" in (out / "report.md").read_text()
+    # the same planned twin flown again in realtime on the run's first world, beside lockstep's
+    rt = subprocess.run([sys.executable, "-m", "experiments.fleet_realtime", "--run", str(out), "--sizes", "2",
+                         "--flights", "1", "--time-scale", "600"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert rt.returncode == 0, rt.stdout[-3000:] + rt.stderr[-3000:]
+    got = json.loads((out / "fleet_realtime" / "realtime.json").read_text())["rows"]["2"]
+    lock = [row.split(",") for row in rows if row.startswith("2,0,twin_planned,0,")][0]
+    assert got["worlds"] == [int(lock[4])] and got["lockstep"] == [pytest.approx(float(lock[5]))]
+    assert sum(got["sources"].values()) >= 2 and len(got["realtime"]) == 1
+    assert got["realtime_over_lockstep"][0] == pytest.approx(got["realtime"][0] / got["lockstep"][0])
+    bad = subprocess.run([sys.executable, "-m", "experiments.fleet_realtime", "--run", str(tmp_path / "nope")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "nope" in bad.stderr
 
 
 def test_physical_takes_one_onboard_policy_or_one_per_dbs(tmp_path):

@@ -104,6 +104,39 @@ def demonstrated_sequences(demos: Sequence) -> list[list[int]]:
     return [[int(a) - 1 for a in d.actions if int(a) > 0] for d in demos]
 
 
+def fly_planned(fleet, planner: "Planner", weights: Sequence[np.ndarray], view_at=None, deadline: float | None = None,
+                ahead: bool = False):
+    """One flight of ``fleet`` (world 0 of its truth, flown event by event:
+    :class:`physical.fleet.Sim`) with every decision the twin's planned coordination, the
+    ``planner``'s answer (:meth:`Planner.next_hop`; with one DBS :meth:`Planner.solo_hop`, as
+    :meth:`twin.coordinator.Coordinator.planned` calls them) on ``view_at(t)`` (a Batch of one
+    world: what the twin holds for a decision at flight-local time ``t``; default the truth)
+    with ``weights`` per DBS (inferred, or the true ones for comparison), each hop flown in the
+    truth.  ``deadline``: None plans in full (the lockstep twin), ``-math.inf`` cuts every plan
+    at once (a realtime twin with no time); ``ahead``: after each decision the plan is made
+    ahead to its end (:meth:`Planner.step_ahead`).  -> the :class:`physical.fleet.Flight`."""
+    from physical.core import evaluate_targets
+    from physical.fleet import Sim
+
+    sim = Sim(fleet, [0])
+    while True:
+        who, live = sim.pending()
+        if not live[0]:
+            return sim.flight()
+        d = int(who[0])
+        st = sim.state(d, [0])
+        t = float(st.t[0])
+        view = fleet.truths[d] if view_at is None else view_at(t)
+        if fleet.size == 1:
+            a = planner.solo_hop(view, weights[0], st)
+        else:
+            flown, done = sim.under_way(d)
+            a = planner.next_hop(view, 0, d, weights, flown, done, deadline=deadline, t=t)
+            while ahead and planner.step_ahead():
+                pass
+        sim.decide(d, [0], [a], evaluate_targets(fleet.truths[d], st))
+
+
 class Planner:
     """The twin's live coordination, ``planned`` (``twin --coordinate planned``): at each decision
     of a DBS, the fleet's plan on the mirror's view of the flight (the requests heard and the
