@@ -172,6 +172,7 @@ class Sim:
         M = fleet.truths[0].req_t.shape[2]
         self.n = n
         self.served_by = [np.zeros((n, C, M), bool) for _ in range(D)]
+        self.served_any = np.zeros((n, C, M), bool)  # their union
         self.states = [State.start(b, C) for _ in range(D)]
         self.action = np.zeros((D, n), np.int64)
         self.going = np.zeros((D, n), bool)  # committed to a cluster, not there yet
@@ -180,12 +181,9 @@ class Sim:
         self.reward_w = np.zeros((D, n))  # each DBS's share of its normalised utility served at the last pending()
 
     def taken(self, d: int, idx) -> np.ndarray:
-        """(len(idx), C, M) what the DBSs other than d served so far, in episodes idx."""
-        t = np.zeros((len(idx),) + self.served_by[0].shape[1:], bool)
-        for o, m in enumerate(self.served_by):
-            if o != d:
-                t |= m[idx]
-        return t
+        """(len(idx), C, M) what the DBSs other than d served so far, in episodes idx: what any
+        served less d's own (a request is served once, so the DBSs' services are disjoint)."""
+        return self.served_any[idx] & ~self.served_by[d][idx]
 
     def state(self, d: int, idx) -> State:
         st = self.states[d].take(idx)
@@ -224,11 +222,13 @@ class Sim:
         j = np.asarray(j, np.int64)
         sa = self.state(d, j)
         k = self.action[d, j] - 1
-        h = hop(truths[d], sa.b, sa.node, k, sa.t, sa.e, counts=False,
+        legs = truths[d].legs  # every flight of this truth takes its legs from one table (the same numbers)
+        h = hop(truths[d], sa.b, sa.node, k, sa.t, sa.e, legs, counts=False,
                 taken=sa.taken[np.arange(len(k)), k], users=True)
-        new, served, over = step(truths[d], sa, self.action[d, j])
+        new, served, over = step(truths[d], sa, self.action[d, j], legs=legs)
         ok = ~over
         self.served_by[d][j[ok], k[ok]] = h.users[ok]
+        self.served_any[j[ok], k[ok]] |= h.users[ok]
         for i, kk, ta, u in zip(j[ok], k[ok], h.arrive[ok], h.users[ok].sum(axis=1)):
             self.visits[i].append((d, int(kk), float(ta), int(u)))
         w = self.fleet.weights[d]
@@ -247,7 +247,7 @@ class Sim:
         idx = np.asarray(idx, np.int64)
         a = np.asarray(actions, np.int64)
         st = self.state(d, idx)
-        tg = evaluate_targets(truth, st) if targets is None else targets
+        tg = evaluate_targets(truth, st, legs=truth.legs) if targets is None else targets
         rows = np.arange(len(idx))
         cl = np.clip(a - 1, 0, C - 1)
         fly_to = (a > HOME) & tg.feasible[rows, cl]
@@ -256,7 +256,7 @@ class Sim:
         self.arrive[d, idx[fly_to]] = tg.arrive[rows[fly_to], cl[fly_to]]
         home = ~fly_to
         if home.any():  # home (chosen, or the energy guard's): no visit, no one else affected
-            new, _, _ = step(truth, st.take(home), np.zeros(int(home.sum()), np.int64))
+            new, _, _ = step(truth, st.take(home), np.zeros(int(home.sum()), np.int64), legs=truth.legs)
             new.taken = None
             self.states[d].put(idx[home], new)
         return home
@@ -314,7 +314,7 @@ def fly(fleet: Fleet, policies: Sequence, b=None, views: Sequence | None = None,
             sd = sim.state(d, j)
             truth = fleet.truths[d]
             v = truth if views is None else (views[d](sd) if callable(views[d]) else views[d])
-            tg = evaluate_targets(v, sd)
+            tg = evaluate_targets(v, sd, legs=v.legs)
             pol = policies[d]
             mask = sim.deconflict(d, j, tg) if deconflict else action_mask(tg)
             a = pol.act(j, mask) if isinstance(pol, Plans) else pol(v, sd, tg, mask)
