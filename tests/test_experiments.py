@@ -553,7 +553,7 @@ COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs"
              "medium_dt": ROOT / "docs" / "results" / "medium_dt",
              "medium_late": ROOT / "docs" / "results" / "medium_late", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet",
              "medium_dt_fig3": ROOT / "docs" / "results" / "medium_dt_fig3",
-             "medium_fig3": ROOT / "docs" / "results" / "medium_fig3"}
+             "medium_paper": ROOT / "docs" / "results" / "medium_paper"}
 
 
 def _png_of(d: Path) -> Path:
