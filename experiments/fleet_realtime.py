@@ -16,7 +16,8 @@ answer at most ``live.actuation_timeout_s``, then decides onboard.
 Reported per size, paired on the same worlds (bootstrap over them): the fleet's utility in
 realtime over lockstep's and over the joint plan's, lockstep's over the joint plan's, and the
 realtime decisions answered by the twin / onboard.  Writes ``OUT/realtime.json`` (default
-``RUN/fleet_realtime``); bad input exits 2 with one line naming the file.
+``RUN/fleet_realtime``; ``--kept`` compares the flights an earlier invocation left there without
+flying); bad input exits 2 with one line naming the file.
 """
 
 from __future__ import annotations
@@ -43,10 +44,9 @@ def paths(run: Path, n: int, seed: int) -> dict:
     """The run's files this size and seed fly from; UsageError naming the first one missing."""
     live = run / "live" / "fleet" / f"n{n}" / f"s{seed}" / "twin_planned"
     got = {"scenario": live / "scenario.toml", "twin": run / "models" / f"fleet_twin_s{seed}",
-           "flights": run / "fleet" / "flights.csv",
            "onboard": [run / "models" / (f"ppo_fleet_delayed_s{seed}" + (f"_dbs{d}" if d else "")) / "policy.pt"
                        for d in range(n)]}
-    for p in [got["scenario"], got["twin"] / "meta.json", got["flights"], *got["onboard"]]:
+    for p in [got["scenario"], got["twin"] / "meta.json", *got["onboard"]]:
         if not p.is_file():
             raise UsageError(f"{p}: not found (a fleet run of {n} DBSs, seed {seed}, made by "
                              f"`python -m experiments fleet`)")
@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--flights", type=positive_int, default=10, help="flights per size (default 10)")
     ap.add_argument("--out", metavar="DIR", help="output directory (default RUN/fleet_realtime)")
     ap.add_argument("--time-scale", type=float, help="scenario seconds per wall second (default: the scenario's)")
+    ap.add_argument("--kept", action="store_true", help="fly nothing: compare the realtime flights an earlier "
+                    "invocation left in OUT (e.g. one made before the fleet run had finished)")
     args = ap.parse_args(argv)
     run = Path(args.run)
     out = Path(args.out) if args.out else run / "fleet_realtime"
@@ -136,11 +138,25 @@ def main(argv=None) -> int:
     from .common import allow_scenarios_under
 
     allow_scenarios_under(run)  # the run's scenario files extend one another
-    rows = {}
+    flown = {}
     for n in sizes:
-        ls = lockstep(run / "fleet" / "flights.csv", n, args.seed, args.flights)
-        log(f"fleet_realtime: {n} DBSs, {len(ls['worlds'])} flights in realtime")
-        lines = fly(run, n, args.seed, len(ls["worlds"]), out, args.time_scale)
+        kept = out / f"n{n}" / "physical" / "flights.jsonl"
+        if args.kept:
+            if not kept.is_file():
+                print(f"{ap.prog}: error: {kept}: not found (--kept reads the flights of an earlier run)",
+                      file=sys.stderr)
+                return 2
+            flown[n] = [json.loads(x) for x in kept.read_text().splitlines() if x.strip()]
+            continue
+        log(f"fleet_realtime: {n} DBSs, {args.flights} flights in realtime")
+        flown[n] = fly(run, n, args.seed, args.flights, out, args.time_scale)
+    if not (run / "fleet" / "flights.csv").is_file():  # the run is still going: its flights.csv comes at its end
+        print(f"{ap.prog}: error: {run / 'fleet' / 'flights.csv'}: not found (the fleet run has not finished); "
+              f"the realtime flights are in {out}", file=sys.stderr)
+        return 2
+    rows = {}
+    for n, lines in flown.items():
+        ls = lockstep(run / "fleet" / "flights.csv", n, args.seed, len(lines))
         if [int(f["world_seed"]) for f in lines] != ls["worlds"]:
             raise RuntimeError(f"{n} DBSs: the realtime flights flew other worlds than the lockstep ones")
         rt = [float(f["utility"]) for f in lines]

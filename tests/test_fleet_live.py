@@ -273,6 +273,10 @@ def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
     assert got["worlds"] == [int(lock[4])] and got["lockstep"] == [pytest.approx(float(lock[5]))]
     assert sum(got["sources"].values()) >= 2 and len(got["realtime"]) == 1
     assert got["realtime_over_lockstep"][0] == pytest.approx(got["realtime"][0] / got["lockstep"][0])
+    again = subprocess.run([sys.executable, "-m", "experiments.fleet_realtime", "--run", str(out), "--sizes", "2",
+                            "--kept"], cwd=ROOT, capture_output=True, text=True, timeout=120)  # nothing flown again
+    assert again.returncode == 0, again.stderr
+    assert json.loads((out / "fleet_realtime" / "realtime.json").read_text())["rows"]["2"] == got
     bad = subprocess.run([sys.executable, "-m", "experiments.fleet_realtime", "--run", str(tmp_path / "nope")],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "nope" in bad.stderr
