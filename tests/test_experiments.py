@@ -552,7 +552,7 @@ def test_the_dt_scenario_set_runs_and_a_run_keeps_its_set(tmp_path):
 COMMITTED = {"full": ROOT / "docs" / "results" / "full", "medium": ROOT / "docs" / "results" / "medium",
              "medium_dt": ROOT / "docs" / "results" / "medium_dt",
              "medium_late": ROOT / "docs" / "results" / "medium_late", "medium_fleet": ROOT / "docs" / "results" / "medium_fleet",
-             "medium_dt_fig3": ROOT / "docs" / "results" / "medium_dt_fig3",
+             "medium_dt_paper": ROOT / "docs" / "results" / "medium_dt_paper",
              "medium_paper": ROOT / "docs" / "results" / "medium_paper"}
 
 
@@ -586,11 +586,12 @@ def test_redraw_makes_every_committed_figure_from_its_own_data_and_changes_nothi
 
 
 def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
-    """The committed Fig.-3-only run, its report rebuilt: no claims row says "not run"; the claims of
-    the figures it did not fly are named in one line under the table."""
+    """The committed run of the digital-twin set without Figs. 5 and 7, its report rebuilt: no
+    claims row says "not run"; the claims of the figures it did not fly are named in one line
+    under the table, and only those."""
     import shutil
 
-    d = shutil.copytree(COMMITTED["medium_dt_fig3"], tmp_path / "run")
+    d = shutil.copytree(COMMITTED["medium_dt_paper"], tmp_path / "run")
     (d / "report.md").unlink()
     p = subprocess.run([sys.executable, "-m", "experiments", "report", "--size", "medium", "--scenario", "paper_dt",
                         "--out", str(d)], cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -598,8 +599,9 @@ def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
     report = (d / "report.md").read_text()
     assert "| not run |" not in report and "P(G > 0.8), proposed" in report
     left = [line for line in report.splitlines() if line.startswith("Not in this run")]
-    assert len(left) == 1 and "less loss across a change" in left[0] and "P(G > 0.8)" not in left[0]
-    assert report == (COMMITTED["medium_dt_fig3"] / "report.md").read_text()
+    assert len(left) == 1 and "convergence slowdown with more clusters" in left[0]
+    assert "P(G > 0.8)" not in left[0] and "less loss" not in left[0] and "recover" not in left[0]
+    assert report == (COMMITTED["medium_dt_paper"] / "report.md").read_text()
 
 
 def test_fig3_ratio_cdf_data_is_keyed_by_world():

@@ -36,7 +36,7 @@ def test_the_readme_s_ratios_are_the_committed_report_s():
     """Each share of brute force and each ratio the headline states, recomputed from the fig3
     numbers.json of the report it links (ratio of the mean live utilities on the same worlds)."""
     head = " ".join(_headline().split())
-    late, paper, dt = _methods("medium_late"), _methods("medium_paper"), _methods("medium_dt_fig3")
+    late, paper, dt = _methods("medium_late"), _methods("medium_paper"), _methods("medium_dt_paper")
 
     def share(m: dict, k: str) -> str:
         return f"{m[k]['mean_ratio_to_brute_force'][0]:.2f}"
