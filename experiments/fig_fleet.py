@@ -198,19 +198,13 @@ CAUSE_LABELS = {"replanned": "replanned, truth, true intents", "replanned_inferr
                 "replanned_view_inferred": "replanned, twin's view, inferred intents"}
 
 
-def historical_seeds(sc, n: int) -> list[int]:
-    """The worlds of the ``n`` historical expert flights a live run publishes
-    (physical.process: ``seed + live.world_seed_offset + 500000 + j``)."""
-    base = sc.scenario.seed + sc.live.world_seed_offset + 500_000
-    return [base + j for j in range(n)]
-
-
 def intent_unit(ctx: Context, spec: dict) -> list:
     """A unit: DBS ``dbs``'s weights as the twin infers them (:func:`twin.fleet.fit_intent`) from
     its ``historical`` expert flights (its intent, from its origin, alone), encoded in the
     twin's view after it has watched those flights (:class:`twin.offline.OfflineTwin`), as its
     learner receives them live."""
     from physical.fleet import member
+    from physical.process import historical_seeds
     from physical.scenario import load
     from twin.fleet import fit_intent
     from twin.offline import OfflineTwin
@@ -240,6 +234,7 @@ def causes_of(ctx: Context, call: dict) -> dict:
     from physical.core import Batch
     from physical.demo import link_info, seen_at
     from physical.fleet import Fleet, member
+    from physical.process import historical_seeds
     from physical.scenario import load
     from physical.world import View, make_world
     from twin.fleet import Planner, fly_planned

@@ -82,6 +82,14 @@ def flight_line(s: dict) -> str:
             f"onboard {s['onboard']} overridden {s['overridden']} energy {s['energy_wh']:.1f} Wh {age}")
 
 
+def historical_seeds(sc, n: int) -> list[int]:
+    """The worlds of the ``n`` historical expert flights the process publishes first:
+    ``scenario.seed + live.world_seed_offset + 500000 + j`` (its live flights fly from
+    ``seed + offset``)."""
+    base = sc.scenario.seed + sc.live.world_seed_offset + 500_000
+    return [base + j for j in range(n)]
+
+
 class PhysicalProcess:
     """The physical side.  ``run()`` flies every flight and returns their summaries."""
 
@@ -221,10 +229,9 @@ class PhysicalProcess:
         sc = self.sc
         lv = sc.live
         base = sc.scenario.seed + lv.world_seed_offset
-        hist_base = sc.scenario.seed + lv.world_seed_offset + 500_000
         self.echo(f"physical: publishing {self.n_hist} historical expert flights as demonstrations")
-        for i in range(self.n_hist):
-            self._demo(-1 - i, make_world(sc, hist_base + i))
+        for i, seed in enumerate(historical_seeds(sc, self.n_hist)):
+            self._demo(-1 - i, make_world(sc, seed))
         history = sc.wind.history_s
         interval = lv.report_interval_s
         launch = self.clock.now() + history
