@@ -50,6 +50,12 @@ def paths(run: Path, n: int, seed: int) -> dict:
         if not p.is_file():
             raise UsageError(f"{p}: not found (a fleet run of {n} DBSs, seed {seed}, made by "
                              f"`python -m experiments fleet`)")
+    from physical.scenario import ScenarioError, load
+
+    try:  # a run's scenario files extend those of the checkout that made it
+        load(got["scenario"])
+    except ScenarioError as e:
+        raise UsageError(str(e)) from None
     return got
 
 
@@ -129,15 +135,15 @@ def main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--sizes: fleet sizes of 2 or more, comma-separated, not {args.sizes!r}")
+    from .common import allow_scenarios_under
+
+    allow_scenarios_under(run)  # the run's scenario files extend one another
     try:
         for n in sizes:
             paths(run, n, args.seed)
     except UsageError as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
         return 2
-    from .common import allow_scenarios_under
-
-    allow_scenarios_under(run)  # the run's scenario files extend one another
     flown = {}
     for n in sizes:
         kept = out / f"n{n}" / "physical" / "flights.jsonl"
