@@ -32,8 +32,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
 from .output import UsageError, ensure_key, free_port, log
@@ -84,9 +82,9 @@ def fly(run: Path, n: int, seed: int, flights: int, out: Path, time_scale: float
     for sub in (state, d / "physical"):
         shutil.rmtree(sub, ignore_errors=True)
     state.mkdir(parents=True)
-    _twin_state(state, TwinOptions(restore_fleet=Path(json.loads((p["twin"] / "meta.json").read_text())["state"])),
-                load(p["scenario"]))
-    epochs = int(json.loads((p["twin"] / "meta.json").read_text())["epochs"])
+    meta = json.loads((p["twin"] / "meta.json").read_text())  # the trained learners: their state, their epochs
+    _twin_state(state, TwinOptions(restore_fleet=Path(meta["state"])), load(p["scenario"]))
+    epochs = int(meta["epochs"])
     ensure_key()
     port = free_port()
     scale = [] if time_scale is None else ["--time-scale", str(time_scale)]
