@@ -167,15 +167,16 @@ def _cluster_claims(n: dict, dt: bool) -> list[Claim]:
     r, mm = f5["proposed_over"], f5["mean"]
     pl = f5.get("planned_over", {})
     ks = list(mm["brute_force"])
-    own = {b: r[b] for b in ("ppo_erroneous_own", "ppo_delayed_own") if b in r}
+    own = all(f"{b}_own" in r for b in ("ppo_erroneous", "ppo_delayed"))
 
-    def beside(key: str, fmt) -> str:
+    def beside(key: str, fmt, order: tuple) -> str:
+        """Ours beside the paper's, in the ``order`` of the paper's two baselines the row names."""
         parts = []
-        if len(own) == 2:
-            parts.append("over the baselines retrained on their own view " + " / ".join(fmt(own[b][key]) for b in own))
-        if "ppo_erroneous" in pl:
-            parts.append("the planning twin over the paper's " + " / ".join(
-                fmt(pl[b][key]) for b in ("ppo_erroneous", "ppo_delayed")))
+        if own:
+            parts.append("over the baselines retrained on their own view " + " / ".join(
+                fmt(r[f"{b}_own"][key]) for b in order))
+        if all(b in pl for b in order):
+            parts.append("the planning twin over the paper's " + " / ".join(fmt(pl[b][key]) for b in order))
         return "; ".join(parts)
 
     keep = ", ".join(f"{LABELS[m]} {_keeps(mm, m, ks):.2f}" for m in ("ppo_delayed", "ppo_erroneous", "proposed",
@@ -186,10 +187,11 @@ def _cluster_claims(n: dict, dt: bool) -> list[Claim]:
     md = {b: r[b]["mean"] - 1 for b in r}
     rows = [
         Claim("up to x better than PPO with erroneous / delayed perception (max over cluster counts)", "2.5x",
-              f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x", beside("max", _x), why),
+              f"{r['ppo_erroneous']['max']:.2f}x / {r['ppo_delayed']['max']:.2f}x",
+              beside("max", _x, ("ppo_erroneous", "ppo_delayed")), why),
         Claim("higher mean utility than PPO delayed / erroneous (mean over cluster counts)", "137% / 62%",
               f"{fmt_pct(md['ppo_delayed'], True)} / {fmt_pct(md['ppo_erroneous'], True)}",
-              beside("mean", lambda v: fmt_pct(v - 1, True)) if len(own) == 2 else "",
+              beside("mean", lambda v: fmt_pct(v - 1, True), ("ppo_delayed", "ppo_erroneous")) if own else "",
               "Ratio of means per cluster count, averaged; the same bound as the row above."),
     ]
     per = r["ppo"]["per_n"]

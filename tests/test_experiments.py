@@ -604,6 +604,34 @@ def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
     assert report == (COMMITTED["medium_dt_paper"] / "report.md").read_text()
 
 
+def test_the_cluster_claims_give_ours_in_the_order_their_row_names():
+    """Fig. 5's claims rows put ours beside the paper's in the order of the two baselines the row
+    names (erroneous / delayed in the "up to" row, delayed / erroneous in the mean row), each the
+    ratio numbers.json holds; the committed late-view run's ratios all differ, so a swap shows."""
+    from experiments.report import claims
+    from experiments.stats import fmt_pct
+
+    f5 = json.loads((COMMITTED["medium_late"] / "fig5_clusters" / "numbers.json").read_text())
+    rows = claims({"fig5_clusters": f5}, "paper_late")
+    up = next(r for r in rows if r.claim.startswith("up to x better"))
+    mean = next(r for r in rows if r.claim.startswith("higher mean utility"))
+    r, pl = f5["proposed_over"], f5["planned_over"]
+
+    def pct(b, src=r):
+        return fmt_pct(src[b]["mean"] - 1, True)
+
+    def x(b, src=r):
+        return f"{src[b]['max']:.2f}x"
+
+    assert pct("ppo_delayed") != pct("ppo_erroneous") and pct("ppo_delayed", pl) != pct("ppo_erroneous", pl)
+    assert mean.ours == f"{pct('ppo_delayed')} / {pct('ppo_erroneous')}"
+    assert f"retrained on their own view {pct('ppo_delayed_own')} / {pct('ppo_erroneous_own')}" in mean.beside
+    assert f"the planning twin over the paper's {pct('ppo_delayed', pl)} / {pct('ppo_erroneous', pl)}" in mean.beside
+    assert up.ours == f"{x('ppo_erroneous')} / {x('ppo_delayed')}"
+    assert f"retrained on their own view {x('ppo_erroneous_own')} / {x('ppo_delayed_own')}" in up.beside
+    assert f"the planning twin over the paper's {x('ppo_erroneous', pl)} / {x('ppo_delayed', pl)}" in up.beside
+
+
 def test_fig3_ratio_cdf_data_is_keyed_by_world():
     """utilities.csv holds, per flight, brute force's utility on the same world: the column matches
     the brute-force rows of the same (training seed, world), and the share of flights with
