@@ -586,12 +586,15 @@ def test_redraw_makes_every_committed_figure_from_its_own_data_and_changes_nothi
 
 
 def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
-    """The committed run of the digital-twin set without Figs. 5 and 7, its report rebuilt: no
-    claims row says "not run"; the claims of the figures it did not fly are named in one line
-    under the table, and only those."""
+    """The committed run of the digital-twin set with its Figs. 5 and 7 taken out, its report
+    rebuilt: no claims row says "not run"; the claims of the figures it did not fly are named in
+    one line under the table, and only those; every other section is the committed one."""
     import shutil
 
-    d = shutil.copytree(COMMITTED["medium_dt_paper"], tmp_path / "run")
+    full = COMMITTED["medium_dt_paper"]
+    d = shutil.copytree(full, tmp_path / "run")
+    for fig in ("fig5_clusters", "fig7_scalability"):
+        shutil.rmtree(d / fig)
     (d / "report.md").unlink()
     p = subprocess.run([sys.executable, "-m", "experiments", "report", "--size", "medium", "--scenario", "paper_dt",
                         "--out", str(d)], cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -600,8 +603,14 @@ def test_a_run_of_some_figures_reports_only_the_claims_it_measured(tmp_path):
     assert "| not run |" not in report and "P(G > 0.8), proposed" in report
     left = [line for line in report.splitlines() if line.startswith("Not in this run")]
     assert len(left) == 1 and "convergence slowdown with more clusters" in left[0]
+    assert "vs erroneous / delayed (max)" in left[0]
     assert "P(G > 0.8)" not in left[0] and "less loss" not in left[0] and "recover" not in left[0]
-    assert report == (COMMITTED["medium_dt_paper"] / "report.md").read_text()
+    committed = (full / "report.md").read_text()
+    assert not any(line.startswith("Not in this run") for line in committed.splitlines())
+    for fig in ("fig1_trajectory", "fig2_shift", "fig3_cdf", "fig4_convergence", "fig6_reliability", "fig8_links"):
+        section = (d / fig / "section.md").read_text()
+        assert section in report and section in committed, fig
+    assert "## Fig. 5" not in report and "## Fig. 5" in committed
 
 
 def test_the_cluster_claims_give_ours_in_the_order_their_row_names():
