@@ -17,7 +17,8 @@ Reported per size, paired on the same worlds (bootstrap over them): the fleet's 
 realtime over lockstep's and over the joint plan's, lockstep's over the joint plan's, and the
 realtime decisions answered by the twin / onboard.  Writes ``OUT/realtime.json`` (default
 ``RUN/fleet_realtime``; ``--kept`` compares the flights an earlier invocation left there without
-flying); bad input exits 2 with one line naming the file.
+flying); bad input exits 2 with one line naming the file.  SIGTERM or Ctrl-C stops the flights
+with both processes (exit 143 / 130).
 """
 
 from __future__ import annotations
@@ -142,6 +143,13 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
         return 2
+    def stop(signum, _frame):  # unwind through fly()'s finally, so that no process of it is left running
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
+        raise SystemExit(128 + signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, stop)
     flown = {}
     for n in sizes:
         kept = out / f"n{n}" / "physical" / "flights.jsonl"

@@ -229,10 +229,14 @@ def test_the_twin_coordinates_on_where_the_dbss_are_and_go_only(tmp_path, monkey
 def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
     """``python -m experiments fleet --quick``: every method on the same worlds per fleet size,
     the joint plan never below the independent plans, the twin's runs on the twin and the
-    onboard ones on their PPOs, a figure, a report section with the aims."""
+    onboard ones on their PPOs, a figure, a report section with the aims; the realtime comparison
+    on its run, and that comparison stopped from outside."""
     import json
+    import os
+    import signal
     import subprocess
     import sys
+    from pathlib import Path
 
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "experiments", "fleet", "--quick", "--out", str(out)], cwd=ROOT,
@@ -280,6 +284,36 @@ def test_the_fleet_experiment_runs_at_the_quick_size(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "experiments.fleet_realtime", "--run", str(tmp_path / "nope")],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "nope" in bad.stderr
+    # stopped from outside while it flies: it exits 143 and leaves neither of its processes running
+    stopped = tmp_path / "stopped"
+
+    def children() -> dict[int, str]:
+        found = {}
+        for c in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                line = c.read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if str(stopped) in line and "fleet_realtime" not in line:
+                found[int(c.parent.name)] = line
+        return found
+
+    cmd = [sys.executable, "-m", "experiments.fleet_realtime", "--run", str(out), "--sizes", "2", "--flights", "1",
+           "--out", str(stopped)]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while len(children()) < 2 and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.2)
+        assert len(children()) == 2, children()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=90) == 143
+        left = children()
+    finally:
+        p.kill()
+        for pid in children():  # none, unless the test fails
+            os.kill(pid, signal.SIGKILL)
+    assert left == {}
 
 
 def test_physical_takes_one_onboard_policy_or_one_per_dbs(tmp_path):
