@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from .output import ROOT, UsageError, ensure_key, log
+from .output import ROOT, Stopped, UsageError, ensure_key, log, restore_signals, stop_on_signals
 
 FIGS = {"fig1": "fig_trajectory", "fig2": "fig_shift", "fig3": "fig_cdf", "fig4": "fig_convergence",
         "fig5": "fig_clusters", "fig6": "fig_reliability", "fig7": "fig_clusters", "fig8": "fig_links",
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     from .executor import UnitsFailed, log_start
 
     ensure_key()
-    previous = _stop_on_signals()
+    previous = stop_on_signals()
     log_start(executor)
     try:
         return _run(args, size, size_obj, what, out, reuse, executor, methods)
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
         return 2
     finally:
         executor.close()
-        _restore_signals(previous)
+        restore_signals(previous)
 
 
 def _run(args, size: str, size_obj, what: list, out: Path, reuse, executor, methods=None) -> int:
@@ -258,36 +258,6 @@ def _run_set(out: Path, name: str | None = None) -> str | None:
     if f.is_file():
         return json.loads(f.read_text()).get("scenario", "paper")
     return "paper" if (out / "models").is_dir() else None
-
-
-class Stopped(BaseException):
-    """SIGTERM (or SIGINT) arrived: unwind, so the interrupted figure's time is kept (a
-    BaseException, so that no ``except Exception`` on the way turns it into another error)."""
-
-
-def _stop_on_signals() -> dict:
-    """SIGTERM and SIGINT end the run through the normal unwinding (sessions closed, the time
-    spent on the interrupted figure added to ``wall_times.json``), also when the shell started
-    it in the background with SIGINT ignored.  Only the first one: the unwinding is not cut
-    short by a second.  Returns the handlers it replaced."""
-    import signal
-
-    def stop(signum, _frame):
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-        raise Stopped(signal.Signals(signum).name)
-
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-    for sig in previous:
-        signal.signal(sig, stop)
-    return previous
-
-
-def _restore_signals(previous: dict) -> None:
-    import signal
-
-    for sig, handler in previous.items():
-        signal.signal(sig, handler)
 
 
 def _update_walls(path: Path, change) -> dict:

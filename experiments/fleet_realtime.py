@@ -35,7 +35,7 @@ from pathlib import Path
 
 from bridge.cliargs import Parser, first_paragraph, positive_int
 
-from .output import UsageError, ensure_key, free_port, log
+from .output import Stopped, UsageError, ensure_key, free_port, log, stop_on_signals
 from .stats import fmt_ci, paired_ratio
 
 
@@ -143,25 +143,22 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
         return 2
-    def stop(signum, _frame):  # unwind through fly()'s finally, so that no process of it is left running
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-        raise SystemExit(128 + signum)
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, stop)
+    stop_on_signals()  # SIGTERM / SIGINT unwind through fly()'s finally: no process of it is left running
     flown = {}
-    for n in sizes:
-        kept = out / f"n{n}" / "physical" / "flights.jsonl"
-        if args.kept:
-            if not kept.is_file():
-                print(f"{ap.prog}: error: {kept}: not found (--kept reads the flights of an earlier run)",
-                      file=sys.stderr)
-                return 2
-            flown[n] = [json.loads(x) for x in kept.read_text().splitlines() if x.strip()]
-            continue
-        log(f"fleet_realtime: {n} DBSs, {args.flights} flights in realtime")
-        flown[n] = fly(run, n, args.seed, args.flights, out, args.time_scale)
+    try:
+        for n in sizes:
+            kept = out / f"n{n}" / "physical" / "flights.jsonl"
+            if args.kept:
+                if not kept.is_file():
+                    print(f"{ap.prog}: error: {kept}: not found (--kept reads the flights of an earlier run)",
+                          file=sys.stderr)
+                    return 2
+                flown[n] = [json.loads(x) for x in kept.read_text().splitlines() if x.strip()]
+                continue
+            log(f"fleet_realtime: {n} DBSs, {args.flights} flights in realtime")
+            flown[n] = fly(run, n, args.seed, args.flights, out, args.time_scale)
+    except Stopped as e:
+        return 143 if str(e) == "SIGTERM" else 130
     if not (run / "fleet" / "flights.csv").is_file():  # the run is still going: its flights.csv comes at its end
         print(f"{ap.prog}: error: {run / 'fleet' / 'flights.csv'}: not found (the fleet run has not finished); "
               f"the realtime flights are in {out}", file=sys.stderr)

@@ -71,3 +71,34 @@ def write_json(path: Path, obj, **dumps) -> None:
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, **dumps))
     os.replace(tmp, path)
+
+
+class Stopped(BaseException):
+    """SIGTERM (or SIGINT) arrived: unwind, so the interrupted figure's time is kept and the
+    processes started are stopped (a BaseException, so that no ``except Exception`` on the way
+    turns it into another error)."""
+
+
+def stop_on_signals() -> dict:
+    """SIGTERM and SIGINT end the run through the normal unwinding (sessions closed, processes
+    stopped, the time spent on the interrupted figure added to ``wall_times.json``), also when
+    the shell started it in the background with SIGINT ignored.  Only the first one: the
+    unwinding is not cut short by a second.  Returns the handlers it replaced."""
+    import signal
+
+    def stop(signum, _frame):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
+        raise Stopped(signal.Signals(signum).name)
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    for sig in previous:
+        signal.signal(sig, stop)
+    return previous
+
+
+def restore_signals(previous: dict) -> None:
+    import signal
+
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
