@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         return _run(args, size, size_obj, what, out, reuse, executor, methods)
     except Stopped as e:
         log(f"stopped by {e}; the same command goes on from the kept models and flights")
-        return 143 if str(e) == "SIGTERM" else 130
+        return e.exit_code
     except UnitsFailed as e:
         print(f"experiments: error: {e}: the same command runs them again and reuses the rest", file=sys.stderr)
         return 1

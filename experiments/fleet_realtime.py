@@ -158,7 +158,7 @@ def main(argv=None) -> int:
             log(f"fleet_realtime: {n} DBSs, {args.flights} flights in realtime")
             flown[n] = fly(run, n, args.seed, args.flights, out, args.time_scale)
     except Stopped as e:
-        return 143 if str(e) == "SIGTERM" else 130
+        return e.exit_code
     if not (run / "fleet" / "flights.csv").is_file():  # the run is still going: its flights.csv comes at its end
         print(f"{ap.prog}: error: {run / 'fleet' / 'flights.csv'}: not found (the fleet run has not finished); "
               f"the realtime flights are in {out}", file=sys.stderr)

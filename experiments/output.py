@@ -78,6 +78,11 @@ class Stopped(BaseException):
     processes started are stopped (a BaseException, so that no ``except Exception`` on the way
     turns it into another error)."""
 
+    @property
+    def exit_code(self) -> int:
+        """The process's exit code for the signal: 143 for SIGTERM, 130 for SIGINT."""
+        return 143 if str(self) == "SIGTERM" else 130
+
 
 def stop_on_signals() -> dict:
     """SIGTERM and SIGINT end the run through the normal unwinding (sessions closed, processes
